@@ -1,0 +1,153 @@
+//! The bundle an actor runs and a learner trains: actor and critic MLPs in
+//! one flat parameter vector (the `policy` blob of the weights message).
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::dist::Categorical;
+use crate::nn::{Activation, Mlp, MlpCache, Params};
+use crate::num::Real;
+use crate::{Error, Result};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Hidden widths, shared by actor and critic.
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self { hidden: vec![64, 64], activation: Activation::Relu }
+    }
+}
+
+impl PolicyConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.hidden.contains(&0) {
+            return Err(Error::config("policy.hidden", "widths must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Separate actor and critic networks, as CleanRL does: a shared trunk lets
+/// the value loss's scale disturb the policy features.
+#[derive(Clone, Debug)]
+pub struct ActorCritic<T = f32> {
+    pub params: Params<T>,
+    actor: Mlp,
+    critic: Mlp,
+    pub obs_dim: usize,
+    pub n_actions: usize,
+}
+
+/// Forward caches for one batch.
+#[derive(Clone, Debug, Default)]
+pub struct AcCache<T> {
+    actor: MlpCache<T>,
+    critic: MlpCache<T>,
+}
+
+impl<T: Real> ActorCritic<T> {
+    pub fn new<R: Rng + ?Sized>(obs_dim: usize, n_actions: usize, cfg: &PolicyConfig, rng: &mut R) -> Self {
+        let mut params = Params::new();
+        let sizes = |out| [&[obs_dim][..], &cfg.hidden, &[out]].concat();
+        let actor = Mlp::new(&mut params, "actor", &sizes(n_actions), cfg.activation, Activation::Identity);
+        let critic = Mlp::new(&mut params, "critic", &sizes(1), cfg.activation, Activation::Identity);
+        // CleanRL's gains: 0.01 on the policy head (near-uniform start), 1 on the value head.
+        actor.init(&mut params, rng, 0.01);
+        critic.init(&mut params, rng, 1.0);
+        Self { params, actor, critic, obs_dim, n_actions }
+    }
+
+    /// Logits (`n × A`) and values (`n`) for `n` observations.
+    pub fn forward<'c>(&self, obs: &[T], n: usize, cache: &'c mut AcCache<T>) -> (&'c [T], &'c [T]) {
+        let logits = self.actor.forward(&self.params.values, obs, n, &mut cache.actor);
+        let values = self.critic.forward(&self.params.values, obs, n, &mut cache.critic);
+        (logits, values)
+    }
+
+    /// Values only, for bootstrapping.
+    pub fn values<'c>(&self, obs: &[T], n: usize, cache: &'c mut AcCache<T>) -> &'c [T] {
+        self.critic.forward(&self.params.values, obs, n, &mut cache.critic)
+    }
+
+    /// Accumulates parameter gradients for loss gradients w.r.t. the last
+    /// forward's logits and values.
+    pub fn backward(&mut self, cache: &mut AcCache<T>, dlogits: &[T], dvalues: &[T]) {
+        let (p, g) = (&self.params.values, &mut self.params.grads);
+        self.actor.backward(p, g, &mut cache.actor, dlogits, None);
+        self.critic.backward(p, g, &mut cache.critic, dvalues, None);
+    }
+
+    /// Samples one action per observation; writes actions and their log-probs.
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        obs: &[T],
+        n: usize,
+        rng: &mut R,
+        cache: &mut AcCache<T>,
+        actions: &mut Vec<u32>,
+        logp: &mut Vec<f32>,
+    ) {
+        let logits = self.actor.forward(&self.params.values, obs, n, &mut cache.actor);
+        actions.clear();
+        logp.clear();
+        for row in logits.chunks_exact(self.n_actions) {
+            let c = Categorical::from_logits(row);
+            let a = c.sample_with(rng.random());
+            actions.push(a as u32);
+            logp.push(c.log_prob(a).f64() as f32);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rl::{LossConfig, actor_critic_loss};
+    use rand::SeedableRng;
+
+    /// The full loss, through both networks, against finite differences.
+    #[test]
+    fn full_actor_critic_gradient_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let cfg = PolicyConfig { hidden: vec![8, 6], activation: Activation::Tanh };
+        let mut ac = ActorCritic::<f64>::new(4, 3, &cfg, &mut rng);
+        // Bigger policy-head weights so the check is not dominated by the near-uniform start.
+        for v in ac.params.values.iter_mut() {
+            *v += 0.2 * rng.random_range(-1.0..1.0);
+        }
+        let n = 5;
+        let obs: Vec<f64> = (0..n * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..3)).collect();
+        let adv: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let tgt: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let lc = LossConfig { vf_coef: 0.5, ent_coef: 0.1 };
+        let loss = |ac: &ActorCritic<f64>| {
+            let mut cache = AcCache::default();
+            let (l, v) = ac.forward(&obs, n, &mut cache);
+            let (mut dl, mut dv) = (vec![0.0; l.len()], vec![0.0; n]);
+            actor_critic_loss(l, v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv).total
+        };
+        let mut cache = AcCache::default();
+        let (l, v) = ac.forward(&obs, n, &mut cache);
+        let (l, v) = (l.to_vec(), v.to_vec());
+        let (mut dl, mut dv) = (vec![0.0; l.len()], vec![0.0; n]);
+        actor_critic_loss(&l, &v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv);
+        ac.params.zero_grad();
+        ac.backward(&mut cache, &dl, &dv);
+        let grads = ac.params.grads.clone();
+        let eps = 1e-6;
+        for i in 0..grads.len() {
+            let mut probe = ac.clone();
+            probe.params.values[i] += eps;
+            let up = loss(&probe);
+            probe.params.values[i] -= 2.0 * eps;
+            let fd = (up - loss(&probe)) / (2.0 * eps);
+            assert!((fd - grads[i]).abs() < 1e-7 * (1.0 + fd.abs()), "param {i}: fd {fd} vs bp {}", grads[i]);
+        }
+    }
+}

@@ -1,0 +1,121 @@
+use crate::num::Real;
+
+/// A categorical distribution over one row of logits, held as log-probabilities.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Categorical<T> {
+    logp: Vec<T>,
+}
+
+impl<T: Real> Categorical<T> {
+    /// Numerically stable log-softmax of `logits`.
+    pub fn from_logits(logits: &[T]) -> Self {
+        let mut logp = logits.to_vec();
+        log_softmax_in_place(&mut logp);
+        Self { logp }
+    }
+
+    pub fn log_probs(&self) -> &[T] {
+        &self.logp
+    }
+
+    pub fn log_prob(&self, a: usize) -> T {
+        self.logp[a]
+    }
+
+    pub fn prob(&self, a: usize) -> T {
+        self.logp[a].exp()
+    }
+
+    /// `H = −Σ p log p`.
+    pub fn entropy(&self) -> T {
+        -self.logp.iter().map(|&l| l.exp() * l).sum::<T>()
+    }
+
+    /// Inverse-CDF sample from a uniform `u ∈ [0, 1)`.
+    pub fn sample_with(&self, u: f64) -> usize {
+        let mut acc = 0.0;
+        for (a, &l) in self.logp.iter().enumerate() {
+            acc += l.f64().exp();
+            if u < acc {
+                return a;
+            }
+        }
+        self.logp.len() - 1
+    }
+
+    /// `d ← d + s · ∂ log p(a) / ∂ logits = d + s · (onehot(a) − p)`.
+    pub fn grad_log_prob(&self, a: usize, s: T, d: &mut [T]) {
+        for (j, (d, &l)) in d.iter_mut().zip(&self.logp).enumerate() {
+            let onehot = if j == a { T::one() } else { T::zero() };
+            *d += s * (onehot - l.exp());
+        }
+    }
+
+    /// `d ← d + s · ∂H / ∂ logits = d − s · p ⊙ (log p + H)`.
+    pub fn grad_entropy(&self, s: T, d: &mut [T]) {
+        let h = self.entropy();
+        for (d, &l) in d.iter_mut().zip(&self.logp) {
+            *d -= s * l.exp() * (l + h);
+        }
+    }
+}
+
+/// Log-softmax of one row, in place.
+pub fn log_softmax_in_place<T: Real>(x: &mut [T]) {
+    let max = x.iter().copied().fold(T::neg_infinity(), T::max);
+    let lse = max + x.iter().map(|&v| (v - max).exp()).sum::<T>().ln();
+    x.iter_mut().for_each(|v| *v -= lse);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fd(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
+        let eps = 1e-6;
+        (0..x.len())
+            .map(|i| {
+                let mut p = x.to_vec();
+                p[i] += eps;
+                let up = f(&p);
+                p[i] -= 2.0 * eps;
+                (up - f(&p)) / (2.0 * eps)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn log_prob_and_entropy_gradients_match_finite_differences() {
+        let logits = [0.3, -1.2, 2.0, 0.0];
+        let c = Categorical::from_logits(&logits);
+        for a in 0..4 {
+            let mut g = vec![0.0; 4];
+            c.grad_log_prob(a, 1.0, &mut g);
+            let want = fd(|l| Categorical::from_logits(l).log_prob(a), &logits);
+            for (g, w) in g.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-8, "{g} vs {w}");
+            }
+        }
+        let mut g = vec![0.0; 4];
+        c.grad_entropy(1.0, &mut g);
+        let want = fd(|l| Categorical::from_logits(l).entropy(), &logits);
+        for (g, w) in g.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-8, "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn closed_forms() {
+        // Uniform over 4: H = ln 4, every log-prob −ln 4.
+        let c = Categorical::from_logits(&[5.0, 5.0, 5.0, 5.0]);
+        assert!((c.entropy() - 4f64.ln()).abs() < 1e-12);
+        assert!((c.log_prob(2) + 4f64.ln()).abs() < 1e-12);
+        // Softmax is shift-invariant and stable for large logits.
+        let big = Categorical::from_logits(&[1000.0, 1001.0]);
+        assert!((big.prob(1) - 1.0 / (1.0 + (-1f64).exp())).abs() < 1e-12);
+        // Inverse-CDF sampling picks the bucket u falls in.
+        let c = Categorical::from_logits(&[0.0, -1e9, 0.0]);
+        assert_eq!(c.sample_with(0.49), 0);
+        assert_eq!(c.sample_with(0.51), 2);
+    }
+}

@@ -1,0 +1,76 @@
+//! The environment interface, in the spirit of Gymnasium, and a vectorised
+//! runner. Concrete environments live in [`crate::envs`].
+
+mod vec_env;
+
+pub use vec_env::{EpisodeStats, VecEnv, VecStep};
+
+/// A space of observations or actions.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Space {
+    /// Actions `0..n`.
+    Discrete(usize),
+    /// A flat real vector with element-wise bounds (may be infinite).
+    Box { low: Vec<f32>, high: Vec<f32> },
+}
+
+impl Space {
+    /// Number of scalars (box) or of choices (discrete).
+    pub fn dim(&self) -> usize {
+        match self {
+            Space::Discrete(n) => *n,
+            Space::Box { low, .. } => low.len(),
+        }
+    }
+
+    pub fn contains_action(&self, a: usize) -> bool {
+        matches!(self, Space::Discrete(n) if a < *n)
+    }
+}
+
+/// What one step returns besides the observation, which is written into the
+/// caller's buffer so that stepping never allocates.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    pub reward: f32,
+    /// The MDP reached a terminal state: do not bootstrap.
+    pub terminated: bool,
+    /// Cut off by a time limit: bootstrap from the final observation.
+    pub truncated: bool,
+}
+
+/// A physical model an environment may offer to the intrinsic module: the
+/// measurement map φ(o) and an operator g(z) from a latent physical state to
+/// measurements, with its Jacobian. IMSM's decoder embeds g; see DESIGN.md.
+/// Environments without physics keep the default `None`.
+pub trait Physics: Send + Sync {
+    /// Length of the measurement vector φ.
+    fn feature_dim(&self) -> usize;
+    /// Length of the latent physical state z.
+    fn latent_dim(&self) -> usize;
+    /// φ(o): the physical measurements carried by an observation.
+    fn features(&self, obs: &[f32], phi: &mut [f32]);
+    /// g(z): the measurements that latent state z would produce.
+    fn decode(&self, z: &[f32], phi: &mut [f32]);
+    /// ∂g/∂z as a row-major `feature_dim × latent_dim` matrix.
+    fn jacobian(&self, z: &[f32], jac: &mut [f32]);
+}
+
+/// A single environment. Seeded once by the first `reset(Some(seed))`, as in
+/// Gymnasium; later `reset(None)` calls continue the environment's own RNG.
+pub trait Env: Send {
+    fn observation_space(&self) -> Space;
+    fn action_space(&self) -> Space;
+    /// Starts an episode and writes its first observation into `obs`.
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]);
+    /// Applies `action` and writes the next observation into `obs`.
+    fn step(&mut self, action: usize, obs: &mut [f32]) -> Step;
+    /// Whether the episode that just ended met the environment's goal.
+    fn success(&self) -> bool {
+        false
+    }
+    /// The environment's physical model, if it has one.
+    fn physics(&self) -> Option<&dyn Physics> {
+        None
+    }
+}

@@ -1,0 +1,102 @@
+use serde::{Deserialize, Serialize};
+
+use super::{Env, Space};
+
+/// Return, length and success of one finished episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStats {
+    pub ret: f64,
+    pub len: u32,
+    pub success: bool,
+}
+
+/// Per-environment outcome of one vectorised step.
+#[derive(Clone, Debug, Default)]
+pub struct VecStep {
+    pub rewards: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// For each environment whose episode ended on this step, its final
+    /// observation (the buffer already holds the next episode's first one).
+    pub final_obs: Vec<(usize, Vec<f32>)>,
+    pub finished: Vec<EpisodeStats>,
+}
+
+/// M environments stepped in lockstep with automatic reset.
+///
+/// Environment `i` is seeded with `seed + i`, so one seed fixes all of them.
+pub struct VecEnv {
+    envs: Vec<Box<dyn Env>>,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    ep_ret: Vec<f64>,
+    ep_len: Vec<u32>,
+    step: VecStep,
+}
+
+impl std::fmt::Debug for VecEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VecEnv").field("num_envs", &self.envs.len()).field("obs_dim", &self.obs_dim).finish()
+    }
+}
+
+impl VecEnv {
+    pub fn new(mut envs: Vec<Box<dyn Env>>, seed: u64) -> Self {
+        assert!(!envs.is_empty(), "VecEnv needs at least one environment");
+        let obs_dim = envs[0].observation_space().dim();
+        let mut obs = vec![0.0; envs.len() * obs_dim];
+        for (i, (env, o)) in envs.iter_mut().zip(obs.chunks_exact_mut(obs_dim)).enumerate() {
+            env.reset(Some(seed.wrapping_add(i as u64)), o);
+        }
+        let m = envs.len();
+        Self { envs, obs_dim, obs, ep_ret: vec![0.0; m], ep_len: vec![0; m], step: VecStep::default() }
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn action_space(&self) -> Space {
+        self.envs[0].action_space()
+    }
+
+    pub fn env(&self, i: usize) -> &dyn Env {
+        self.envs[i].as_ref()
+    }
+
+    /// Current observations, `num_envs × obs_dim`, row-major.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Steps every environment; ended episodes are reset at once.
+    pub fn step(&mut self, actions: &[usize]) -> &VecStep {
+        assert_eq!(actions.len(), self.envs.len(), "one action per environment");
+        let s = &mut self.step;
+        s.rewards.clear();
+        s.terminated.clear();
+        s.truncated.clear();
+        s.final_obs.clear();
+        s.finished.clear();
+        for (i, (env, o)) in self.envs.iter_mut().zip(self.obs.chunks_exact_mut(self.obs_dim)).enumerate() {
+            let r = env.step(actions[i], o);
+            self.ep_ret[i] += r.reward as f64;
+            self.ep_len[i] += 1;
+            s.rewards.push(r.reward);
+            s.terminated.push(r.terminated);
+            s.truncated.push(r.truncated);
+            if r.terminated || r.truncated {
+                s.final_obs.push((i, o.to_vec()));
+                s.finished.push(EpisodeStats { ret: self.ep_ret[i], len: self.ep_len[i], success: env.success() });
+                self.ep_ret[i] = 0.0;
+                self.ep_len[i] = 0;
+                env.reset(None, o);
+            }
+        }
+        &self.step
+    }
+}

@@ -1,0 +1,70 @@
+//! Concrete environments and the config that names them.
+
+pub mod cartpole;
+pub mod deep_sea;
+
+use serde::{Deserialize, Serialize};
+
+use crate::env::Env;
+use crate::{Error, Result};
+
+pub use cartpole::CartPole;
+pub use deep_sea::DeepSea;
+
+/// Which environment a run uses, as written in a run's TOML `[env]` table.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "name", rename_all = "snake_case", deny_unknown_fields)]
+pub enum EnvConfig {
+    #[default]
+    Cartpole,
+    DeepSea {
+        size: usize,
+        /// Seed of the per-cell action mapping; defaults to the run seed.
+        #[serde(default)]
+        mapping_seed: Option<u64>,
+    },
+}
+
+impl EnvConfig {
+    /// Parses a CLI name such as `cartpole` or `deep_sea:20`.
+    pub fn parse(s: &str) -> Result<Self> {
+        let (name, arg) = s.split_once(':').map_or((s, None), |(n, a)| (n, Some(a)));
+        match (name, arg) {
+            ("cartpole", None) => Ok(EnvConfig::Cartpole),
+            ("deep_sea" | "deepsea", a) => {
+                let size = a
+                    .unwrap_or("10")
+                    .parse()
+                    .map_err(|_| Error::config("env", format!("bad deep_sea size in `{s}`")))?;
+                Ok(EnvConfig::DeepSea { size, mapping_seed: None })
+            }
+            _ => Err(Error::Unknown { kind: "environment", name: s.into(), known: "cartpole, deep_sea[:N]".into() }),
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        match self {
+            EnvConfig::DeepSea { size, .. } if *size < 2 => Err(Error::config("env.size", "Deep Sea needs size >= 2")),
+            _ => Ok(()),
+        }
+    }
+
+    /// A short id for logs and messages.
+    pub fn id(&self) -> String {
+        match self {
+            EnvConfig::Cartpole => "cartpole".into(),
+            EnvConfig::DeepSea { size, .. } => format!("deep_sea:{size}"),
+        }
+    }
+
+    /// Builds one instance; `run_seed` fills unset problem seeds, so every
+    /// instance of a run sees the same MDP.
+    pub fn make(&self, run_seed: u64) -> Box<dyn Env> {
+        match self {
+            EnvConfig::Cartpole => Box::new(CartPole::new()),
+            EnvConfig::DeepSea { size, mapping_seed } => {
+                Box::new(DeepSea::new(*size, mapping_seed.unwrap_or(run_seed)))
+            }
+        }
+    }
+}

@@ -1,0 +1,38 @@
+//! The library's one error type.
+
+use thiserror::Error;
+
+/// Every fallible operation in `imsm-common` returns this error.
+#[derive(Debug, Error)]
+pub enum Error {
+    /// A configuration value is out of range or inconsistent; names the field.
+    #[error("invalid config field `{field}`: {reason}")]
+    Config { field: String, reason: String },
+    /// Two tensors or buffers whose sizes must agree do not.
+    #[error("shape mismatch in {what}: expected {expected}, got {got}")]
+    Shape { what: String, expected: usize, got: usize },
+    /// A named parameter blob does not match the model's layout.
+    #[error("parameter layout mismatch: {0}")]
+    Layout(String),
+    /// An unknown name was given (environment, activation, ...).
+    #[error("unknown {kind} `{name}` (known: {known})")]
+    Unknown { kind: &'static str, name: String, known: String },
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::Config { field: field.into(), reason: reason.into() }
+    }
+
+    pub fn shape(what: impl Into<String>, expected: usize, got: usize) -> Self {
+        Error::Shape { what: what.into(), expected, got }
+    }
+}

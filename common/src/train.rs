@@ -1,0 +1,285 @@
+//! Actor–critic with V-trace, top to bottom: collecting rollouts, the update
+//! step, and the single-process training loop that joins them.
+//!
+//! The distributed learner calls the same [`Learner::update`] on
+//! trajectories that arrive from actors; the actors run [`Collector`].
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{AcCache, ActorCritic, PolicyConfig};
+use crate::dist::Categorical;
+use crate::env::{EpisodeStats, Space, VecEnv};
+use crate::envs::EnvConfig;
+use crate::metrics::UpdateRecord;
+use crate::nn::{Adam, AdamConfig};
+use crate::rl::{LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, vtrace};
+use crate::{Error, Result};
+
+/// Everything that defines a training run; one TOML file, CLI overrides.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub env: EnvConfig,
+    /// M: environments stepped in lockstep.
+    pub num_envs: usize,
+    /// T: steps per environment per rollout.
+    pub rollout_len: usize,
+    pub total_steps: u64,
+    pub gamma: f32,
+    pub vtrace: VtraceConfig,
+    pub loss: LossConfig,
+    pub adam: AdamConfig,
+    pub policy: PolicyConfig,
+    /// Stop early once the mean return of the last 20 episodes reaches this.
+    pub target_return: Option<f64>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            env: EnvConfig::Cartpole,
+            num_envs: 8,
+            rollout_len: 32,
+            total_steps: 500_000,
+            gamma: 0.99,
+            vtrace: VtraceConfig::default(),
+            loss: LossConfig::default(),
+            adam: AdamConfig { lr: 1e-3, max_grad_norm: Some(0.5), ..AdamConfig::default() },
+            policy: PolicyConfig::default(),
+            target_return: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.num_envs == 0 {
+            return Err(Error::config("num_envs", "must be > 0"));
+        }
+        if self.rollout_len == 0 {
+            return Err(Error::config("rollout_len", "must be > 0"));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return Err(Error::config("gamma", "must be in [0, 1]"));
+        }
+        self.env.validate()?;
+        self.vtrace.validate()?;
+        self.loss.validate()?;
+        self.adam.validate()?;
+        self.policy.validate()
+    }
+}
+
+/// Observation and action sizes of an environment, checked for what the
+/// policy supports (flat box observations, discrete actions).
+pub fn env_dims(env: &EnvConfig, seed: u64) -> Result<(usize, usize)> {
+    let probe = env.make(seed);
+    let obs_dim = match probe.observation_space() {
+        Space::Box { low, .. } => low.len(),
+        Space::Discrete(_) => return Err(Error::config("env", "discrete observations are not supported")),
+    };
+    match probe.action_space() {
+        Space::Discrete(n) => Ok((obs_dim, n)),
+        Space::Box { .. } => Err(Error::config("env", "continuous actions are not supported")),
+    }
+}
+
+/// Runs a copy of the policy on M environments and records rollouts.
+#[derive(Debug)]
+pub struct Collector {
+    venv: VecEnv,
+    rng: ChaCha8Rng,
+    cache: AcCache<f32>,
+    actions: Vec<u32>,
+    logp: Vec<f32>,
+}
+
+impl Collector {
+    pub fn new(env: &EnvConfig, num_envs: usize, seed: u64) -> Self {
+        let envs = (0..num_envs).map(|_| env.make(seed)).collect();
+        Self {
+            venv: VecEnv::new(envs, seed),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_ac70),
+            cache: AcCache::default(),
+            actions: Vec::new(),
+            logp: Vec::new(),
+        }
+    }
+
+    /// Fills `out` with `len` steps of every environment under `agent`.
+    pub fn collect(&mut self, agent: &ActorCritic, len: usize, out: &mut Rollout) {
+        let m = self.venv.num_envs();
+        *out = Rollout { num_envs: m, len, obs_dim: self.venv.obs_dim(), ..std::mem::take(out) };
+        out.clear();
+        for t in 0..len {
+            out.obs.extend_from_slice(self.venv.obs());
+            agent.act(self.venv.obs(), m, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
+            out.actions.extend_from_slice(&self.actions);
+            out.behaviour_logp.extend_from_slice(&self.logp);
+            let actions: Vec<usize> = self.actions.iter().map(|&a| a as usize).collect();
+            let s = self.venv.step(&actions);
+            out.rewards.extend_from_slice(&s.rewards);
+            out.terminated.extend_from_slice(&s.terminated);
+            out.truncated.extend_from_slice(&s.truncated);
+            for (i, o) in &s.final_obs {
+                if s.truncated[*i] {
+                    out.truncated_obs.push((t * m + i, o.clone()));
+                }
+            }
+            out.episodes.extend_from_slice(&s.finished);
+        }
+        out.bootstrap_obs.extend_from_slice(self.venv.obs());
+    }
+}
+
+/// What one update did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdateStats {
+    pub loss: LossStats,
+    pub grad_norm: f64,
+    /// Mean importance ratio π/μ over the batch (1 when on-policy).
+    pub mean_rho: f64,
+}
+
+/// The policy, its optimiser and the update rule.
+#[derive(Debug)]
+pub struct Learner {
+    pub agent: ActorCritic,
+    pub adam: Adam<f32>,
+    pub gamma: f32,
+    pub vtrace: VtraceConfig,
+    pub loss: LossConfig,
+    cache: AcCache<f32>,
+    aux: AcCache<f32>,
+}
+
+impl Learner {
+    pub fn new(cfg: &TrainConfig) -> Result<Self> {
+        cfg.validate()?;
+        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let agent = ActorCritic::new(obs_dim, n_actions, &cfg.policy, &mut rng);
+        let adam = Adam::new(cfg.adam.clone(), agent.params.len());
+        Ok(Self {
+            agent,
+            adam,
+            gamma: cfg.gamma,
+            vtrace: cfg.vtrace.clone(),
+            loss: cfg.loss.clone(),
+            cache: AcCache::default(),
+            aux: AcCache::default(),
+        })
+    }
+
+    /// One gradient step on a rollout, correcting for the behaviour policy with V-trace.
+    pub fn update(&mut self, r: &Rollout) -> UpdateStats {
+        let (n, m, a) = (r.steps(), r.num_envs, self.agent.n_actions);
+        let gamma = self.gamma;
+
+        // Rewards and discounts. A time-limit cut ends the trace but is paid
+        // the discounted value of the state it cut off.
+        let mut rewards = r.rewards.clone();
+        let discounts: Vec<f32> =
+            r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
+        if !r.truncated_obs.is_empty() {
+            let obs: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+            let v = self.agent.values(&obs, r.truncated_obs.len(), &mut self.aux);
+            for ((k, _), v) in r.truncated_obs.iter().zip(v) {
+                rewards[*k] += gamma * v;
+            }
+        }
+        let bootstrap = self.agent.values(&r.bootstrap_obs, m, &mut self.aux).to_vec();
+
+        // Target policy on the batch.
+        let (logits, values) = self.agent.forward(&r.obs, n, &mut self.cache);
+        let (logits, values) = (logits.to_vec(), values.to_vec());
+        let log_rhos: Vec<f32> = logits
+            .chunks_exact(a)
+            .zip(&r.actions)
+            .zip(&r.behaviour_logp)
+            .map(|((row, &act), &mu)| Categorical::from_logits(row).log_prob(act as usize) - mu)
+            .collect();
+        let vt = vtrace(&log_rhos, &rewards, &discounts, &values, &bootstrap, &self.vtrace);
+
+        // Loss, backprop, Adam.
+        let (mut dlogits, mut dvalues) = (vec![0.0; n * a], vec![0.0; n]);
+        let loss =
+            actor_critic_loss(&logits, &values, &r.actions, &vt.pg_adv, &vt.vs, &self.loss, &mut dlogits, &mut dvalues);
+        self.agent.params.zero_grad();
+        self.agent.backward(&mut self.cache, &dlogits, &dvalues);
+        let p = &mut self.agent.params;
+        let s = self.adam.step(&mut p.values, &p.grads);
+        let mean_rho = log_rhos.iter().map(|l| (*l as f64).exp()).sum::<f64>() / n as f64;
+        UpdateStats { loss, grad_norm: s.grad_norm, mean_rho }
+    }
+}
+
+/// The end of a single-process run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSummary {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub episodes: Vec<EpisodeStats>,
+    /// Env steps at which the last-20 mean first reached `target_return`.
+    pub reached_target_at: Option<u64>,
+}
+
+/// Mean return of the last `k` episodes.
+pub fn recent_mean(episodes: &VecDeque<f64>) -> Option<f64> {
+    (!episodes.is_empty()).then(|| episodes.iter().sum::<f64>() / episodes.len() as f64)
+}
+
+/// Single-process training: collect, update, repeat. `on_update` sees each
+/// update's record and the episodes that finished in its rollout.
+pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[EpisodeStats])) -> Result<TrainSummary> {
+    let mut learner = Learner::new(cfg)?;
+    let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed);
+    let mut rollout = Rollout::default();
+    let mut recent = VecDeque::with_capacity(20);
+    let mut summary = TrainSummary { env_steps: 0, updates: 0, episodes: Vec::new(), reached_target_at: None };
+    let start = Instant::now();
+    while summary.env_steps < cfg.total_steps {
+        collector.collect(&learner.agent, cfg.rollout_len, &mut rollout);
+        let stats = learner.update(&rollout);
+        summary.env_steps += rollout.steps() as u64;
+        summary.updates += 1;
+        for e in &rollout.episodes {
+            if recent.len() == 20 {
+                recent.pop_front();
+            }
+            recent.push_back(e.ret);
+        }
+        summary.episodes.extend_from_slice(&rollout.episodes);
+        let mean = recent_mean(&recent);
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        let rec = UpdateRecord {
+            version: summary.updates,
+            env_steps: summary.env_steps,
+            updates_per_s: summary.updates as f64 / secs,
+            env_steps_per_s: summary.env_steps as f64 / secs,
+            loss: stats.loss.total,
+            policy_loss: stats.loss.policy,
+            value_loss: stats.loss.value,
+            entropy: stats.loss.entropy,
+            grad_norm: stats.grad_norm,
+            mean_return_20: mean,
+            episodes: summary.episodes.len() as u64,
+        };
+        on_update(&rec, &rollout.episodes);
+        if let (Some(target), Some(mean)) = (cfg.target_return, mean)
+            && recent.len() == 20
+            && mean >= target
+        {
+            summary.reached_target_at = Some(summary.env_steps);
+            break;
+        }
+    }
+    Ok(summary)
+}

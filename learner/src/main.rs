@@ -1,0 +1,31 @@
+//! `learner`: trains a policy. For now the single-process trainer; the
+//! distributed learner over Zenoh builds on the same `imsm_common::train`.
+
+mod train_cmd;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use tracing_subscriber::EnvFilter;
+
+#[derive(Debug, Parser)]
+#[command(version, about = "IMSM learner: trains sensor-management policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Single-process training: collect rollouts and update in one loop.
+    Train(train_cmd::TrainArgs),
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_target(false)
+        .init();
+    match Cli::parse().command {
+        Command::Train(args) => train_cmd::run(args),
+    }
+}
