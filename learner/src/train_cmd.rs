@@ -58,7 +58,10 @@ fn effective_config(a: &TrainArgs) -> Result<TrainConfig> {
     if a.target_return.is_some() {
         cfg.target_return = a.target_return;
     }
-    cfg.validate().context("invalid configuration")?;
+    cfg.validate().with_context(|| match &a.config {
+        Some(p) => format!("invalid configuration (from {} and flags)", p.display()),
+        None => "invalid configuration".into(),
+    })?;
     Ok(cfg)
 }
 

@@ -1,17 +1,31 @@
 use crate::num::Real;
 
-/// A categorical distribution over one row of logits, held as log-probabilities.
+/// A categorical distribution over one row of logits. Log-probabilities,
+/// probabilities and entropy are computed once, so the loss's hot loop does
+/// one `exp` per logit; [`Categorical::set_logits`] reuses the buffers.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Categorical<T> {
     logp: Vec<T>,
+    p: Vec<T>,
+    entropy: T,
 }
 
 impl<T: Real> Categorical<T> {
     /// Numerically stable log-softmax of `logits`.
     pub fn from_logits(logits: &[T]) -> Self {
-        let mut logp = logits.to_vec();
-        log_softmax_in_place(&mut logp);
-        Self { logp }
+        let mut c = Self { logp: Vec::new(), p: Vec::new(), entropy: T::zero() };
+        c.set_logits(logits);
+        c
+    }
+
+    /// Re-targets this distribution at new logits without allocating.
+    pub fn set_logits(&mut self, logits: &[T]) {
+        self.logp.clear();
+        self.logp.extend_from_slice(logits);
+        log_softmax_in_place(&mut self.logp);
+        self.p.clear();
+        self.p.extend(self.logp.iter().map(|l| l.exp()));
+        self.entropy = -self.p.iter().zip(&self.logp).map(|(&p, &l)| p * l).sum::<T>();
     }
 
     pub fn log_probs(&self) -> &[T] {
@@ -23,39 +37,37 @@ impl<T: Real> Categorical<T> {
     }
 
     pub fn prob(&self, a: usize) -> T {
-        self.logp[a].exp()
+        self.p[a]
     }
 
     /// `H = −Σ p log p`.
     pub fn entropy(&self) -> T {
-        -self.logp.iter().map(|&l| l.exp() * l).sum::<T>()
+        self.entropy
     }
 
     /// Inverse-CDF sample from a uniform `u ∈ [0, 1)`.
     pub fn sample_with(&self, u: f64) -> usize {
         let mut acc = 0.0;
-        for (a, &l) in self.logp.iter().enumerate() {
-            acc += l.f64().exp();
+        for (a, &p) in self.p.iter().enumerate() {
+            acc += p.f64();
             if u < acc {
                 return a;
             }
         }
-        self.logp.len() - 1
+        self.p.len() - 1
     }
 
     /// `d ← d + s · ∂ log p(a) / ∂ logits = d + s · (onehot(a) − p)`.
     pub fn grad_log_prob(&self, a: usize, s: T, d: &mut [T]) {
-        for (j, (d, &l)) in d.iter_mut().zip(&self.logp).enumerate() {
-            let onehot = if j == a { T::one() } else { T::zero() };
-            *d += s * (onehot - l.exp());
-        }
+        d.iter_mut().zip(&self.p).for_each(|(d, &p)| *d -= s * p);
+        d[a] += s;
     }
 
     /// `d ← d + s · ∂H / ∂ logits = d − s · p ⊙ (log p + H)`.
     pub fn grad_entropy(&self, s: T, d: &mut [T]) {
-        let h = self.entropy();
-        for (d, &l) in d.iter_mut().zip(&self.logp) {
-            *d -= s * l.exp() * (l + h);
+        let h = self.entropy;
+        for ((d, &p), &l) in d.iter_mut().zip(&self.p).zip(&self.logp) {
+            *d -= s * p * (l + h);
         }
     }
 }

@@ -25,11 +25,10 @@ impl Activation {
     /// `dy ← dy ⊙ f'(x)`, given `y = f(x)`.
     pub fn backward<T: Real>(self, y: &[T], dy: &mut [T]) {
         match self {
-            Activation::Relu => dy.iter_mut().zip(y).for_each(|(d, &v)| {
-                if v <= T::zero() {
-                    *d = T::zero()
-                }
-            }),
+            // A select, not a branch, so the loop vectorises.
+            Activation::Relu => {
+                dy.iter_mut().zip(y).for_each(|(d, &v)| *d = if v > T::zero() { *d } else { T::zero() })
+            }
             Activation::Tanh => dy.iter_mut().zip(y).for_each(|(d, &v)| *d *= T::one() - v * v),
             Activation::Identity => {}
         }

@@ -74,8 +74,9 @@ pub fn actor_critic_loss<T: Real>(
     let inv_n = T::c(1.0 / n as f64);
     let ent = T::c(cfg.ent_coef);
     let (mut pg, mut h) = (0.0, 0.0);
+    let mut c = Categorical::from_logits(&logits[..a]);
     for (k, (row, drow)) in logits.chunks_exact(a).zip(dlogits.chunks_exact_mut(a)).enumerate() {
-        let c = Categorical::from_logits(row);
+        c.set_logits(row);
         let act = actions[k] as usize;
         pg -= (advantages[k] * c.log_prob(act)).f64();
         h += c.entropy().f64();
