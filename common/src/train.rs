@@ -31,7 +31,7 @@ pub struct TrainConfig {
     /// T: steps per environment per rollout.
     pub rollout_len: usize,
     pub total_steps: u64,
-    pub gamma: f32,
+    pub gamma: f64,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
     pub adam: AdamConfig,
@@ -170,7 +170,7 @@ impl Learner {
         Ok(Self {
             agent,
             adam,
-            gamma: cfg.gamma,
+            gamma: cfg.gamma as f32,
             vtrace: cfg.vtrace.clone(),
             loss: cfg.loss.clone(),
             cache: AcCache::default(),

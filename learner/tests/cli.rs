@@ -74,3 +74,18 @@ fn print_config_round_trips() {
     assert_eq!(String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&again.stdout));
     assert!(String::from_utf8_lossy(&out.stdout).contains("size = 12"));
 }
+
+#[test]
+fn example_configs_load() {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let out = learner(&["train", "--config", path.to_str().unwrap(), "--print-config"]);
+            assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+            n += 1;
+        }
+    }
+    assert!(n >= 2, "expected the example configs in {}", dir.display());
+}

@@ -9,13 +9,13 @@ use crate::{Error, Result};
 #[serde(default, deny_unknown_fields)]
 pub struct VtraceConfig {
     /// ρ̄: clips the importance weight in the TD error.
-    pub rho_bar: f32,
+    pub rho_bar: f64,
     /// c̄: clips the trace-cutting coefficient.
-    pub c_bar: f32,
+    pub c_bar: f64,
     /// ρ̄ for the policy-gradient advantage.
-    pub pg_rho_bar: f32,
+    pub pg_rho_bar: f64,
     /// λ: an extra trace decay, as in IMPALA's `lambda_`.
-    pub lambda: f32,
+    pub lambda: f64,
 }
 
 impl Default for VtraceConfig {
@@ -69,16 +69,18 @@ pub fn vtrace(
     );
     let mut vs = vec![0.0; n];
     let mut pg_adv = vec![0.0; n];
+    let (rho_bar, c_bar, pg_rho_bar, lambda) =
+        (cfg.rho_bar as f32, cfg.c_bar as f32, cfg.pg_rho_bar as f32, cfg.lambda as f32);
     let mut acc = vec![0.0f32; m]; // v_{s+1} − V(x_{s+1})
     for t in (0..n / m).rev() {
         for i in 0..m {
             let k = t * m + i;
             let rho = log_rhos[k].exp();
             let (v_next, vs_next) = if k + m < n { (values[k + m], vs[k + m]) } else { (bootstrap[i], bootstrap[i]) };
-            let delta = rho.min(cfg.rho_bar) * (rewards[k] + discounts[k] * v_next - values[k]);
-            acc[i] = delta + discounts[k] * cfg.lambda * rho.min(cfg.c_bar) * acc[i];
+            let delta = rho.min(rho_bar) * (rewards[k] + discounts[k] * v_next - values[k]);
+            acc[i] = delta + discounts[k] * lambda * rho.min(c_bar) * acc[i];
             vs[k] = values[k] + acc[i];
-            pg_adv[k] = rho.min(cfg.pg_rho_bar) * (rewards[k] + discounts[k] * vs_next - values[k]);
+            pg_adv[k] = rho.min(pg_rho_bar) * (rewards[k] + discounts[k] * vs_next - values[k]);
         }
     }
     VtraceOut { vs, pg_adv }
@@ -136,16 +138,16 @@ mod tests {
                 for u in s..t {
                     let k = u * m + i;
                     let rho = (lr[k] as f64).exp();
-                    let delta = rho.min(cfg.rho_bar as f64) * (r[k] as f64 + d[k] as f64 * val(k + m) - v[k] as f64);
+                    let delta = rho.min(cfg.rho_bar) * (r[k] as f64 + d[k] as f64 * val(k + m) - v[k] as f64);
                     sum += coef * delta;
-                    coef *= d[k] as f64 * cfg.lambda as f64 * rho.min(cfg.c_bar as f64);
+                    coef *= d[k] as f64 * cfg.lambda * rho.min(cfg.c_bar);
                 }
                 vs_ref[s] = v[s * m + i] as f64 + sum;
             }
             for s in 0..t {
                 let k = s * m + i;
                 assert!((out.vs[k] as f64 - vs_ref[s]).abs() < 1e-5, "vs[{s},{i}]");
-                let rho = (lr[k] as f64).exp().min(cfg.pg_rho_bar as f64);
+                let rho = (lr[k] as f64).exp().min(cfg.pg_rho_bar);
                 let adv = rho * (r[k] as f64 + d[k] as f64 * vs_ref[s + 1] - v[k] as f64);
                 assert!((out.pg_adv[k] as f64 - adv).abs() < 1e-5, "adv[{s},{i}]");
             }
