@@ -17,6 +17,15 @@ pub enum Error {
     /// An unknown name was given (environment, activation, ...).
     #[error("unknown {kind} `{name}` (known: {known})")]
     Unknown { kind: &'static str, name: String, known: String },
+    /// A message from the network was rejected.
+    #[error("rejected message: {0}")]
+    Wire(#[from] crate::wire::WireError),
+    /// Zenoh could not be configured or a session operation failed.
+    #[error("zenoh: {0}")]
+    Transport(String),
+    /// A checkpoint could not be read.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: String, reason: String },
     #[error("I/O error on {path}: {source}")]
     Io {
         path: String,

@@ -5,6 +5,7 @@
 //! (`rl`, `agent`, `train`), so each layer can be read and tested on its own.
 
 pub mod agent;
+pub mod checkpoint;
 pub mod dist;
 pub mod env;
 pub mod envs;
@@ -14,5 +15,7 @@ pub mod nn;
 pub mod num;
 pub mod rl;
 pub mod train;
+pub mod transport;
+pub mod wire;
 
 pub use error::{Error, Result};

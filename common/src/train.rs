@@ -118,6 +118,8 @@ impl Collector {
         let m = self.venv.num_envs();
         *out = Rollout { num_envs: m, len, obs_dim: self.venv.obs_dim(), ..std::mem::take(out) };
         out.clear();
+        // Filled by the intrinsic module once one is configured.
+        out.intrinsic.resize(m * len, 0.0);
         for t in 0..len {
             out.obs.extend_from_slice(self.venv.obs());
             agent.act(self.venv.obs(), m, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
@@ -185,7 +187,7 @@ impl Learner {
 
         // Rewards and discounts. A time-limit cut ends the trace but is paid
         // the discounted value of the state it cut off.
-        let mut rewards = r.rewards.clone();
+        let mut rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| e + i).collect();
         let discounts: Vec<f32> =
             r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
         if !r.truncated_obs.is_empty() {

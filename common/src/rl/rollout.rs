@@ -1,7 +1,11 @@
+use serde::{Deserialize, Serialize};
+
 use crate::env::EpisodeStats;
 
-/// T steps of M environments, as collected by a behaviour policy.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// T steps of M environments, as collected by a behaviour policy. This is
+/// also the body of the trajectory message, so [`Rollout::validate`] is the
+/// check every trajectory from the network goes through.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Rollout {
     pub num_envs: usize,
     pub len: usize,
@@ -9,7 +13,10 @@ pub struct Rollout {
     /// `T × M × obs_dim`: the observation each action was taken in.
     pub obs: Vec<f32>,
     pub actions: Vec<u32>,
+    /// Extrinsic rewards.
     pub rewards: Vec<f32>,
+    /// Intrinsic rewards, computed on the actor, already scaled.
+    pub intrinsic: Vec<f32>,
     /// The behaviour policy's log-probability of each action.
     pub behaviour_logp: Vec<f32>,
     pub terminated: Vec<bool>,
@@ -24,14 +31,11 @@ pub struct Rollout {
 }
 
 impl Rollout {
-    pub fn new(num_envs: usize, len: usize, obs_dim: usize) -> Self {
-        Self { num_envs, len, obs_dim, ..Default::default() }
-    }
-
     pub fn clear(&mut self) {
         self.obs.clear();
         self.actions.clear();
         self.rewards.clear();
+        self.intrinsic.clear();
         self.behaviour_logp.clear();
         self.terminated.clear();
         self.truncated.clear();
@@ -43,5 +47,147 @@ impl Rollout {
     /// Number of transitions, `T × M`.
     pub fn steps(&self) -> usize {
         self.num_envs * self.len
+    }
+
+    /// Checks that every buffer has the size the header claims and that every
+    /// number is finite. Returns a description of the first problem.
+    pub fn validate(&self) -> Result<(), String> {
+        let (m, d) = (self.num_envs, self.obs_dim);
+        // Header fields come off the network: no arithmetic on them may overflow.
+        let n = m.checked_mul(self.len).ok_or("T × M overflows")?;
+        if n == 0 || d == 0 {
+            return Err(format!("empty rollout: T={} M={m} obs_dim={d}", self.len));
+        }
+        let sizes = [
+            ("obs", self.obs.len(), n.checked_mul(d)),
+            ("actions", self.actions.len(), Some(n)),
+            ("rewards", self.rewards.len(), Some(n)),
+            ("intrinsic", self.intrinsic.len(), Some(n)),
+            ("behaviour_logp", self.behaviour_logp.len(), Some(n)),
+            ("terminated", self.terminated.len(), Some(n)),
+            ("truncated", self.truncated.len(), Some(n)),
+            ("bootstrap_obs", self.bootstrap_obs.len(), m.checked_mul(d)),
+        ];
+        for (name, got, want) in sizes {
+            if Some(got) != want {
+                return Err(format!("{name} has {got} values, expected {want:?}"));
+            }
+        }
+        for (k, o) in &self.truncated_obs {
+            if *k >= n || !self.truncated[*k] || o.len() != d {
+                return Err(format!("truncated_obs entry {k} does not match a truncated step"));
+            }
+        }
+        let finite = |name: &str, v: &[f32]| match v.iter().position(|x| !x.is_finite()) {
+            Some(i) => Err(format!("{name}[{i}] is not finite")),
+            None => Ok(()),
+        };
+        finite("obs", &self.obs)?;
+        finite("rewards", &self.rewards)?;
+        finite("intrinsic", &self.intrinsic)?;
+        finite("bootstrap_obs", &self.bootstrap_obs)?;
+        self.truncated_obs.iter().try_for_each(|(_, o)| finite("truncated_obs", o))?;
+        // A log-probability is ≤ 0; anything else is a corrupt or foreign message.
+        if let Some(i) = self.behaviour_logp.iter().position(|x| !(x.is_finite() && *x <= 0.0)) {
+            return Err(format!("behaviour_logp[{i}] = {} is not a log-probability", self.behaviour_logp[i]));
+        }
+        if self.episodes.iter().any(|e| !e.ret.is_finite()) {
+            return Err("an episode return is not finite".into());
+        }
+        Ok(())
+    }
+
+    /// Joins rollouts of the same length side by side (their environments
+    /// concatenated), keeping the time-major layout.
+    pub fn concat_envs(parts: &[&Rollout]) -> Rollout {
+        let first = parts.first().expect("at least one rollout");
+        let (t, d) = (first.len, first.obs_dim);
+        assert!(parts.iter().all(|p| p.len == t && p.obs_dim == d), "rollouts must agree in T and obs_dim");
+        let m: usize = parts.iter().map(|p| p.num_envs).sum();
+        let mut out = Rollout { num_envs: m, len: t, obs_dim: d, ..Default::default() };
+        for step in 0..t {
+            for p in parts {
+                let (a, b) = (step * p.num_envs, (step + 1) * p.num_envs);
+                out.obs.extend_from_slice(&p.obs[a * d..b * d]);
+                out.actions.extend_from_slice(&p.actions[a..b]);
+                out.rewards.extend_from_slice(&p.rewards[a..b]);
+                out.intrinsic.extend_from_slice(&p.intrinsic[a..b]);
+                out.behaviour_logp.extend_from_slice(&p.behaviour_logp[a..b]);
+                out.terminated.extend_from_slice(&p.terminated[a..b]);
+                out.truncated.extend_from_slice(&p.truncated[a..b]);
+            }
+        }
+        let mut offset = 0;
+        for p in parts {
+            for (k, o) in &p.truncated_obs {
+                let (step, env) = (k / p.num_envs, k % p.num_envs);
+                out.truncated_obs.push((step * m + offset + env, o.clone()));
+            }
+            out.bootstrap_obs.extend_from_slice(&p.bootstrap_obs);
+            out.episodes.extend_from_slice(&p.episodes);
+            offset += p.num_envs;
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A rollout whose every value encodes (step, env), so placement is checkable.
+    fn tagged(m: usize, t: usize, tag: f32) -> Rollout {
+        let n = m * t;
+        let idx = |k: usize| tag + (k / m) as f32 * 10.0 + (k % m) as f32;
+        let mut truncated = vec![false; n];
+        truncated[n - 1] = true;
+        Rollout {
+            num_envs: m,
+            len: t,
+            obs_dim: 1,
+            obs: (0..n).map(idx).collect(),
+            actions: (0..n as u32).collect(),
+            rewards: (0..n).map(idx).collect(),
+            intrinsic: vec![0.0; n],
+            behaviour_logp: vec![-0.5; n],
+            terminated: vec![false; n],
+            truncated,
+            truncated_obs: vec![(n - 1, vec![tag])],
+            bootstrap_obs: (0..m).map(|i| tag + 100.0 + i as f32).collect(),
+            episodes: vec![],
+        }
+    }
+
+    #[test]
+    fn concat_interleaves_environments_per_step() {
+        let (a, b) = (tagged(2, 3, 0.0), tagged(1, 3, 1000.0));
+        assert!(a.validate().is_ok() && b.validate().is_ok());
+        let c = Rollout::concat_envs(&[&a, &b]);
+        assert!(c.validate().is_ok(), "{:?}", c.validate());
+        assert_eq!(c.num_envs, 3);
+        assert_eq!(c.rewards, vec![0.0, 1.0, 1000.0, 10.0, 11.0, 1010.0, 20.0, 21.0, 1020.0]);
+        assert_eq!(c.bootstrap_obs, vec![100.0, 101.0, 1100.0]);
+        assert_eq!(c.truncated_obs, vec![(7, vec![0.0]), (8, vec![1000.0])]);
+        assert!(c.truncated[7] && c.truncated[8]);
+    }
+
+    #[test]
+    fn validate_rejects_inconsistent_and_non_finite() {
+        let good = tagged(2, 2, 0.0);
+        let mut r = good.clone();
+        r.rewards.pop();
+        assert!(r.validate().unwrap_err().contains("rewards"));
+        let mut r = good.clone();
+        r.obs[1] = f32::NAN;
+        assert!(r.validate().unwrap_err().contains("obs[1]"));
+        let mut r = good.clone();
+        r.behaviour_logp[0] = 0.5;
+        assert!(r.validate().unwrap_err().contains("behaviour_logp"));
+        let mut r = good.clone();
+        r.truncated_obs[0].0 = 0;
+        assert!(r.validate().is_err());
+        let mut r = good;
+        r.num_envs = usize::MAX;
+        assert!(r.validate().is_err());
     }
 }

@@ -1,0 +1,148 @@
+//! Zenoh configuration and the key expressions of a run.
+//!
+//! The default is a peer on loopback with multicast and gossip scouting
+//! off: nothing is announced or discovered beyond the endpoints named on the
+//! command line. A full Zenoh JSON5 file replaces the defaults, e.g. for a
+//! router, TLS or user/password authentication (see README).
+
+use std::path::PathBuf;
+
+use crate::{Error, Result};
+
+pub const DEFAULT_LEARNER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Where a process listens and what it connects to.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Endpoints {
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    /// A complete Zenoh config (JSON5); `listen`/`connect` still override its endpoints.
+    pub config_file: Option<PathBuf>,
+}
+
+fn transport_err(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Transport(format!("{what}: {e}"))
+}
+
+/// Builds the Zenoh config for `ep`.
+pub fn zenoh_config(ep: &Endpoints) -> Result<zenoh::Config> {
+    let mut cfg = match &ep.config_file {
+        Some(path) => {
+            zenoh::Config::from_file(path).map_err(|e| transport_err(&format!("zenoh config {}", path.display()), e))?
+        }
+        None => {
+            let mut c = zenoh::Config::default();
+            for (key, value) in [
+                ("mode", r#""peer""#),
+                ("scouting/multicast/enabled", "false"),
+                ("scouting/gossip/enabled", "false"),
+                // A hung peer is declared dead after 3 s instead of 10.
+                ("transport/link/tx/lease", "3000"),
+                // Reconnect quickly after the other side restarts.
+                ("connect/retry", "{ period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2 }"),
+            ] {
+                c.insert_json5(key, value).map_err(|e| transport_err(key, e))?;
+            }
+            c
+        }
+    };
+    let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+    if !ep.listen.is_empty() {
+        cfg.insert_json5("listen/endpoints", &list(&ep.listen)).map_err(|e| transport_err("--listen", e))?;
+    }
+    if !ep.connect.is_empty() {
+        cfg.insert_json5("connect/endpoints", &list(&ep.connect)).map_err(|e| transport_err("--connect", e))?;
+    }
+    Ok(cfg)
+}
+
+/// Key expressions of one run, all under `imsm/<run>/`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Keys {
+    prefix: String,
+}
+
+impl Keys {
+    /// `run` may hold letters, digits, `-`, `_` and `.`, so it can never
+    /// widen a key expression.
+    pub fn new(run: &str) -> Result<Self> {
+        let ok = !run.is_empty() && run.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+        if !ok {
+            return Err(Error::config("run", format!("`{run}` must be non-empty [A-Za-z0-9._-]")));
+        }
+        Ok(Self { prefix: format!("imsm/{run}") })
+    }
+
+    fn key(&self, rest: &str) -> String {
+        format!("{}/{rest}", self.prefix)
+    }
+
+    pub fn traj(&self, actor: &str) -> String {
+        self.key(&format!("traj/{actor}"))
+    }
+    pub fn traj_all(&self) -> String {
+        self.key("traj/*")
+    }
+    pub fn weights(&self) -> String {
+        self.key("weights")
+    }
+    pub fn weights_latest(&self) -> String {
+        self.key("weights/latest")
+    }
+    pub fn config(&self) -> String {
+        self.key("config")
+    }
+    pub fn stats(&self, actor: &str) -> String {
+        self.key(&format!("stats/{actor}"))
+    }
+    pub fn stats_all(&self) -> String {
+        self.key("stats/*")
+    }
+    pub fn actor_token(&self, actor: &str) -> String {
+        self.key(&format!("actors/{actor}"))
+    }
+    pub fn actors_all(&self) -> String {
+        self.key("actors/*")
+    }
+    pub fn learner_token(&self) -> String {
+        self.key("learner")
+    }
+    pub fn metrics(&self) -> String {
+        self.key("metrics")
+    }
+    /// The last path segment of a key under `traj/`, `actors/` or `stats/`.
+    pub fn actor_of(key: &str) -> &str {
+        key.rsplit('/').next().unwrap_or(key)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_names_cannot_widen_keys() {
+        for bad in ["", "a/b", "*", "a**", "x$y", "has space"] {
+            assert!(Keys::new(bad).is_err(), "{bad}");
+        }
+        let k = Keys::new("exp-1.a_b").unwrap();
+        assert_eq!(k.traj("actor-0"), "imsm/exp-1.a_b/traj/actor-0");
+        assert_eq!(Keys::actor_of(&k.actor_token("actor-3")), "actor-3");
+    }
+
+    #[test]
+    fn default_config_is_loopback_peer_without_scouting() {
+        let cfg =
+            zenoh_config(&Endpoints { listen: vec![DEFAULT_LEARNER_ENDPOINT.into()], ..Default::default() }).unwrap();
+        let json = format!("{cfg}");
+        assert!(json.contains("127.0.0.1:7447"), "{json}");
+        assert!(cfg.get_json("scouting/multicast/enabled").unwrap() == "false");
+        assert!(cfg.get_json("scouting/gossip/enabled").unwrap() == "false");
+        assert!(
+            zenoh_config(&Endpoints { config_file: Some("/nonexistent.json5".into()), ..Default::default() })
+                .unwrap_err()
+                .to_string()
+                .contains("/nonexistent.json5")
+        );
+    }
+}
