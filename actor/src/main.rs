@@ -1,6 +1,9 @@
-//! `actor`: runs rollouts. The distributed actor (Zenoh, weights in,
-//! trajectories out) builds on this; today it runs a uniform random policy,
-//! the baseline every learning test is measured against.
+//! `actor`: runs rollouts. `actor run` is the distributed actor (weights in,
+//! trajectories out over Zenoh); `actor random` runs a uniform random
+//! policy, the baseline every learning test is measured against.
+
+mod remote;
+mod run_cmd;
 
 use std::process::ExitCode;
 
@@ -19,6 +22,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Distributed actor: connect to a learner, run rollouts, publish trajectories.
+    Run(Box<run_cmd::RunArgs>),
     /// Runs a uniform random policy and reports its episode statistics.
     Random {
         /// Environment: `cartpole` or `deep_sea:N`.
@@ -34,7 +39,13 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_target(false).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| imsm_common::metrics::DEFAULT_LOG_FILTER.parse().expect("filter")),
+        )
+        .with_target(false)
+        .init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -45,8 +56,14 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<()> {
-    let Command::Random { env, episodes, num_envs, seed } = cli.command;
-    let env = EnvConfig::parse(&env)?;
+    match cli.command {
+        Command::Run(args) => run_cmd::run(*args),
+        Command::Random { env, episodes, num_envs, seed } => random(&env, episodes, num_envs, seed),
+    }
+}
+
+fn random(env: &str, episodes: usize, num_envs: usize, seed: u64) -> Result<()> {
+    let env = EnvConfig::parse(env)?;
     env.validate()?;
     if num_envs == 0 || episodes == 0 {
         bail!("--num-envs and --episodes must be > 0");

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::dist::Categorical;
 use crate::nn::{Activation, Mlp, MlpCache, Params};
 use crate::num::Real;
+use crate::wire::Blob;
 use crate::{Error, Result};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -67,6 +68,20 @@ impl<T: Real> ActorCritic<T> {
         let logits = self.actor.forward(&self.params.values, obs, n, &mut cache.actor);
         let values = self.critic.forward(&self.params.values, obs, n, &mut cache.critic);
         (logits, values)
+    }
+
+    /// The `policy` blob of the weights message.
+    pub fn to_blob(&self) -> Blob {
+        Blob {
+            layout: self.params.layout().clone(),
+            values: self.params.values.iter().map(|v| v.f64() as f32).collect(),
+        }
+    }
+
+    /// Loads a `policy` blob; its layout must be this network's.
+    pub fn load_blob(&mut self, blob: &Blob) -> Result<()> {
+        let values: Vec<T> = blob.values.iter().map(|&v| T::c(v as f64)).collect();
+        self.params.load(&blob.layout, &values)
     }
 
     /// Values only, for bootstrapping.

@@ -5,13 +5,20 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
 
 use crate::env::EpisodeStats;
 use crate::{Error, Result};
 
+/// The binaries' default `RUST_LOG` filter. Gossip scouting is off on
+/// purpose (actors must not advertise their loopback locators to each other),
+/// and Zenoh's peer router warns about that at every start; we silence it.
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh::net::routing::hat::peer=error";
+
 /// One learner update.
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct UpdateRecord {
     pub version: u64,
     pub env_steps: u64,
@@ -25,6 +32,24 @@ pub struct UpdateRecord {
     /// Mean return of the last (up to) 20 finished episodes.
     pub mean_return_20: Option<f64>,
     pub episodes: u64,
+    /// Seconds since the run (this process) started.
+    pub time_s: f64,
+    /// Distributed learner only: actors holding a liveliness token.
+    pub actors_alive: usize,
+    /// Policy lag (versions) of the trajectories in this update.
+    pub lag_min: u64,
+    pub lag_avg: f64,
+    pub lag_max: u64,
+    /// Messages waiting in the ingest queue.
+    pub queue_depth: usize,
+    /// Rejected messages so far, all reasons.
+    pub rejected: u64,
+    /// Rejected messages so far, by reason.
+    pub rejected_by_reason: BTreeMap<String, u64>,
+    /// Trajectories trained on so far, by actor.
+    pub accepted_by_actor: BTreeMap<String, u64>,
+    /// Last reported env steps/s of each actor.
+    pub actor_env_steps_per_s: BTreeMap<String, f64>,
 }
 
 /// One JSONL line.
@@ -86,6 +111,10 @@ pub fn trace_update(r: &UpdateRecord) {
         grad_norm = format_args!("{:.3}", r.grad_norm),
         mean_return_20 = r.mean_return_20.map(|v| format!("{v:.1}")).unwrap_or_default(),
         episodes = r.episodes,
+        actors = r.actors_alive,
+        lag_max = r.lag_max,
+        queue = r.queue_depth,
+        rejected = r.rejected,
         "update"
     );
 }

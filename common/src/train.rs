@@ -38,6 +38,66 @@ pub struct TrainConfig {
     pub policy: PolicyConfig,
     /// Stop early once the mean return of the last 20 episodes reaches this.
     pub target_return: Option<f64>,
+    /// Actor–learner settings; the single-process trainer ignores them.
+    pub distributed: DistributedConfig,
+}
+
+/// How the distributed learner batches, broadcasts and checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistributedConfig {
+    /// Run name; all keys live under `imsm/<run>/`.
+    pub run: String,
+    /// Trajectories (each `num_envs × rollout_len`) per update, asynchronous mode.
+    pub batch_trajectories: usize,
+    /// Trajectories from a policy more than this many versions old are dropped.
+    pub max_lag: u64,
+    /// Broadcast weights every this many updates.
+    pub broadcast_every: u64,
+    /// Checkpoint every this many updates (and on SIGINT/SIGTERM).
+    pub checkpoint_every: u64,
+    /// Bound of the learner's ingest queue, in messages: the backpressure.
+    pub queue_capacity: usize,
+    pub max_message_bytes: usize,
+    /// Synchronous mode: each version takes exactly one trajectory from each
+    /// of this many actors, ordered by actor id, so a seeded run is reproducible.
+    pub sync_actors: Option<usize>,
+}
+
+impl Default for DistributedConfig {
+    fn default() -> Self {
+        Self {
+            run: "default".into(),
+            batch_trajectories: 1,
+            max_lag: 8,
+            broadcast_every: 1,
+            checkpoint_every: 100,
+            queue_capacity: 8,
+            max_message_bytes: crate::wire::DEFAULT_MAX_MESSAGE_BYTES,
+            sync_actors: None,
+        }
+    }
+}
+
+impl DistributedConfig {
+    pub fn validate(&self) -> Result<()> {
+        crate::transport::Keys::new(&self.run)?;
+        for (v, f) in [
+            (self.batch_trajectories as u64, "distributed.batch_trajectories"),
+            (self.broadcast_every, "distributed.broadcast_every"),
+            (self.checkpoint_every, "distributed.checkpoint_every"),
+            (self.queue_capacity as u64, "distributed.queue_capacity"),
+            (self.max_message_bytes as u64, "distributed.max_message_bytes"),
+        ] {
+            if v == 0 {
+                return Err(Error::config(f, "must be > 0"));
+            }
+        }
+        if self.sync_actors == Some(0) {
+            return Err(Error::config("distributed.sync_actors", "must be > 0"));
+        }
+        Ok(())
+    }
 }
 
 impl Default for TrainConfig {
@@ -54,6 +114,7 @@ impl Default for TrainConfig {
             adam: AdamConfig { lr: 1e-3, max_grad_norm: Some(0.5), ..AdamConfig::default() },
             policy: PolicyConfig::default(),
             target_return: None,
+            distributed: DistributedConfig::default(),
         }
     }
 }
@@ -73,7 +134,8 @@ impl TrainConfig {
         self.vtrace.validate()?;
         self.loss.validate()?;
         self.adam.validate()?;
-        self.policy.validate()
+        self.policy.validate()?;
+        self.distributed.validate()
     }
 }
 
@@ -273,6 +335,8 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
             grad_norm: stats.grad_norm,
             mean_return_20: mean,
             episodes: summary.episodes.len() as u64,
+            time_s: secs,
+            ..UpdateRecord::default()
         };
         on_update(&rec, &rollout.episodes);
         if let (Some(target), Some(mean)) = (cfg.target_return, mean)

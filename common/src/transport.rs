@@ -56,6 +56,44 @@ pub fn zenoh_config(ep: &Endpoints) -> Result<zenoh::Config> {
     Ok(cfg)
 }
 
+/// The Zenoh flags both binaries take.
+#[cfg(feature = "cli")]
+#[derive(Clone, Debug, Default, clap::Args)]
+pub struct ZenohArgs {
+    /// Endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long = "listen")]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to (repeatable), e.g. tcp/learner-host:7447.
+    #[arg(long = "connect")]
+    pub connect: Vec<String>,
+    /// A full Zenoh config file (JSON5): router mode, TLS, user/password, ...
+    #[arg(long = "zenoh-config")]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+#[cfg(feature = "cli")]
+impl ZenohArgs {
+    /// These flags as [`Endpoints`], with `default_listen` when none was given.
+    pub fn endpoints(&self, default_listen: &[&str]) -> Endpoints {
+        let listen = if self.listen.is_empty() && self.zenoh_config.is_none() {
+            default_listen.iter().map(|s| s.to_string()).collect()
+        } else {
+            self.listen.clone()
+        };
+        Endpoints { listen, connect: self.connect.clone(), config_file: self.zenoh_config.clone() }
+    }
+}
+
+/// Opens a Zenoh session.
+pub async fn open(ep: &Endpoints) -> Result<zenoh::Session> {
+    zenoh::open(zenoh_config(ep)?).await.map_err(|e| transport_err("opening session", e))
+}
+
+/// A seed for an actor, fixed by the run seed and the actor's id.
+pub fn actor_seed(run_seed: u64, actor: &str) -> u64 {
+    actor.bytes().fold(run_seed ^ 0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
 /// Key expressions of one run, all under `imsm/<run>/`.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Keys {

@@ -1,6 +1,11 @@
 //! `learner`: trains a policy. For now the single-process trainer; the
 //! distributed learner over Zenoh builds on the same `imsm_common::train`.
 
+mod config_args;
+mod ingest;
+mod membership;
+mod serve;
+mod spawn;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -20,11 +25,16 @@ struct Cli {
 enum Command {
     /// Single-process training: collect rollouts and update in one loop.
     Train(train_cmd::TrainArgs),
+    /// Distributed learner: trajectories in over Zenoh, weights out.
+    Run(Box<serve::RunArgs>),
 }
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")))
+        .with_env_filter(
+            EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| EnvFilter::new(imsm_common::metrics::DEFAULT_LOG_FILTER)),
+        )
         .with_target(false)
         .init();
     match run(Cli::parse()) {
@@ -40,5 +50,6 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => train_cmd::run(args),
+        Command::Run(args) => serve::run(*args),
     }
 }

@@ -1,0 +1,81 @@
+//! The actor's side of the learner connection: fetching by query with
+//! bounded backoff, and the newest-weights slot that pushes and pulls feed.
+
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use imsm_common::wire::{Message, WeightsMsg, decode};
+
+/// Queries `key` once; the first reply that decodes, if any.
+pub async fn query_once<M: Message>(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+    max_bytes: usize,
+) -> Option<M> {
+    let replies = session.get(key).timeout(timeout).await.ok()?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            match decode::<M>(&sample.payload().to_bytes(), max_bytes) {
+                Ok(m) => return Some(m),
+                Err(e) => tracing::warn!(key, error = %e, "bad reply"),
+            }
+        }
+    }
+    None
+}
+
+/// Queries `key` until a learner answers, backing off from 100 ms to 2 s,
+/// for at most `patience`.
+pub async fn fetch<M: Message>(session: &zenoh::Session, key: &str, patience: Duration, max_bytes: usize) -> Result<M> {
+    let deadline = Instant::now() + patience;
+    let mut backoff = Duration::from_millis(100);
+    loop {
+        if let Some(m) = query_once(session, key, Duration::from_secs(1), max_bytes).await {
+            return Ok(m);
+        }
+        if Instant::now() + backoff > deadline {
+            bail!("no learner answered on {key} within {patience:?}");
+        }
+        tracing::debug!(key, ?backoff, "no learner yet; retrying");
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(2));
+    }
+}
+
+/// Keeps only the newest weights. A different learner id means a restarted
+/// learner, whose versions may repeat or go back, so it always wins.
+#[derive(Debug, Default)]
+pub struct WeightsSlot {
+    latest: Mutex<Option<Arc<WeightsMsg>>>,
+    changed: Condvar,
+}
+
+impl WeightsSlot {
+    pub fn offer(&self, w: WeightsMsg) -> bool {
+        let mut cur = self.latest.lock().expect("weights slot");
+        let newer = cur.as_ref().is_none_or(|c| c.learner != w.learner || w.version > c.version);
+        if newer {
+            *cur = Some(Arc::new(w));
+            self.changed.notify_all();
+        }
+        newer
+    }
+
+    pub fn latest(&self) -> Option<Arc<WeightsMsg>> {
+        self.latest.lock().expect("weights slot").clone()
+    }
+
+    /// Waits up to `timeout` for weights other than (`learner`, `version`).
+    pub fn wait_newer(&self, learner: u64, version: u64, timeout: Duration) -> Option<Arc<WeightsMsg>> {
+        let cur = self.latest.lock().expect("weights slot");
+        let (cur, _) = self
+            .changed
+            .wait_timeout_while(cur, timeout, |c| {
+                c.as_ref().is_none_or(|w| w.learner == learner && w.version <= version)
+            })
+            .expect("weights slot");
+        cur.as_ref().filter(|w| w.learner != learner || w.version > version).cloned()
+    }
+}

@@ -1,0 +1,280 @@
+//! `actor run`: rollouts with the newest weights, trajectories out.
+//!
+//! The rollout loop runs on a plain thread; the tokio runtime carries Zenoh
+//! and the signal handler. The loop only pauses (never spins) while no
+//! learner is present, and gives up after `--learner-timeout`.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use clap::Args;
+use imsm_common::agent::ActorCritic;
+use imsm_common::env::EpisodeStats;
+use imsm_common::rl::Rollout;
+use imsm_common::train::{Collector, TrainConfig, env_dims};
+use imsm_common::transport::{DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs, actor_seed};
+use imsm_common::wire::{
+    ActorStatsMsg, DEFAULT_MAX_MESSAGE_BYTES, RunConfigMsg, TrajectoryMsg, WeightsMsg, decode, encode,
+};
+use rand::SeedableRng;
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+use crate::remote::{WeightsSlot, fetch, query_once};
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name (keys live under imsm/<run>/).
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// Actor id, unique in the run (default actor-<pid>).
+    #[arg(long)]
+    id: Option<String>,
+    /// Seed for this actor's environments and sampling (default: from the run seed and id).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Exit after this many env steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Exit if no learner is present for this many seconds (also bounds the initial connect).
+    #[arg(long, default_value_t = 60.0)]
+    learner_timeout: f64,
+}
+
+/// Whether a learner holds its liveliness token, and since when not.
+#[derive(Debug)]
+struct LearnerPresence {
+    present: bool,
+    since: Instant,
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(serve(a))
+}
+
+async fn serve(a: RunArgs) -> Result<()> {
+    let keys = Keys::new(&a.run)?;
+    let id = a.id.clone().unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    Keys::new(&id).context("--id")?;
+    let mut endpoints = a.zenoh.endpoints(&["tcp/127.0.0.1:0"]);
+    if endpoints.connect.is_empty() && endpoints.config_file.is_none() {
+        endpoints.connect.push(DEFAULT_LEARNER_ENDPOINT.into());
+    }
+    let session = imsm_common::transport::open(&endpoints).await?;
+    let z = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
+    let patience = Duration::from_secs_f64(a.learner_timeout);
+    let max_bytes = DEFAULT_MAX_MESSAGE_BYTES;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    tokio::spawn(async move {
+        let mut term =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        s.store(true, Ordering::SeqCst);
+    });
+
+    let presence = Arc::new(Mutex::new(LearnerPresence { present: false, since: Instant::now() }));
+    let p = presence.clone();
+    let _learner = session
+        .liveliness()
+        .declare_subscriber(keys.learner_token())
+        .history(true)
+        .callback(move |s| {
+            let mut p = p.lock().expect("presence");
+            p.present = s.kind() == SampleKind::Put;
+            p.since = Instant::now();
+            if !p.present {
+                tracing::warn!("learner went away; pausing until it returns");
+            }
+        })
+        .await
+        .map_err(z("learner liveliness"))?;
+
+    tracing::info!(actor = id, run = a.run, connect = ?endpoints.connect, "actor up; waiting for a learner");
+    let cfg_msg: RunConfigMsg = fetch(&session, &keys.config(), patience, max_bytes).await?;
+    let cfg: TrainConfig = toml::from_str(&cfg_msg.toml).context("run config from the learner")?;
+
+    let slot = Arc::new(WeightsSlot::default());
+    let sl = slot.clone();
+    let _weights = session
+        .declare_subscriber(keys.weights())
+        .callback(move |s| match decode::<WeightsMsg>(&s.payload().to_bytes(), max_bytes) {
+            Ok(w) => {
+                sl.offer(w);
+            }
+            Err(e) => tracing::warn!(error = %e, "bad weights message"),
+        })
+        .await
+        .map_err(z("weights subscriber"))?;
+    slot.offer(fetch(&session, &keys.weights_latest(), patience, max_bytes).await?);
+    let _token = session.liveliness().declare_token(keys.actor_token(&id)).await.map_err(z("actor token"))?;
+
+    let traj_pub = session
+        .declare_publisher(keys.traj(&id))
+        .congestion_control(CongestionControl::Block)
+        .await
+        .map_err(z("trajectory publisher"))?;
+    let stats_pub = session.declare_publisher(keys.stats(&id)).await.map_err(z("stats publisher"))?;
+
+    let seed = a.seed.unwrap_or_else(|| actor_seed(cfg.seed, &id));
+    let ctx = Rollouts {
+        cfg,
+        run: a.run.clone(),
+        id: id.clone(),
+        seed,
+        max_steps: a.max_steps,
+        patience,
+        slot,
+        presence,
+        stop,
+        rt: tokio::runtime::Handle::current(),
+        session: session.clone(),
+        weights_key: keys.weights_latest(),
+    };
+    let worker = std::thread::Builder::new().name("rollouts".into()).spawn(move || {
+        ctx.run(
+            |bytes| traj_pub.put(bytes).wait().map_err(|e| anyhow!("publish: {e}")),
+            |s| {
+                let _ = stats_pub.put(encode(s)).wait();
+            },
+        )
+    })?;
+    let result =
+        tokio::task::spawn_blocking(move || worker.join()).await?.map_err(|_| anyhow!("rollout thread panicked"))?;
+    let _ = session.close().await;
+    tracing::info!(actor = id, "actor stopped");
+    result
+}
+
+struct Rollouts {
+    cfg: TrainConfig,
+    run: String,
+    id: String,
+    seed: u64,
+    max_steps: Option<u64>,
+    patience: Duration,
+    slot: Arc<WeightsSlot>,
+    presence: Arc<Mutex<LearnerPresence>>,
+    stop: Arc<AtomicBool>,
+    rt: tokio::runtime::Handle,
+    session: zenoh::Session,
+    weights_key: String,
+}
+
+impl Rollouts {
+    /// Asks the learner for its newest weights (the pull half of delivery).
+    fn pull(&self) {
+        let got = self.rt.block_on(query_once::<WeightsMsg>(
+            &self.session,
+            &self.weights_key,
+            Duration::from_millis(500),
+            DEFAULT_MAX_MESSAGE_BYTES,
+        ));
+        if let Some(w) = got {
+            self.slot.offer(w);
+        }
+    }
+
+    fn run(self, publish: impl Fn(Vec<u8>) -> Result<()>, report: impl Fn(&ActorStatsMsg)) -> Result<()> {
+        let cfg = &self.cfg;
+        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
+        let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, &cfg.policy, &mut rng);
+        let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed);
+        let sync = cfg.distributed.sync_actors.is_some();
+        let mut rollout = Rollout::default();
+        let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
+        let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent
+        let (mut seq, mut steps) = (0u64, 0u64);
+        let mut last_new_weights = Instant::now();
+        let (mut last_report, mut steps_at_report) = (Instant::now(), 0u64);
+        let mut recent: Vec<EpisodeStats> = Vec::new();
+        let result = loop {
+            if self.stop.load(Ordering::SeqCst) || self.max_steps.is_some_and(|m| steps >= m) {
+                break Ok(());
+            }
+            let (present, since) = {
+                let p = self.presence.lock().expect("presence");
+                (p.present, p.since)
+            };
+            if !present {
+                if since.elapsed() > self.patience {
+                    break Err(anyhow!("no learner for {:?}; giving up", self.patience));
+                }
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            }
+            // Weights: push keeps the slot fresh; pull when nothing new came for a while.
+            if last_new_weights.elapsed() > Duration::from_secs(1) {
+                self.pull();
+                last_new_weights = Instant::now();
+            }
+            if sync && published.is_some_and(|p| p == applied) {
+                // One trajectory per version: wait for the next one.
+                if self.slot.wait_newer(applied.0, applied.1, Duration::from_millis(200)).is_none() {
+                    self.pull();
+                }
+            }
+            if let Some(w) = self.slot.latest().filter(|w| (w.learner, w.version) != applied) {
+                let blob = w.blobs.get("policy").context("weights without a `policy` blob")?;
+                agent.load_blob(blob).context("weights do not fit this run's policy")?;
+                applied = (w.learner, w.version);
+                last_new_weights = Instant::now();
+            }
+            if sync && published.is_some_and(|p| p == applied) {
+                continue;
+            }
+
+            collector.collect(&agent, cfg.rollout_len, &mut rollout);
+            steps += rollout.steps() as u64;
+            recent.extend_from_slice(&rollout.episodes);
+            let msg = TrajectoryMsg {
+                run: self.run.clone(),
+                actor: self.id.clone(),
+                seq,
+                policy_version: applied.1,
+                env: cfg.env.id(),
+                rollout: std::mem::take(&mut rollout),
+            };
+            publish(encode(&msg))?;
+            rollout = msg.rollout;
+            seq += 1;
+            published = Some(applied);
+
+            if last_report.elapsed() > Duration::from_secs(1) {
+                let rate = (steps - steps_at_report) as f64 / last_report.elapsed().as_secs_f64();
+                report(&self.stats(steps, rate, applied.1, false, std::mem::take(&mut recent)));
+                (last_report, steps_at_report) = (Instant::now(), steps);
+            }
+        };
+        // Say goodbye so the learner logs a leave, not a loss.
+        report(&self.stats(steps, 0.0, applied.1, true, recent));
+        if result.is_ok() {
+            tracing::info!(actor = self.id, env_steps = steps, trajectories = seq, "rollouts done");
+        }
+        result
+    }
+
+    fn stats(&self, steps: u64, rate: f64, version: u64, leaving: bool, episodes: Vec<EpisodeStats>) -> ActorStatsMsg {
+        ActorStatsMsg {
+            run: self.run.clone(),
+            actor: self.id.clone(),
+            pid: std::process::id(),
+            env_steps: steps,
+            env_steps_per_s: rate,
+            policy_version: version,
+            leaving,
+            recent_episodes: episodes,
+        }
+    }
+}

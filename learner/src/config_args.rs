@@ -1,0 +1,69 @@
+//! The run-configuration flags shared by `train` and `run`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use imsm_common::envs::EnvConfig;
+use imsm_common::train::TrainConfig;
+
+#[derive(Debug, Args)]
+pub struct ConfigArgs {
+    /// Run configuration (TOML); flags below override its fields.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Environment: `cartpole` or `deep_sea:N`.
+    #[arg(long)]
+    pub env: Option<String>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub total_steps: Option<u64>,
+    #[arg(long)]
+    pub num_envs: Option<usize>,
+    #[arg(long)]
+    pub rollout_len: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Stop once the mean return of the last 20 episodes reaches this.
+    #[arg(long)]
+    pub target_return: Option<f64>,
+    /// Print the effective config as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+pub fn load_config(path: &Path) -> Result<TrainConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("invalid config {}", path.display()))
+}
+
+impl ConfigArgs {
+    /// The file's config (or the defaults, or `base`) with the flags applied; not yet validated.
+    pub fn apply(&self, base: Option<TrainConfig>) -> Result<TrainConfig> {
+        let mut cfg = match (&self.config, base) {
+            (Some(p), _) => load_config(p)?,
+            (None, Some(b)) => b,
+            (None, None) => TrainConfig::default(),
+        };
+        if let Some(e) = &self.env {
+            cfg.env = EnvConfig::parse(e)?;
+        }
+        macro_rules! set {
+            ($($flag:ident => $($field:ident).+),* $(,)?) => { $(if let Some(v) = self.$flag { cfg.$($field).+ = v; })* };
+        }
+        set!(seed => seed, total_steps => total_steps, num_envs => num_envs, rollout_len => rollout_len, lr => adam.lr);
+        if self.target_return.is_some() {
+            cfg.target_return = self.target_return;
+        }
+        Ok(cfg)
+    }
+
+    /// Validates `cfg`, naming the config file in the error.
+    pub fn validate(&self, cfg: &TrainConfig) -> Result<()> {
+        cfg.validate().with_context(|| match &self.config {
+            Some(p) => format!("invalid configuration (from {} and flags)", p.display()),
+            None => "invalid configuration".into(),
+        })
+    }
+}

@@ -1,0 +1,468 @@
+//! `learner run`: the distributed learner.
+//!
+//! Data path: Zenoh subscriber (bounded FIFO: the backpressure) → [`Ingest`]
+//! (decode, validate, lag) → batch → `Learner::update` (V-trace) → weights
+//! into a `watch` slot. An async task broadcasts whatever is newest in the
+//! slot and a queryable serves it on request, so a stuck subscriber can
+//! block the broadcast but never the training loop, and a late or lagging
+//! actor pulls the newest version itself.
+//!
+//! Training runs on a plain thread; the tokio workers only move bytes.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use imsm_common::checkpoint::{self, Checkpoint};
+use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
+use imsm_common::rl::Rollout;
+use imsm_common::train::{Learner, TrainConfig, env_dims, recent_mean};
+use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs};
+use imsm_common::wire::{RunConfigMsg, TrajectoryMsg, WeightsMsg, encode};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::watch;
+use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::pubsub::Subscriber;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::Sample;
+
+use crate::config_args::ConfigArgs;
+use crate::ingest::{Expect, Ingest};
+use crate::membership::{self, Membership};
+use crate::spawn::{LocalActors, actor_binary};
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name (keys live under imsm/<run>/).
+    #[arg(long)]
+    run: Option<String>,
+    /// Start N local actor processes connected over loopback.
+    #[arg(long, default_value_t = 0)]
+    spawn_actors: usize,
+    /// Synchronous, bit-reproducible mode: each version takes one trajectory
+    /// from each of K actors (K = --spawn-actors unless set in the config).
+    #[arg(long)]
+    sync: bool,
+    /// Where checkpoints and the config as run go (default runs/<run>).
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+    /// Continue from the checkpoint in DIR (and keep checkpointing there).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Write one JSON object per line: updates and finished episodes.
+    #[arg(long)]
+    metrics: Option<PathBuf>,
+    /// Log every Nth update to the console.
+    #[arg(long, default_value_t = 50)]
+    log_every: u64,
+    /// Stop after this many updates (versions).
+    #[arg(long)]
+    max_updates: Option<u64>,
+    /// The actor binary for --spawn-actors (default: next to this one).
+    #[arg(long)]
+    actor_bin: Option<PathBuf>,
+}
+
+/// The trained state: what a checkpoint holds.
+struct Core {
+    cfg: TrainConfig,
+    learner: Learner,
+    version: u64,
+    env_steps: u64,
+    rng: ChaCha8Rng,
+    /// Random per process, so actors can tell a restarted learner from an old one.
+    id: u64,
+}
+
+impl Core {
+    fn new(cfg: TrainConfig) -> Result<Self> {
+        let learner = Learner::new(&cfg)?;
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1ea2_4e2d);
+        Ok(Self { cfg, learner, version: 0, env_steps: 0, rng, id: rand::rng().random() })
+    }
+
+    fn restore(dir: &Path) -> Result<Self> {
+        let ck = checkpoint::load(dir)?;
+        let cfg: TrainConfig = toml::from_str(&ck.config_toml).context("config stored in the checkpoint")?;
+        let mut core = Self::new(cfg)?;
+        let blob = ck.blobs.get("policy").context("checkpoint has no `policy` blob")?;
+        core.learner.agent.load_blob(blob)?;
+        core.learner.adam = ck.optimisers.get("policy").context("checkpoint has no `policy` optimiser")?.clone();
+        core.version = ck.version;
+        core.env_steps = ck.env_steps;
+        core.rng = ck.rng;
+        Ok(core)
+    }
+
+    fn weights(&self) -> WeightsMsg {
+        WeightsMsg {
+            run: self.cfg.distributed.run.clone(),
+            learner: self.id,
+            version: self.version,
+            blobs: BTreeMap::from([("policy".to_string(), self.learner.agent.to_blob())]),
+        }
+    }
+
+    fn checkpoint(&self, dir: &Path) -> Result<()> {
+        let ck = Checkpoint {
+            version: self.version,
+            env_steps: self.env_steps,
+            config_toml: toml::to_string(&self.cfg)?,
+            blobs: self.weights().blobs,
+            optimisers: BTreeMap::from([("policy".to_string(), self.learner.adam.clone())]),
+            rng: self.rng.clone(),
+        };
+        checkpoint::save(dir, &ck)?;
+        Ok(())
+    }
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let mut core = match &a.resume {
+        Some(dir) => {
+            let core = Core::restore(dir)?;
+            tracing::info!(dir = %dir.display(), version = core.version, env_steps = core.env_steps, "resuming");
+            core
+        }
+        None => {
+            let cfg = a.cfg.apply(None)?;
+            a.cfg.validate(&cfg)?;
+            Core::new(cfg)?
+        }
+    };
+    // Flags override the stored config on resume too.
+    let mut cfg = if a.resume.is_some() { a.cfg.apply(Some(core.cfg.clone()))? } else { core.cfg.clone() };
+    if let Some(run) = &a.run {
+        cfg.distributed.run = run.clone();
+    }
+    if a.sync && cfg.distributed.sync_actors.is_none() {
+        anyhow::ensure!(a.spawn_actors > 0, "--sync needs --spawn-actors N or distributed.sync_actors in the config");
+        cfg.distributed.sync_actors = Some(a.spawn_actors);
+    }
+    if cfg.distributed.sync_actors.is_some() {
+        // Actors wait for each version, so every version must go out.
+        cfg.distributed.broadcast_every = 1;
+    }
+    a.cfg.validate(&cfg)?;
+    if a.cfg.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    core.cfg = cfg;
+    let dir = a
+        .resume
+        .clone()
+        .or_else(|| a.checkpoint_dir.clone())
+        .unwrap_or_else(|| PathBuf::from("runs").join(&core.cfg.distributed.run));
+    checkpoint::write_atomic(&dir, "config.toml", toml::to_string(&core.cfg)?.as_bytes())?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(serve(core, a, dir))
+}
+
+async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
+    let cfg = core.cfg.clone();
+    let keys = Keys::new(&cfg.distributed.run)?;
+    let endpoints = a.zenoh.endpoints(&[DEFAULT_LEARNER_ENDPOINT]);
+    let zcfg = transport::zenoh_config(&endpoints)?;
+    let session = zenoh::open(zcfg.clone()).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
+    let z = |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
+    tracing::info!(run = cfg.distributed.run, listen = ?endpoints.listen, connect = ?endpoints.connect, version = core.version, "learner up");
+
+    let _token = session.liveliness().declare_token(keys.learner_token()).await.map_err(z("learner token"))?;
+    let members: membership::Shared = Arc::new(Mutex::new(Membership::default()));
+    let m = members.clone();
+    let _actors = session
+        .liveliness()
+        .declare_subscriber(keys.actors_all())
+        .history(true)
+        .callback(move |s| membership::on_token(&m, &s))
+        .await
+        .map_err(z("actor liveliness"))?;
+    let (m, cap) = (members.clone(), cfg.distributed.max_message_bytes);
+    let _stats = session
+        .declare_subscriber(keys.stats_all())
+        .callback(move |s| membership::on_stats(&m, &s, cap))
+        .await
+        .map_err(z("stats subscriber"))?;
+    let trajectories = session
+        .declare_subscriber(keys.traj_all())
+        .with(FifoChannel::new(cfg.distributed.queue_capacity))
+        .await
+        .map_err(z("trajectory subscriber"))?;
+
+    // Weights: the training thread writes the newest encoding into `weights`;
+    // the broadcaster pushes it, the queryable answers with it.
+    let (weights_tx, weights_rx) = watch::channel(Arc::new(encode(&core.weights())));
+    let publisher = session
+        .declare_publisher(keys.weights())
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .await
+        .map_err(z("weights publisher"))?;
+    let mut rx = weights_rx.clone();
+    tokio::spawn(async move {
+        loop {
+            let bytes = rx.borrow_and_update().clone();
+            if let Err(e) = publisher.put(bytes.as_slice()).await {
+                tracing::warn!(error = %e, "weights broadcast failed");
+            }
+            if rx.changed().await.is_err() {
+                break;
+            }
+        }
+    });
+    serve_queryable(&session, keys.weights_latest(), weights_rx.clone()).await?;
+    let config_msg = encode(&RunConfigMsg { run: cfg.distributed.run.clone(), toml: toml::to_string(&cfg)? });
+    let (_config_tx, config_rx) = watch::channel(Arc::new(config_msg));
+    serve_queryable(&session, keys.config(), config_rx).await?;
+
+    // Metrics: JSON on the metrics key, never blocking the training loop.
+    let (metrics_tx, mut metrics_rx) = watch::channel(String::new());
+    let metrics_pub = session
+        .declare_publisher(keys.metrics())
+        .congestion_control(CongestionControl::Drop)
+        .await
+        .map_err(z("metrics publisher"))?;
+    tokio::spawn(async move {
+        while metrics_rx.changed().await.is_ok() {
+            let json = metrics_rx.borrow_and_update().clone();
+            let _ = metrics_pub.put(json).encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await;
+        }
+    });
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    tokio::spawn(async move {
+        let mut term =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        tracing::info!("signal received: checkpointing and stopping");
+        s.store(true, Ordering::SeqCst);
+    });
+
+    let mut local = match a.spawn_actors {
+        0 => None,
+        n => {
+            let bin = actor_binary(a.actor_bin.as_deref())?;
+            let endpoint = loopback_endpoint(&zcfg)?;
+            Some(LocalActors::spawn(n, &bin, &endpoint, &cfg.distributed.run, endpoints.config_file.as_deref())?)
+        }
+    };
+
+    let out = a.metrics.as_deref().map(JsonlWriter::create).transpose()?;
+    let ctx = TrainLoop {
+        trajectories,
+        weights: weights_tx,
+        metrics: metrics_tx,
+        members,
+        stop,
+        out,
+        dir,
+        log_every: a.log_every.max(1),
+        max_updates: a.max_updates,
+    };
+    let trainer = std::thread::Builder::new().name("train".into()).spawn(move || ctx.run(core))?;
+    let result = tokio::task::spawn_blocking(move || trainer.join()).await?;
+    if let Some(l) = local.as_mut() {
+        l.stop(Duration::from_secs(5));
+    }
+    let _ = session.close().await;
+    match result {
+        Ok(r) => r,
+        Err(_) => bail!("training thread panicked"),
+    }
+}
+
+/// Answers every query on `key` with the newest bytes in `rx`.
+async fn serve_queryable(session: &zenoh::Session, key: String, rx: watch::Receiver<Arc<Vec<u8>>>) -> Result<()> {
+    let q = session
+        .declare_queryable(key.clone())
+        .with(FifoChannel::new(64))
+        .await
+        .map_err(|e| anyhow::anyhow!("queryable {key}: {e}"))?;
+    tokio::spawn(async move {
+        while let Ok(query) = q.recv_async().await {
+            let bytes = rx.borrow().clone();
+            if let Err(e) = query.reply(key.clone(), bytes.as_slice()).await {
+                tracing::debug!(error = %e, "reply failed");
+            }
+        }
+    });
+    Ok(())
+}
+
+/// The tcp endpoint local actors should connect to.
+fn loopback_endpoint(cfg: &zenoh::Config) -> Result<String> {
+    let json = cfg.get_json("listen/endpoints").map_err(|e| anyhow::anyhow!("listen endpoints: {e}"))?;
+    let eps: Vec<String> = match serde_json::from_str::<serde_json::Value>(&json)? {
+        serde_json::Value::Array(v) => v.into_iter().filter_map(|e| e.as_str().map(String::from)).collect(),
+        // Mode-dependent form: { peer: [...], router: [...] }.
+        serde_json::Value::Object(m) => m
+            .values()
+            .flat_map(|v| v.as_array().cloned().unwrap_or_default())
+            .filter_map(|e| e.as_str().map(String::from))
+            .collect(),
+        _ => vec![],
+    };
+    let tcp = eps.iter().find(|e| e.starts_with("tcp/")).context("--spawn-actors needs a tcp listen endpoint")?;
+    let port = tcp.rsplit(':').next().unwrap_or("7447");
+    anyhow::ensure!(port != "0", "--spawn-actors needs a fixed listen port, not {tcp}");
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+struct TrainLoop {
+    trajectories: Subscriber<FifoChannelHandler<Sample>>,
+    weights: watch::Sender<Arc<Vec<u8>>>,
+    metrics: watch::Sender<String>,
+    members: membership::Shared,
+    stop: Arc<AtomicBool>,
+    out: Option<JsonlWriter>,
+    dir: PathBuf,
+    log_every: u64,
+    max_updates: Option<u64>,
+}
+
+impl TrainLoop {
+    fn run(mut self, mut core: Core) -> Result<()> {
+        let cfg = core.cfg.clone();
+        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let mut ingest = Ingest::new(Expect::new(&cfg, obs_dim, n_actions));
+        let sync = cfg.distributed.sync_actors;
+        // Async: trajectories in arrival order. Sync: one per actor, by id.
+        let mut pending: Vec<(String, TrajectoryMsg, u64)> = Vec::new();
+        let mut recent = VecDeque::with_capacity(20);
+        let (start, start_updates, start_steps) = (Instant::now(), core.version, core.env_steps);
+        let mut episodes = 0u64;
+        let mut accepted: BTreeMap<String, u64> = BTreeMap::new();
+        let mut reached_target = false;
+        loop {
+            let done_steps = core.env_steps >= cfg.total_steps;
+            let done_updates = self.max_updates.is_some_and(|m| core.version - start_updates >= m);
+            if self.stop.load(Ordering::SeqCst) || done_steps || done_updates || reached_target {
+                break;
+            }
+            let sample = match self.trajectories.recv_timeout(Duration::from_millis(50)) {
+                Ok(Some(s)) => s,
+                Ok(None) => continue,
+                Err(e) => bail!("trajectory subscriber closed: {e}"),
+            };
+            let key = sample.key_expr().as_str().to_string();
+            let Some((msg, lag)) = ingest.accept(&key, &sample.payload().to_bytes(), core.version) else { continue };
+            if sync.is_some() {
+                if lag != 0 || pending.iter().any(|(a, ..)| *a == msg.actor) {
+                    *ingest.rejected.entry("sync_duplicate").or_default() += 1;
+                    continue;
+                }
+                pending.push((msg.actor.clone(), msg, lag));
+                pending.sort_by(|a, b| a.0.cmp(&b.0));
+            } else {
+                pending.push((msg.actor.clone(), msg, lag));
+            }
+            if pending.len() < sync.unwrap_or(cfg.distributed.batch_trajectories) {
+                continue;
+            }
+
+            let batch: Vec<_> = std::mem::take(&mut pending);
+            for (actor, ..) in &batch {
+                *accepted.entry(actor.clone()).or_default() += 1;
+            }
+            let parts: Vec<&Rollout> = batch.iter().map(|(_, m, _)| &m.rollout).collect();
+            let rollout = Rollout::concat_envs(&parts);
+            let stats = core.learner.update(&rollout);
+            core.version += 1;
+            core.env_steps += rollout.steps() as u64;
+            if core.version.is_multiple_of(cfg.distributed.broadcast_every) {
+                self.weights.send_replace(Arc::new(encode(&core.weights())));
+            }
+            if core.version.is_multiple_of(cfg.distributed.checkpoint_every) {
+                core.checkpoint(&self.dir)?;
+            }
+
+            for e in &rollout.episodes {
+                if recent.len() == 20 {
+                    recent.pop_front();
+                }
+                recent.push_back(e.ret);
+            }
+            episodes += rollout.episodes.len() as u64;
+            let lags: Vec<u64> = batch.iter().map(|(.., l)| *l).collect();
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            let (alive, per_actor) = {
+                let m = self.members.lock().expect("membership lock");
+                (m.alive.len(), m.env_steps_per_s.clone())
+            };
+            let rec = UpdateRecord {
+                version: core.version,
+                env_steps: core.env_steps,
+                updates_per_s: (core.version - start_updates) as f64 / secs,
+                env_steps_per_s: (core.env_steps - start_steps) as f64 / secs,
+                loss: stats.loss.total,
+                policy_loss: stats.loss.policy,
+                value_loss: stats.loss.value,
+                entropy: stats.loss.entropy,
+                grad_norm: stats.grad_norm,
+                mean_return_20: recent_mean(&recent),
+                episodes,
+                time_s: secs,
+                actors_alive: alive,
+                lag_min: lags.iter().copied().min().unwrap_or(0),
+                lag_avg: lags.iter().sum::<u64>() as f64 / lags.len() as f64,
+                lag_max: lags.iter().copied().max().unwrap_or(0),
+                queue_depth: self.trajectories.len(),
+                rejected: ingest.total_rejected(),
+                rejected_by_reason: ingest.rejected.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                accepted_by_actor: accepted.clone(),
+                actor_env_steps_per_s: per_actor,
+            };
+            if core.version.is_multiple_of(self.log_every) {
+                let progress = 100.0 * core.env_steps as f64 / cfg.total_steps as f64;
+                let rate = rec.env_steps_per_s.max(1.0);
+                let eta = (cfg.total_steps.saturating_sub(core.env_steps)) as f64 / rate;
+                tracing::info!(target: "imsm::progress", "{progress:5.1}% of {} env steps, eta {eta:.0}s", cfg.total_steps);
+                trace_update(&rec);
+            }
+            if core.version.is_multiple_of(self.log_every) || core.version < 10 {
+                self.metrics.send_replace(serde_json::to_string(&rec)?);
+            }
+            if let Some(w) = self.out.as_mut() {
+                for e in &rollout.episodes {
+                    w.write(&Record::episode(core.env_steps, e))?;
+                }
+                w.write(&Record::Update(&rec))?;
+                w.flush()?;
+            }
+            if let (Some(target), Some(mean)) = (cfg.target_return, rec.mean_return_20) {
+                reached_target = recent.len() == 20 && mean >= target;
+                if reached_target {
+                    tracing::info!(version = core.version, env_steps = core.env_steps, mean, "target return reached");
+                }
+            }
+        }
+        core.checkpoint(&self.dir)?;
+        let m = self.members.lock().expect("membership lock");
+        tracing::info!(
+            version = core.version,
+            env_steps = core.env_steps,
+            joins = m.joins,
+            leaves = m.leaves,
+            lost = m.losses,
+            rejected = ?ingest.rejected,
+            checkpoint = %self.dir.display(),
+            "learner stopped"
+        );
+        Ok(())
+    }
+}
