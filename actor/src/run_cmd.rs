@@ -4,7 +4,7 @@
 //! and the signal handler. The loop only pauses (never spins) while no
 //! learner is present, and gives up after `--learner-timeout`.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -16,7 +16,7 @@ use imsm_common::rl::Rollout;
 use imsm_common::train::{Collector, TrainConfig, env_dims};
 use imsm_common::transport::{DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs, actor_seed};
 use imsm_common::wire::{
-    ActorStatsMsg, DEFAULT_MAX_MESSAGE_BYTES, RunConfigMsg, TrajectoryMsg, WeightsMsg, decode, encode,
+    AcksMsg, ActorStatsMsg, DEFAULT_MAX_MESSAGE_BYTES, RunConfigMsg, TrajectoryMsg, WeightsMsg, decode, encode,
 };
 use rand::SeedableRng;
 use zenoh::Wait;
@@ -107,7 +107,7 @@ async fn serve(a: RunArgs) -> Result<()> {
     let slot = Arc::new(WeightsSlot::default());
     let sl = slot.clone();
     let _weights = session
-        .declare_subscriber(keys.weights())
+        .declare_subscriber(keys.weights_to(&id))
         .callback(move |s| match decode::<WeightsMsg>(&s.payload().to_bytes(), max_bytes) {
             Ok(w) => {
                 sl.offer(w);
@@ -117,6 +117,20 @@ async fn serve(a: RunArgs) -> Result<()> {
         .await
         .map_err(z("weights subscriber"))?;
     slot.offer(fetch(&session, &keys.weights_latest(), patience, max_bytes).await?);
+    let acked = Arc::new(AtomicU64::new(0));
+    let (ack, run, me) = (acked.clone(), a.run.clone(), id.clone());
+    let _acks = session
+        .declare_subscriber(keys.acks())
+        .callback(move |s| {
+            if let Ok(m) = decode::<AcksMsg>(&s.payload().to_bytes(), max_bytes)
+                && m.run == run
+                && let Some(&a) = m.acks.get(&me)
+            {
+                ack.fetch_max(a, Ordering::SeqCst);
+            }
+        })
+        .await
+        .map_err(z("acks subscriber"))?;
     let _token = session.liveliness().declare_token(keys.actor_token(&id)).await.map_err(z("actor token"))?;
 
     let traj_pub = session
@@ -135,6 +149,7 @@ async fn serve(a: RunArgs) -> Result<()> {
         max_steps: a.max_steps,
         patience,
         slot,
+        acked,
         presence,
         stop,
         rt: tokio::runtime::Handle::current(),
@@ -164,6 +179,8 @@ struct Rollouts {
     max_steps: Option<u64>,
     patience: Duration,
     slot: Arc<WeightsSlot>,
+    /// One past the highest sequence number the learner has consumed.
+    acked: Arc<AtomicU64>,
     presence: Arc<Mutex<LearnerPresence>>,
     stop: Arc<AtomicBool>,
     rt: tokio::runtime::Handle,
@@ -218,6 +235,15 @@ impl Rollouts {
             if last_new_weights.elapsed() > Duration::from_secs(1) {
                 self.pull();
                 last_new_weights = Instant::now();
+            }
+            // Flow control: stay within `max_in_flight` of the learner's ack. The
+            // wait is bounded, so a lost ack or a restarted learner costs at most a second.
+            let credit_wait = Instant::now();
+            while seq.saturating_sub(self.acked.load(Ordering::SeqCst)) >= cfg.distributed.max_in_flight
+                && credit_wait.elapsed() < Duration::from_secs(1)
+                && !self.stop.load(Ordering::SeqCst)
+            {
+                std::thread::sleep(Duration::from_millis(1));
             }
             if sync && published.is_some_and(|p| p == applied) {
                 // One trajectory per version: wait for the next one.

@@ -58,6 +58,8 @@ pub struct DistributedConfig {
     pub checkpoint_every: u64,
     /// Bound of the learner's ingest queue, in messages: the backpressure.
     pub queue_capacity: usize,
+    /// Trajectories an actor may send beyond the learner's last ack.
+    pub max_in_flight: u64,
     pub max_message_bytes: usize,
     /// Synchronous mode: each version takes exactly one trajectory from each
     /// of this many actors, ordered by actor id, so a seeded run is reproducible.
@@ -73,6 +75,7 @@ impl Default for DistributedConfig {
             broadcast_every: 1,
             checkpoint_every: 100,
             queue_capacity: 8,
+            max_in_flight: 2,
             max_message_bytes: crate::wire::DEFAULT_MAX_MESSAGE_BYTES,
             sync_actors: None,
         }
@@ -87,6 +90,7 @@ impl DistributedConfig {
             (self.broadcast_every, "distributed.broadcast_every"),
             (self.checkpoint_every, "distributed.checkpoint_every"),
             (self.queue_capacity as u64, "distributed.queue_capacity"),
+            (self.max_in_flight, "distributed.max_in_flight"),
             (self.max_message_bytes as u64, "distributed.max_message_bytes"),
         ] {
             if v == 0 {

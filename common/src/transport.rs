@@ -124,8 +124,15 @@ impl Keys {
     pub fn weights(&self) -> String {
         self.key("weights")
     }
+    /// Per-actor weights delivery: a stuck actor blocks only its own publisher.
+    pub fn weights_to(&self, actor: &str) -> String {
+        self.key(&format!("weights/to/{actor}"))
+    }
     pub fn weights_latest(&self) -> String {
         self.key("weights/latest")
+    }
+    pub fn acks(&self) -> String {
+        self.key("acks")
     }
     pub fn config(&self) -> String {
         self.key("config")

@@ -37,6 +37,7 @@ pub enum Kind {
     Weights = 2,
     ActorStats = 3,
     RunConfig = 4,
+    Acks = 5,
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -188,6 +189,20 @@ pub struct ActorStatsMsg {
 
 impl Message for ActorStatsMsg {
     const KIND: Kind = Kind::ActorStats;
+}
+
+/// Flow control: per actor, one past the highest sequence number the
+/// learner has taken off its queue. An actor keeps at most
+/// `max_in_flight` trajectories beyond its ack, so queues (and policy lag)
+/// stay short however fast actors are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AcksMsg {
+    pub run: String,
+    pub acks: BTreeMap<String, u64>,
+}
+
+impl Message for AcksMsg {
+    const KIND: Kind = Kind::Acks;
 }
 
 /// The run's configuration as TOML, served to joining actors.

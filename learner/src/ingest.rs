@@ -40,12 +40,14 @@ impl Expect {
 pub struct Ingest {
     expect: Expect,
     pub rejected: BTreeMap<&'static str, u64>,
+    /// Per actor, one past the highest sequence number decoded (accepted or not).
+    pub acks: BTreeMap<String, u64>,
     last_warning: Option<Instant>,
 }
 
 impl Ingest {
     pub fn new(expect: Expect) -> Self {
-        Self { expect, rejected: BTreeMap::new(), last_warning: None }
+        Self { expect, rejected: BTreeMap::new(), acks: BTreeMap::new(), last_warning: None }
     }
 
     pub fn total_rejected(&self) -> u64 {
@@ -68,6 +70,8 @@ impl Ingest {
             Ok(m) => m,
             Err(e) => return self.reject(e.reason(), key, &e.to_string()),
         };
+        let ack = self.acks.entry(msg.actor.clone()).or_default();
+        *ack = (*ack).max(msg.seq + 1);
         let e = &self.expect;
         let r = &msg.rollout;
         if msg.run != e.run || msg.env != e.env {

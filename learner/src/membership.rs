@@ -21,8 +21,15 @@ pub struct Membership {
 
 pub type Shared = Arc<Mutex<Membership>>;
 
+/// A membership change, for whoever serves actors individually.
+#[derive(Debug)]
+pub enum Change {
+    Joined(String),
+    Gone(String),
+}
+
 /// Liveliness callback: a token appeared or vanished.
-pub fn on_token(m: &Shared, sample: &Sample) {
+pub fn on_token(m: &Shared, sample: &Sample, changes: &tokio::sync::mpsc::UnboundedSender<Change>) {
     let actor = Keys::actor_of(sample.key_expr().as_str()).to_string();
     let mut m = m.lock().expect("membership lock");
     match sample.kind() {
@@ -30,11 +37,13 @@ pub fn on_token(m: &Shared, sample: &Sample) {
             if m.alive.insert(actor.clone()) {
                 m.joins += 1;
                 tracing::info!(actor, alive = m.alive.len(), "actor joined");
+                let _ = changes.send(Change::Joined(actor));
             }
         }
         SampleKind::Delete => {
             if m.alive.remove(&actor) {
                 m.env_steps_per_s.remove(&actor);
+                let _ = changes.send(Change::Gone(actor.clone()));
                 if m.leaving.remove(&actor) {
                     m.leaves += 1;
                     tracing::info!(actor, alive = m.alive.len(), "actor left");

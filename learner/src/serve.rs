@@ -22,10 +22,11 @@ use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
 use imsm_common::rl::Rollout;
 use imsm_common::train::{Learner, TrainConfig, env_dims, recent_mean};
 use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs};
-use imsm_common::wire::{RunConfigMsg, TrajectoryMsg, WeightsMsg, encode};
+use imsm_common::wire::{AcksMsg, RunConfigMsg, TrajectoryMsg, WeightsMsg, encode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
+use zenoh::bytes::Encoding;
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::qos::CongestionControl;
@@ -173,19 +174,29 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     let cfg = core.cfg.clone();
     let keys = Keys::new(&cfg.distributed.run)?;
     let endpoints = a.zenoh.endpoints(&[DEFAULT_LEARNER_ENDPOINT]);
-    let zcfg = transport::zenoh_config(&endpoints)?;
+    let mut zcfg = transport::zenoh_config(&endpoints)?;
+    if endpoints.config_file.is_none() {
+        // Measured: a Block put parked on one hung peer's full link delays the
+        // whole session (other actors' acks and query replies too) until Zenoh
+        // closes that link, 5 s by default. Closing it after 250 ms keeps
+        // delivery lossless for everyone else; the hung actor reconnects and
+        // pulls the newest weights when it wakes.
+        zcfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "250000")
+            .map_err(|e| anyhow::anyhow!("wait_before_close: {e}"))?;
+    }
     let session = zenoh::open(zcfg.clone()).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
     let z = |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
     tracing::info!(run = cfg.distributed.run, listen = ?endpoints.listen, connect = ?endpoints.connect, version = core.version, "learner up");
 
     let _token = session.liveliness().declare_token(keys.learner_token()).await.map_err(z("learner token"))?;
     let members: membership::Shared = Arc::new(Mutex::new(Membership::default()));
+    let (changes_tx, changes) = tokio::sync::mpsc::unbounded_channel();
     let m = members.clone();
     let _actors = session
         .liveliness()
         .declare_subscriber(keys.actors_all())
         .history(true)
-        .callback(move |s| membership::on_token(&m, &s))
+        .callback(move |s| membership::on_token(&m, &s, &changes_tx))
         .await
         .map_err(z("actor liveliness"))?;
     let (m, cap) = (members.clone(), cfg.distributed.max_message_bytes);
@@ -203,42 +214,21 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     // Weights: the training thread writes the newest encoding into `weights`;
     // the broadcaster pushes it, the queryable answers with it.
     let (weights_tx, weights_rx) = watch::channel(Arc::new(encode(&core.weights())));
-    let publisher = session
-        .declare_publisher(keys.weights())
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .await
-        .map_err(z("weights publisher"))?;
-    let mut rx = weights_rx.clone();
-    tokio::spawn(async move {
-        loop {
-            let bytes = rx.borrow_and_update().clone();
-            if let Err(e) = publisher.put(bytes.as_slice()).await {
-                tracing::warn!(error = %e, "weights broadcast failed");
-            }
-            if rx.changed().await.is_err() {
-                break;
-            }
-        }
-    });
-    serve_queryable(&session, keys.weights_latest(), weights_rx.clone()).await?;
+    // Observers may subscribe to the run-wide key; actors get their own.
+    publish_latest(&session, keys.weights(), CongestionControl::Block, Encoding::ZENOH_BYTES, weights_rx.clone())
+        .await?;
+    tokio::spawn(deliver_per_actor(session.clone(), keys.clone(), changes, weights_rx.clone()));
+    serve_queryable(&session, keys.weights_latest(), weights_rx).await?;
+    // Acks may be dropped under congestion: an actor waits at most a second for one.
+    let (acks_tx, acks_rx) = watch::channel(Arc::new(Vec::new()));
+    publish_latest(&session, keys.acks(), CongestionControl::Drop, Encoding::ZENOH_BYTES, acks_rx).await?;
     let config_msg = encode(&RunConfigMsg { run: cfg.distributed.run.clone(), toml: toml::to_string(&cfg)? });
     let (_config_tx, config_rx) = watch::channel(Arc::new(config_msg));
     serve_queryable(&session, keys.config(), config_rx).await?;
 
-    // Metrics: JSON on the metrics key, never blocking the training loop.
-    let (metrics_tx, mut metrics_rx) = watch::channel(String::new());
-    let metrics_pub = session
-        .declare_publisher(keys.metrics())
-        .congestion_control(CongestionControl::Drop)
-        .await
-        .map_err(z("metrics publisher"))?;
-    tokio::spawn(async move {
-        while metrics_rx.changed().await.is_ok() {
-            let json = metrics_rx.borrow_and_update().clone();
-            let _ = metrics_pub.put(json).encoding(zenoh::bytes::Encoding::APPLICATION_JSON).await;
-        }
-    });
+    // Metrics: JSON on the metrics key, for any Zenoh client.
+    let (metrics_tx, metrics_rx) = watch::channel(Arc::new(Vec::new()));
+    publish_latest(&session, keys.metrics(), CongestionControl::Drop, Encoding::APPLICATION_JSON, metrics_rx).await?;
 
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
@@ -266,6 +256,7 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     let ctx = TrainLoop {
         trajectories,
         weights: weights_tx,
+        acks: acks_tx,
         metrics: metrics_tx,
         members,
         stop,
@@ -286,6 +277,72 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     }
 }
 
+/// Publishes the newest bytes in `rx` on `key` each time they change. A
+/// blocked put delays only this task; meanwhile newer values overwrite older
+/// ones in the slot, so a slow link receives fewer, newer messages.
+async fn publish_latest(
+    session: &zenoh::Session,
+    key: String,
+    cc: CongestionControl,
+    encoding: Encoding,
+    mut rx: watch::Receiver<Arc<Vec<u8>>>,
+) -> Result<tokio::task::JoinHandle<()>> {
+    let publisher = session
+        .declare_publisher(key.clone())
+        .congestion_control(cc)
+        .encoding(encoding)
+        .express(true)
+        .await
+        .map_err(|e| anyhow::anyhow!("publisher {key}: {e}"))?;
+    Ok(tokio::spawn(async move {
+        loop {
+            let bytes = rx.borrow_and_update().clone();
+            if !bytes.is_empty()
+                && let Err(e) = publisher.put(bytes.as_slice()).await
+            {
+                tracing::warn!(key, error = %e, "publish failed");
+            }
+            if rx.changed().await.is_err() {
+                break;
+            }
+        }
+    }))
+}
+
+/// One weights publisher per live actor, on `weights/to/<actor>`, with
+/// congestion control Block: nothing is dropped, and an actor whose link is
+/// full (hung, or slow) holds up only its own deliveries.
+async fn deliver_per_actor(
+    session: zenoh::Session,
+    keys: Keys,
+    mut changes: tokio::sync::mpsc::UnboundedReceiver<membership::Change>,
+    weights: watch::Receiver<Arc<Vec<u8>>>,
+) {
+    let mut tasks: BTreeMap<String, tokio::task::JoinHandle<()>> = BTreeMap::new();
+    while let Some(change) = changes.recv().await {
+        match change {
+            membership::Change::Joined(actor) => {
+                let key = keys.weights_to(&actor);
+                match publish_latest(&session, key, CongestionControl::Block, Encoding::ZENOH_BYTES, weights.clone())
+                    .await
+                {
+                    Ok(task) => {
+                        if let Some(old) = tasks.insert(actor, task) {
+                            old.abort();
+                        }
+                    }
+                    Err(e) => tracing::warn!(actor, error = %e, "per-actor weights publisher"),
+                }
+            }
+            membership::Change::Gone(actor) => {
+                if let Some(t) = tasks.remove(&actor) {
+                    t.abort();
+                }
+            }
+        }
+    }
+}
+
 /// Answers every query on `key` with the newest bytes in `rx`.
 async fn serve_queryable(session: &zenoh::Session, key: String, rx: watch::Receiver<Arc<Vec<u8>>>) -> Result<()> {
     let q = session
@@ -295,10 +352,13 @@ async fn serve_queryable(session: &zenoh::Session, key: String, rx: watch::Recei
         .map_err(|e| anyhow::anyhow!("queryable {key}: {e}"))?;
     tokio::spawn(async move {
         while let Ok(query) = q.recv_async().await {
-            let bytes = rx.borrow().clone();
-            if let Err(e) = query.reply(key.clone(), bytes.as_slice()).await {
-                tracing::debug!(error = %e, "reply failed");
-            }
+            let (bytes, key) = (rx.borrow().clone(), key.clone());
+            // A reply to a hung peer may block; it must not hold up the others.
+            tokio::spawn(async move {
+                if let Err(e) = query.reply(key, bytes.as_slice()).await {
+                    tracing::debug!(error = %e, "reply failed");
+                }
+            });
         }
     });
     Ok(())
@@ -326,7 +386,8 @@ fn loopback_endpoint(cfg: &zenoh::Config) -> Result<String> {
 struct TrainLoop {
     trajectories: Subscriber<FifoChannelHandler<Sample>>,
     weights: watch::Sender<Arc<Vec<u8>>>,
-    metrics: watch::Sender<String>,
+    acks: watch::Sender<Arc<Vec<u8>>>,
+    metrics: watch::Sender<Arc<Vec<u8>>>,
     members: membership::Shared,
     stop: Arc<AtomicBool>,
     out: Option<JsonlWriter>,
@@ -360,7 +421,13 @@ impl TrainLoop {
                 Err(e) => bail!("trajectory subscriber closed: {e}"),
             };
             let key = sample.key_expr().as_str().to_string();
-            let Some((msg, lag)) = ingest.accept(&key, &sample.payload().to_bytes(), core.version) else { continue };
+            let accepted_msg = ingest.accept(&key, &sample.payload().to_bytes(), core.version);
+            // Every decoded message frees a slot of its actor's in-flight window.
+            self.acks.send_replace(Arc::new(encode(&AcksMsg {
+                run: cfg.distributed.run.clone(),
+                acks: ingest.acks.clone(),
+            })));
+            let Some((msg, lag)) = accepted_msg else { continue };
             if sync.is_some() {
                 if lag != 0 || pending.iter().any(|(a, ..)| *a == msg.actor) {
                     *ingest.rejected.entry("sync_duplicate").or_default() += 1;
@@ -435,7 +502,7 @@ impl TrainLoop {
                 trace_update(&rec);
             }
             if core.version.is_multiple_of(self.log_every) || core.version < 10 {
-                self.metrics.send_replace(serde_json::to_string(&rec)?);
+                self.metrics.send_replace(Arc::new(serde_json::to_vec(&rec)?));
             }
             if let Some(w) = self.out.as_mut() {
                 for e in &rollout.episodes {

@@ -1,1 +1,151 @@
+//! Shared helpers for the integration tests: real `learner` and `actor`
+//! processes on 127.0.0.1, each test on ports of its own, every wait bounded,
+//! and everything started killed when the test ends (pass or fail).
 
+use std::fs::File;
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+
+/// A binary of the workspace, built by `cargo test --workspace` into the same
+/// target directory as this test executable.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
+    let path = dir.join(name);
+    assert!(path.exists(), "{} missing: run the tests with `cargo test --workspace`", path.display());
+    path
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).expect("bind 127.0.0.1:0").port()
+}
+
+/// A fresh scratch directory for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("imsm-it-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// A child process that is SIGKILLed when dropped. Its stdout and stderr
+/// go to `<dir>/<name>.log`, printed if the test fails.
+#[derive(Debug)]
+pub struct Proc {
+    pub name: String,
+    child: Child,
+    log: PathBuf,
+}
+
+impl Proc {
+    pub fn spawn(dir: &Path, name: &str, bin_name: &str, args: &[&str]) -> Proc {
+        let log = dir.join(format!("{name}.log"));
+        let out = File::create(&log).expect("log file");
+        let child = Command::new(bin(bin_name))
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(out.try_clone().expect("log file"))
+            .stderr(out)
+            .spawn()
+            .expect("spawn");
+        Proc { name: name.into(), child, log }
+    }
+
+    pub fn pid(&self) -> Pid {
+        Pid::from_raw(self.child.id() as i32)
+    }
+
+    pub fn signal(&self, sig: Signal) {
+        kill(self.pid(), sig).expect("signal");
+    }
+
+    /// Waits for the process to exit, for at most `timeout`.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                return Some(s);
+            }
+            if Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        if std::thread::panicking() {
+            eprintln!("----- {} log -----\n{}", self.name, self.log());
+        }
+    }
+}
+
+/// Polls `f` every 50 ms until it holds or `timeout` passes.
+pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    f()
+}
+
+/// The whole lines of a JSONL file written by a live process.
+pub fn jsonl(path: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+/// The update records of a metrics file.
+pub fn updates(path: &Path) -> Vec<serde_json::Value> {
+    jsonl(path).into_iter().filter(|v| v["kind"] == "update").collect()
+}
+
+/// The last update record, if any.
+pub fn last_update(path: &Path) -> Option<serde_json::Value> {
+    updates(path).pop()
+}
+
+/// `tcp/127.0.0.1:<port>`.
+pub fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// A Zenoh peer on loopback with scouting off, connected to `connect`, for
+/// tests that talk to a learner directly. `extra` is JSON5 merged in.
+pub async fn loopback_session(connect: &str, extra: &[(&str, &str)]) -> zenoh::Session {
+    let mut cfg = zenoh::Config::default();
+    let connect_json = format!("[\"{connect}\"]");
+    let mut keys = vec![
+        ("mode", "\"peer\""),
+        ("listen/endpoints", "[\"tcp/127.0.0.1:0\"]"),
+        ("connect/endpoints", connect_json.as_str()),
+        ("scouting/multicast/enabled", "false"),
+        ("scouting/gossip/enabled", "false"),
+    ];
+    keys.extend_from_slice(extra);
+    for (k, v) in keys {
+        cfg.insert_json5(k, v).unwrap_or_else(|e| panic!("{k}: {e}"));
+    }
+    zenoh::open(cfg).await.expect("open zenoh session")
+}

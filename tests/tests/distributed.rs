@@ -1,0 +1,273 @@
+//! The distributed actor–learner, with real processes on 127.0.0.1.
+//!
+//! Tests run one at a time (they measure timing-sensitive behaviour such as
+//! update-loop stalls, and share two cores), each on its own port and run name.
+
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use imsm_common::agent::{ActorCritic, PolicyConfig};
+use imsm_common::checkpoint;
+use imsm_common::envs::EnvConfig;
+use imsm_common::rl::Rollout;
+use imsm_common::train::Collector;
+use imsm_common::wire::{TrajectoryMsg, WeightsMsg, encode};
+use imsm_tests::*;
+use nix::sys::signal::Signal;
+use rand::{Rng, SeedableRng};
+use serde_json::Value;
+use zenoh::Wait;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn accepted(u: &Value, actor: &str) -> u64 {
+    u["accepted_by_actor"][actor].as_u64().unwrap_or(0)
+}
+
+fn version(u: &Value) -> u64 {
+    u["version"].as_u64().unwrap()
+}
+
+fn learner(dir: &Path, name: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
+    let (m, d) = (dir.join(format!("{name}.jsonl")), dir.join("ckpt"));
+    let mut args = vec!["run", "--run", run, "--listen"];
+    let ep = endpoint(port);
+    args.push(&ep);
+    let (m, d) = (m.to_str().unwrap().to_string(), d.to_str().unwrap().to_string());
+    args.extend(["--metrics", &m, "--checkpoint-dir", &d, "--log-every", "100"]);
+    args.extend_from_slice(extra);
+    Proc::spawn(dir, name, "learner", &args)
+}
+
+fn actor(dir: &Path, id: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
+    let ep = endpoint(port);
+    let mut args = vec!["run", "--run", run, "--id", id, "--connect", &ep];
+    if !extra.contains(&"--learner-timeout") {
+        args.extend(["--learner-timeout", "60"]);
+    }
+    args.extend_from_slice(extra);
+    Proc::spawn(dir, id, "actor", &args)
+}
+
+/// Waits for an update record satisfying `f`; returns it.
+fn wait_update(metrics: &Path, timeout: Duration, what: &str, f: impl Fn(&Value) -> bool) -> Value {
+    let mut found = None;
+    let ok = wait_until(timeout, || {
+        found = updates(metrics).into_iter().rev().find(|u| f(u));
+        found.is_some()
+    });
+    assert!(ok, "timed out after {timeout:?} waiting for: {what}; last update: {:?}", last_update(metrics));
+    found.unwrap()
+}
+
+#[test]
+fn a_learner_and_an_actor_process_learn_cartpole() {
+    let _g = serial();
+    let dir = scratch("two");
+    let port = free_port();
+    let mut l = learner(&dir, "learner", "two", port, &["--target-return", "195", "--total-steps", "400000"]);
+    let mut a = actor(&dir, "a0", "two", port, &["--learner-timeout", "10"]);
+    let status = l.wait_timeout(Duration::from_secs(120)).expect("learner did not finish within 120 s");
+    assert!(status.success(), "learner failed");
+    let ups = updates(&dir.join("learner.jsonl"));
+    let best = ups.iter().filter_map(|u| u["mean_return_20"].as_f64()).fold(0.0, f64::max);
+    assert!(best >= 195.0, "best last-20 mean {best}");
+    assert!(accepted(ups.last().unwrap(), "a0") > 0);
+    // The actor notices the learner is gone and stops by itself.
+    assert!(a.wait_timeout(Duration::from_secs(30)).is_some(), "actor kept running without a learner");
+    assert!(a.log().contains("learner went away"));
+}
+
+#[test]
+fn synchronous_mode_is_bit_reproducible() {
+    let _g = serial();
+    let run = |name: &str, seed: &str| -> Vec<f32> {
+        let dir = scratch(name);
+        let mut l = learner(
+            &dir,
+            "learner",
+            name,
+            free_port(),
+            &["--spawn-actors", "2", "--sync", "--max-updates", "25", "--seed", seed],
+        );
+        let status = l.wait_timeout(Duration::from_secs(90)).expect("sync run did not finish");
+        assert!(status.success(), "sync run failed");
+        let ck = checkpoint::load(&dir.join("ckpt")).unwrap();
+        assert_eq!(ck.version, 25);
+        let last = last_update(&dir.join("learner.jsonl")).unwrap();
+        assert_eq!(last["lag_max"], 0, "synchronous mode trains on fresh trajectories only");
+        ck.blobs["policy"].values.clone()
+    };
+    let (a, b, c) = (run("sync-a", "11"), run("sync-b", "11"), run("sync-c", "12"));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a), bits(&b), "same seed, different weights");
+    assert_ne!(bits(&a), bits(&c), "different seeds gave the same weights");
+}
+
+#[test]
+fn killing_an_actor_does_not_stop_the_learner_and_a_new_one_joins() {
+    let _g = serial();
+    let dir = scratch("crash");
+    let port = free_port();
+    let m = dir.join("learner.jsonl");
+    let mut l = learner(&dir, "learner", "crash", port, &["--total-steps", "100000000"]);
+    let mut a0 = actor(&dir, "a0", "crash", port, &[]);
+    let _a1 = actor(&dir, "a1", "crash", port, &[]);
+    wait_update(&m, Duration::from_secs(30), "both actors contributing", |u| {
+        u["actors_alive"] == 2 && accepted(u, "a0") > 0 && accepted(u, "a1") > 0
+    });
+    a0.signal(Signal::SIGKILL);
+    a0.wait_timeout(Duration::from_secs(5)).expect("kill -9");
+    let t = Instant::now();
+    let u = wait_update(&m, Duration::from_secs(10), "membership to drop to 1", |u| u["actors_alive"] == 1);
+    eprintln!("membership dropped {:?} after kill -9", t.elapsed());
+    let v = version(&u);
+    wait_update(&m, Duration::from_secs(10), "training to go on", |u| version(u) > v + 20);
+    let _a2 = actor(&dir, "a2", "crash", port, &[]);
+    wait_update(&m, Duration::from_secs(30), "the new actor to join and contribute", |u| {
+        u["actors_alive"] == 2 && accepted(u, "a2") > 0
+    });
+    assert!(l.is_running());
+    l.signal(Signal::SIGTERM);
+    assert!(l.wait_timeout(Duration::from_secs(15)).expect("learner stops on SIGTERM").success());
+    assert!(l.log().contains("actor lost"), "the crash was not logged as a loss");
+}
+
+#[test]
+fn a_hung_actor_never_stalls_the_learner_and_catches_up_after() {
+    let _g = serial();
+    let dir = scratch("hung");
+    let port = free_port();
+    let m = dir.join("learner.jsonl");
+    let _l = learner(&dir, "learner", "hung", port, &["--total-steps", "100000000"]);
+    let a0 = actor(&dir, "a0", "hung", port, &[]);
+    let _a1 = actor(&dir, "a1", "hung", port, &[]);
+    let before = wait_update(&m, Duration::from_secs(30), "both actors contributing", |u| {
+        accepted(u, "a0") > 0 && accepted(u, "a1") > 0
+    });
+    a0.signal(Signal::SIGSTOP);
+    let stopped_at = last_update(&m).unwrap()["time_s"].as_f64().unwrap();
+    std::thread::sleep(Duration::from_secs(20));
+    let during: Vec<Value> = updates(&m).into_iter().filter(|u| u["time_s"].as_f64().unwrap() > stopped_at).collect();
+    a0.signal(Signal::SIGCONT);
+    // The update loop never paused for a second while a0 was stopped…
+    let times: Vec<f64> = during.iter().map(|u| u["time_s"].as_f64().unwrap()).collect();
+    assert!(times.last().unwrap() - stopped_at > 19.0, "updates stopped early: {times:?}");
+    let max_gap = times.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    assert!(max_gap < 1.0, "update loop stalled for {max_gap:.2} s");
+    // …and a1 kept getting fresh weights: its trajectories stayed within the lag bound.
+    let a1_gain = accepted(during.last().unwrap(), "a1") - accepted(&before, "a1");
+    assert!(a1_gain > 100, "a1 contributed only {a1_gain} trajectories while a0 was stopped");
+    // After SIGCONT, a0 catches up to the newest weights: its trajectories are accepted again.
+    let a0_at_cont = accepted(&last_update(&m).unwrap(), "a0");
+    wait_update(&m, Duration::from_secs(30), "a0 contributing again", |u| accepted(u, "a0") > a0_at_cont + 5);
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_and_actors_reconnect() {
+    let _g = serial();
+    let dir = scratch("resume");
+    let port = free_port();
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, "total_steps = 100000000\n[distributed]\ncheckpoint_every = 10\n").unwrap();
+    let cfg = cfg.to_str().unwrap();
+    let mut l1 = learner(&dir, "learner1", "resume", port, &["--config", cfg]);
+    let mut a0 = actor(&dir, "a0", "resume", port, &[]);
+    wait_update(&dir.join("learner1.jsonl"), Duration::from_secs(30), "35 versions", |u| version(u) >= 35);
+    l1.signal(Signal::SIGKILL);
+    l1.wait_timeout(Duration::from_secs(5)).expect("kill -9");
+
+    let ck = checkpoint::load(&dir.join("ckpt")).expect("a whole checkpoint after kill -9");
+    assert!(ck.version >= 30 && ck.version % 10 == 0, "checkpoint at version {}", ck.version);
+    assert_eq!(ck.optimisers["policy"].step, ck.version, "one Adam step per version");
+
+    let ckpt = dir.join("ckpt");
+    let m2 = dir.join("learner2.jsonl");
+    let ep = endpoint(port);
+    let mut l2 = Proc::spawn(
+        &dir,
+        "learner2",
+        "learner",
+        &["run", "--resume", ckpt.to_str().unwrap(), "--listen", &ep, "--metrics", m2.to_str().unwrap()],
+    );
+    let first = wait_update(&m2, Duration::from_secs(60), "the resumed learner to train", |_| true);
+    let first = updates(&m2).into_iter().next().unwrap_or(first);
+    assert_eq!(version(&first), ck.version + 1, "versions continue from the checkpoint");
+    wait_update(&m2, Duration::from_secs(60), "the old actor to reconnect and contribute", |u| {
+        accepted(u, "a0") > 5 && version(u) > ck.version + 20
+    });
+    assert!(a0.is_running(), "the actor should have survived the learner restart");
+    l2.signal(Signal::SIGTERM);
+    assert!(l2.wait_timeout(Duration::from_secs(15)).expect("stops on SIGTERM").success());
+    let ck2 = checkpoint::load(&ckpt).unwrap();
+    assert!(ck2.version > ck.version + 20);
+    assert_eq!(ck2.optimisers["policy"].step, ck2.version, "optimiser state continued, not restarted");
+}
+
+/// A trajectory the learner of run `run` would accept.
+fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
+    let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0);
+    let mut rollout = Rollout::default();
+    c.collect(&agent, 32, &mut rollout);
+    TrajectoryMsg { run: run.into(), actor: "evil".into(), seq: 0, policy_version, env: "cartpole".into(), rollout }
+}
+
+#[test]
+fn bad_input_is_rejected_and_counted_while_training_goes_on() {
+    let _g = serial();
+    let dir = scratch("bad");
+    let port = free_port();
+    let m = dir.join("learner.jsonl");
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, "total_steps = 100000000\n[distributed]\nmax_message_bytes = 1000000\n").unwrap();
+    let _l = learner(&dir, "learner", "bad", port, &["--config", cfg.to_str().unwrap()]);
+    let _a0 = actor(&dir, "a0", "bad", port, &[]);
+    let start = wait_update(&m, Duration::from_secs(30), "training", |u| accepted(u, "a0") > 0);
+
+    let good = encode(&valid_trajectory("bad", version(&start)));
+    let mut wrong_version = good.clone();
+    wrong_version[4] = 99;
+    let mut nan = valid_trajectory("bad", version(&start));
+    nan.rollout.rewards[3] = f32::NAN;
+    let mut shape = valid_trajectory("bad", version(&start));
+    shape.rollout.obs_dim = 2;
+    shape.rollout.obs.truncate(shape.rollout.steps() * 2);
+    shape.rollout.bootstrap_obs.truncate(16);
+    shape.rollout.truncated_obs.clear();
+    shape.rollout.truncated.iter_mut().for_each(|t| *t = false);
+    let weights = encode(&WeightsMsg { run: "bad".into(), learner: 0, version: 0, blobs: Default::default() });
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut payloads: Vec<(&str, Vec<u8>)> =
+        (0..20).map(|_| ("bad_magic", (0..rng.random_range(8..2000)).map(|_| rng.random::<u8>()).collect())).collect();
+    payloads.extend([
+        ("truncated", good[..5].to_vec()),
+        ("body", good[..good.len() / 2].to_vec()),
+        ("version", wrong_version),
+        ("invalid", encode(&nan)),
+        ("shape", encode(&shape)),
+        ("wrong_kind", weights),
+        ("too_large", vec![0u8; 2_000_000]),
+    ]);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let session = rt.block_on(loopback_session(&endpoint(port), &[]));
+    // Give the new peer's declarations time to reach the learner.
+    std::thread::sleep(Duration::from_secs(1));
+    for (_, p) in &payloads {
+        session.put("imsm/bad/traj/evil", p.clone()).wait().unwrap();
+    }
+    let u = wait_update(&m, Duration::from_secs(30), "every bad message counted", |u| {
+        payloads.iter().all(|(reason, _)| u["rejected_by_reason"][*reason].as_u64().unwrap_or(0) > 0)
+            && u["rejected_by_reason"]["bad_magic"].as_u64().unwrap_or(0) >= 20
+    });
+    assert_eq!(accepted(&u, "evil"), 0);
+    let v = version(&u);
+    wait_update(&m, Duration::from_secs(10), "training to go on", |u| version(u) > v + 20);
+    session.close().wait().unwrap();
+}
