@@ -183,7 +183,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_actors_reconnect() {
     l1.wait_timeout(Duration::from_secs(5)).expect("kill -9");
 
     let ck = checkpoint::load(&dir.join("ckpt")).expect("a whole checkpoint after kill -9");
-    assert!(ck.version >= 30 && ck.version % 10 == 0, "checkpoint at version {}", ck.version);
+    assert!(ck.version >= 30 && ck.version.is_multiple_of(10), "checkpoint at version {}", ck.version);
     assert_eq!(ck.optimisers["policy"].step, ck.version, "one Adam step per version");
 
     let ckpt = dir.join("ckpt");
