@@ -44,6 +44,30 @@ pub async fn fetch<M: Message>(session: &zenoh::Session, key: &str, patience: Du
     }
 }
 
+/// The learner's ack for this actor: one past the highest sequence number it
+/// has consumed. The rollout thread sleeps on it instead of polling.
+#[derive(Debug, Default)]
+pub struct Ack {
+    value: Mutex<u64>,
+    changed: Condvar,
+}
+
+impl Ack {
+    pub fn raise(&self, v: u64) {
+        let mut cur = self.value.lock().expect("ack");
+        if v > *cur {
+            *cur = v;
+            self.changed.notify_all();
+        }
+    }
+
+    /// Waits up to `timeout` until fewer than `window` of `sent` messages are unacknowledged.
+    pub fn wait_window(&self, sent: u64, window: u64, timeout: Duration) {
+        let cur = self.value.lock().expect("ack");
+        let _ = self.changed.wait_timeout_while(cur, timeout, |acked| sent.saturating_sub(*acked) >= window);
+    }
+}
+
 /// Keeps only the newest weights. A different learner id means a restarted
 /// learner, whose versions may repeat or go back, so it always wins.
 #[derive(Debug, Default)]

@@ -4,7 +4,7 @@
 //! and the signal handler. The loop only pauses (never spins) while no
 //! learner is present, and gives up after `--learner-timeout`.
 
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -23,7 +23,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
-use crate::remote::{WeightsSlot, fetch, query_once};
+use crate::remote::{Ack, WeightsSlot, fetch, query_once};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -117,7 +117,7 @@ async fn serve(a: RunArgs) -> Result<()> {
         .await
         .map_err(z("weights subscriber"))?;
     slot.offer(fetch(&session, &keys.weights_latest(), patience, max_bytes).await?);
-    let acked = Arc::new(AtomicU64::new(0));
+    let acked = Arc::new(Ack::default());
     let (ack, run, me) = (acked.clone(), a.run.clone(), id.clone());
     let _acks = session
         .declare_subscriber(keys.acks())
@@ -126,7 +126,7 @@ async fn serve(a: RunArgs) -> Result<()> {
                 && m.run == run
                 && let Some(&a) = m.acks.get(&me)
             {
-                ack.fetch_max(a, Ordering::SeqCst);
+                ack.raise(a);
             }
         })
         .await
@@ -180,7 +180,7 @@ struct Rollouts {
     patience: Duration,
     slot: Arc<WeightsSlot>,
     /// One past the highest sequence number the learner has consumed.
-    acked: Arc<AtomicU64>,
+    acked: Arc<Ack>,
     presence: Arc<Mutex<LearnerPresence>>,
     stop: Arc<AtomicBool>,
     rt: tokio::runtime::Handle,
@@ -238,13 +238,7 @@ impl Rollouts {
             }
             // Flow control: stay within `max_in_flight` of the learner's ack. The
             // wait is bounded, so a lost ack or a restarted learner costs at most a second.
-            let credit_wait = Instant::now();
-            while seq.saturating_sub(self.acked.load(Ordering::SeqCst)) >= cfg.distributed.max_in_flight
-                && credit_wait.elapsed() < Duration::from_secs(1)
-                && !self.stop.load(Ordering::SeqCst)
-            {
-                std::thread::sleep(Duration::from_millis(1));
-            }
+            self.acked.wait_window(seq, cfg.distributed.max_in_flight, Duration::from_secs(1));
             if sync && published.is_some_and(|p| p == applied) {
                 // One trajectory per version: wait for the next one.
                 if self.slot.wait_newer(applied.0, applied.1, Duration::from_millis(200)).is_none() {
