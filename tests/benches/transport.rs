@@ -80,8 +80,8 @@ fn throughput(payload: &[u8], n: u64, learner_path: bool) -> f64 {
     let key = "imsm/bench/traj/a";
     let received = Arc::new(AtomicU64::new(0));
     let (done_tx, done_rx) = mpsc::channel();
-    let _keep;
-    if learner_path {
+    // The callback subscriber must outlive the measurement; the FIFO one lives in its thread.
+    let _keep = if learner_path {
         let sub = rx_side.declare_subscriber(key).with(FifoChannel::new(8)).wait().unwrap();
         let r = received.clone();
         std::thread::spawn(move || {
@@ -93,7 +93,7 @@ fn throughput(payload: &[u8], n: u64, learner_path: bool) -> f64 {
                 }
             }
         });
-        _keep = None;
+        None
     } else {
         let r = received.clone();
         let sub = rx_side
@@ -106,8 +106,8 @@ fn throughput(payload: &[u8], n: u64, learner_path: bool) -> f64 {
             })
             .wait()
             .unwrap();
-        _keep = Some(sub);
-    }
+        Some(sub)
+    };
     std::thread::sleep(Duration::from_millis(500));
     let publisher = tx_side.declare_publisher(key).congestion_control(CongestionControl::Block).wait().unwrap();
     let start = Instant::now();
