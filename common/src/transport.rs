@@ -166,6 +166,15 @@ mod tests {
     use super::*;
 
     #[test]
+    fn example_zenoh_configs_parse() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh");
+        for name in ["learner-usrpwd.json5", "actor-usrpwd.json5", "router.json5"] {
+            let ep = Endpoints { config_file: Some(dir.join(name)), ..Default::default() };
+            zenoh_config(&ep).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
+
+    #[test]
     fn run_names_cannot_widen_keys() {
         for bad in ["", "a/b", "*", "a**", "x$y", "has space"] {
             assert!(Keys::new(bad).is_err(), "{bad}");
