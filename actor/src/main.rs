@@ -39,20 +39,8 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| imsm_common::metrics::DEFAULT_LOG_FILTER.parse().expect("filter")),
-        )
-        .with_target(false)
-        .init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    imsm_common::cli::init_logging();
+    imsm_common::cli::exit(run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> Result<()> {

@@ -12,6 +12,7 @@ use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use imsm_common::agent::ActorCritic;
 use imsm_common::env::EpisodeStats;
+use imsm_common::intrinsic::{self, IntrinsicModule, NoIntrinsic};
 use imsm_common::rl::Rollout;
 use imsm_common::train::{Collector, TrainConfig, env_dims};
 use imsm_common::transport::{DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs, actor_seed};
@@ -71,17 +72,7 @@ async fn serve(a: RunArgs) -> Result<()> {
     let patience = Duration::from_secs_f64(a.learner_timeout);
     let max_bytes = DEFAULT_MAX_MESSAGE_BYTES;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    tokio::spawn(async move {
-        let mut term =
-            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-        s.store(true, Ordering::SeqCst);
-    });
+    let stop = imsm_common::cli::stop_on_signals();
 
     let presence = Arc::new(Mutex::new(LearnerPresence { present: false, since: Instant::now() }));
     let p = presence.clone();
@@ -210,6 +201,8 @@ impl Rollouts {
         let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed);
         let sync = cfg.distributed.sync_actors.is_some();
         let mut rollout = Rollout::default();
+        // Scores transitions locally; the no-op until the intrinsic modules land.
+        let mut module: Box<dyn IntrinsicModule> = Box::new(NoIntrinsic);
         let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
         let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent
         let (mut seq, mut steps) = (0u64, 0u64);
@@ -256,6 +249,7 @@ impl Rollouts {
             }
 
             collector.collect(&agent, cfg.rollout_len, &mut rollout);
+            intrinsic::score(module.as_mut(), &mut rollout);
             steps += rollout.steps() as u64;
             recent.extend_from_slice(&rollout.episodes);
             let msg = TrajectoryMsg {

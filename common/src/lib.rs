@@ -6,10 +6,13 @@
 
 pub mod agent;
 pub mod checkpoint;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod dist;
 pub mod env;
 pub mod envs;
 pub mod error;
+pub mod intrinsic;
 pub mod metrics;
 pub mod nn;
 pub mod num;

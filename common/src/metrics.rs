@@ -46,6 +46,8 @@ pub struct UpdateRecord {
     pub rejected: u64,
     /// Rejected messages so far, by reason.
     pub rejected_by_reason: BTreeMap<String, u64>,
+    /// Trajectory messages decoded so far (trained on or rejected), by actor.
+    pub received_by_actor: BTreeMap<String, u64>,
     /// Trajectories trained on so far, by actor.
     pub accepted_by_actor: BTreeMap<String, u64>,
     /// Last reported env steps/s of each actor.

@@ -37,3 +37,19 @@ impl Real for f64 {
         self
     }
 }
+
+/// Central finite differences of `f` at `x` with step 1e-6, for gradient
+/// checks in f64.
+#[cfg(test)]
+pub(crate) fn central_diff(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
+    let eps = 1e-6;
+    (0..x.len())
+        .map(|i| {
+            let mut p = x.to_vec();
+            p[i] += eps;
+            let up = f(&p);
+            p[i] -= 2.0 * eps;
+            (up - f(&p)) / (2.0 * eps)
+        })
+        .collect()
+}

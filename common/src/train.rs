@@ -15,6 +15,7 @@ use crate::agent::{AcCache, ActorCritic, PolicyConfig};
 use crate::dist::Categorical;
 use crate::env::{EpisodeStats, Space, VecEnv};
 use crate::envs::EnvConfig;
+use crate::intrinsic::{self, NoIntrinsic};
 use crate::metrics::UpdateRecord;
 use crate::nn::{Adam, AdamConfig};
 use crate::rl::{LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, vtrace};
@@ -315,6 +316,7 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
     let start = Instant::now();
     while summary.env_steps < cfg.total_steps {
         collector.collect(&learner.agent, cfg.rollout_len, &mut rollout);
+        intrinsic::score(&mut NoIntrinsic, &mut rollout);
         let stats = learner.update(&rollout);
         summary.env_steps += rollout.steps() as u64;
         summary.updates += 1;

@@ -42,12 +42,14 @@ pub struct Ingest {
     pub rejected: BTreeMap<&'static str, u64>,
     /// Per actor, one past the highest sequence number decoded (accepted or not).
     pub acks: BTreeMap<String, u64>,
+    /// Per actor, messages decoded (accepted or not).
+    pub received: BTreeMap<String, u64>,
     last_warning: Option<Instant>,
 }
 
 impl Ingest {
     pub fn new(expect: Expect) -> Self {
-        Self { expect, rejected: BTreeMap::new(), acks: BTreeMap::new(), last_warning: None }
+        Self { expect, rejected: BTreeMap::new(), acks: BTreeMap::new(), received: BTreeMap::new(), last_warning: None }
     }
 
     pub fn total_rejected(&self) -> u64 {
@@ -72,6 +74,7 @@ impl Ingest {
         };
         let ack = self.acks.entry(msg.actor.clone()).or_default();
         *ack = (*ack).max(msg.seq + 1);
+        *self.received.entry(msg.actor.clone()).or_default() += 1;
         let e = &self.expect;
         let r = &msg.rollout;
         if msg.run != e.run || msg.env != e.env {

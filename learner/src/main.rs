@@ -12,7 +12,6 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use tracing_subscriber::EnvFilter;
 
 #[derive(Debug, Parser)]
 #[command(version, about = "IMSM learner: trains sensor-management policies")]
@@ -30,21 +29,8 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| EnvFilter::new(imsm_common::metrics::DEFAULT_LOG_FILTER)),
-        )
-        .with_target(false)
-        .init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            // The whole cause chain on one line, never a backtrace: it is for users.
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    imsm_common::cli::init_logging();
+    imsm_common::cli::exit(run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> Result<()> {

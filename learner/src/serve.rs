@@ -230,18 +230,7 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     let (metrics_tx, metrics_rx) = watch::channel(Arc::new(Vec::new()));
     publish_latest(&session, keys.metrics(), CongestionControl::Drop, Encoding::APPLICATION_JSON, metrics_rx).await?;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    tokio::spawn(async move {
-        let mut term =
-            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-        tracing::info!("signal received: checkpointing and stopping");
-        s.store(true, Ordering::SeqCst);
-    });
+    let stop = imsm_common::cli::stop_on_signals();
 
     let mut local = match a.spawn_actors {
         0 => None,
@@ -492,6 +481,7 @@ impl TrainLoop {
                 rejected: ingest.total_rejected(),
                 rejected_by_reason: ingest.rejected.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
                 accepted_by_actor: accepted.clone(),
+                received_by_actor: ingest.received.clone(),
                 actor_env_steps_per_s: per_actor,
             };
             if core.version.is_multiple_of(self.log_every) {

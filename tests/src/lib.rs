@@ -11,13 +11,17 @@ use std::time::{Duration, Instant};
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 
-/// A binary of the workspace, built by `cargo test --workspace` into the same
-/// target directory as this test executable.
+/// A binary of the workspace, from the same target directory as this test
+/// executable (scripts/test builds them before running the tests).
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
     let path = dir.join(name);
-    assert!(path.exists(), "{} missing: run the tests with `cargo test --workspace`", path.display());
+    assert!(
+        path.exists(),
+        "{} missing: build it first (`cargo build --release --workspace --bins`, as scripts/test does)",
+        path.display()
+    );
     path
 }
 

@@ -108,7 +108,8 @@ fn wrong_credentials_deliver_nothing() {
     std::thread::sleep(Duration::from_secs(3));
     let u = last_update(&m).unwrap();
     assert!(u["accepted_by_actor"].get("evil").is_none(), "a trajectory from the intruder was trained on: {u}");
-    assert_eq!(u["rejected"], 0, "the intruder's messages reached the learner at all: {u}");
+    assert!(u["received_by_actor"].get("evil").is_none(), "the intruder's messages reached the learner: {u}");
+    assert!(u["received_by_actor"]["good"].as_u64().unwrap() > 0);
     assert!(u["version"].as_u64().unwrap() > version, "training stopped");
     evil.close().wait().unwrap();
 }

@@ -83,18 +83,7 @@ pub fn log_softmax_in_place<T: Real>(x: &mut [T]) {
 mod tests {
     use super::*;
 
-    fn fd(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
-        let eps = 1e-6;
-        (0..x.len())
-            .map(|i| {
-                let mut p = x.to_vec();
-                p[i] += eps;
-                let up = f(&p);
-                p[i] -= 2.0 * eps;
-                (up - f(&p)) / (2.0 * eps)
-            })
-            .collect()
-    }
+    use crate::num::central_diff as fd;
 
     #[test]
     fn log_prob_and_entropy_gradients_match_finite_differences() {

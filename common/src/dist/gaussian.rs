@@ -106,18 +106,7 @@ impl<'a, T: Real> DiagGaussian<'a, T> {
 mod tests {
     use super::*;
 
-    fn fd(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
-        let eps = 1e-6;
-        (0..x.len())
-            .map(|i| {
-                let mut p = x.to_vec();
-                p[i] += eps;
-                let up = f(&p);
-                p[i] -= 2.0 * eps;
-                (up - f(&p)) / (2.0 * eps)
-            })
-            .collect()
-    }
+    use crate::num::central_diff as fd;
 
     fn close(a: &[f64], b: &[f64], tol: f64) {
         for (x, y) in a.iter().zip(b) {
