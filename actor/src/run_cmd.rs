@@ -229,9 +229,10 @@ impl Rollouts {
                 self.pull();
                 last_new_weights = Instant::now();
             }
-            // Flow control: stay within `max_in_flight` of the learner's ack. The
-            // wait is bounded, so a lost ack or a restarted learner costs at most a second.
-            self.acked.wait_window(seq, cfg.distributed.max_in_flight, Duration::from_secs(1));
+            // Flow control: stay within `max_in_flight` of the learner's ack. Acks
+            // are hints sent with Drop: the wait is bounded (an ack's round trip is
+            // ~0.2 ms), so a lost ack or a restarted learner costs at most 50 ms.
+            self.acked.wait_window(seq, cfg.distributed.max_in_flight, Duration::from_millis(50));
             if sync && published.is_some_and(|p| p == applied) {
                 // One trajectory per version: wait for the next one.
                 if self.slot.wait_newer(applied.0, applied.1, Duration::from_millis(200)).is_none() {

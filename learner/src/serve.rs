@@ -404,9 +404,13 @@ impl TrainLoop {
             if self.stop.load(Ordering::SeqCst) || done_steps || done_updates || reached_target {
                 break;
             }
-            let sample = match self.trajectories.recv_timeout(Duration::from_millis(50)) {
+            let sample = match self.trajectories.recv_timeout(Duration::from_millis(20)) {
                 Ok(Some(s)) => s,
-                Ok(None) => continue,
+                Ok(None) => {
+                    // Idle: repeat the acks in case one was dropped and an actor is waiting.
+                    self.acks.send_modify(|_| {});
+                    continue;
+                }
                 Err(e) => bail!("trajectory subscriber closed: {e}"),
             };
             let key = sample.key_expr().as_str().to_string();
