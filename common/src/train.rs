@@ -165,6 +165,8 @@ pub struct Collector {
     rng: ChaCha8Rng,
     cache: AcCache<f32>,
     actions: Vec<u32>,
+    /// The same actions as `usize`, reused so an env step allocates nothing.
+    step_actions: Vec<usize>,
     logp: Vec<f32>,
 }
 
@@ -176,6 +178,7 @@ impl Collector {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_ac70),
             cache: AcCache::default(),
             actions: Vec::new(),
+            step_actions: Vec::new(),
             logp: Vec::new(),
         }
     }
@@ -192,8 +195,9 @@ impl Collector {
             agent.act(self.venv.obs(), m, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
             out.actions.extend_from_slice(&self.actions);
             out.behaviour_logp.extend_from_slice(&self.logp);
-            let actions: Vec<usize> = self.actions.iter().map(|&a| a as usize).collect();
-            let s = self.venv.step(&actions);
+            self.step_actions.clear();
+            self.step_actions.extend(self.actions.iter().map(|&a| a as usize));
+            let s = self.venv.step(&self.step_actions);
             out.rewards.extend_from_slice(&s.rewards);
             out.terminated.extend_from_slice(&s.terminated);
             out.truncated.extend_from_slice(&s.truncated);
