@@ -56,7 +56,7 @@ fn random(env: &str, episodes: usize, num_envs: usize, seed: u64) -> Result<()> 
     if num_envs == 0 || episodes == 0 {
         bail!("--num-envs and --episodes must be > 0");
     }
-    let mut venv = VecEnv::new((0..num_envs).map(|_| env.make(seed)).collect(), seed);
+    let mut venv = VecEnv::new(env.make_many(num_envs, seed)?, seed);
     let Space::Discrete(n) = venv.action_space() else { bail!("{} has continuous actions", env.id()) };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut done = Vec::with_capacity(episodes);

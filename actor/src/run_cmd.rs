@@ -198,7 +198,7 @@ impl Rollouts {
         let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
         let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, &cfg.policy, &mut rng);
-        let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed);
+        let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed)?;
         let sync = cfg.distributed.sync_actors.is_some();
         let mut rollout = Rollout::default();
         // Scores transitions locally; the no-op until the intrinsic modules land.

@@ -147,7 +147,7 @@ impl TrainConfig {
 /// Observation and action sizes of an environment, checked for what the
 /// policy supports (flat box observations, discrete actions).
 pub fn env_dims(env: &EnvConfig, seed: u64) -> Result<(usize, usize)> {
-    let probe = env.make(seed);
+    let probe = env.make(seed)?;
     let obs_dim = match probe.observation_space() {
         Space::Box { low, .. } => low.len(),
         Space::Discrete(_) => return Err(Error::config("env", "discrete observations are not supported")),
@@ -171,16 +171,16 @@ pub struct Collector {
 }
 
 impl Collector {
-    pub fn new(env: &EnvConfig, num_envs: usize, seed: u64) -> Self {
-        let envs = (0..num_envs).map(|_| env.make(seed)).collect();
-        Self {
+    pub fn new(env: &EnvConfig, num_envs: usize, seed: u64) -> Result<Self> {
+        let envs = env.make_many(num_envs, seed)?;
+        Ok(Self {
             venv: VecEnv::new(envs, seed),
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_ac70),
             cache: AcCache::default(),
             actions: Vec::new(),
             step_actions: Vec::new(),
             logp: Vec::new(),
-        }
+        })
     }
 
     /// Fills `out` with `len` steps of every environment under `agent`.
@@ -313,7 +313,7 @@ pub fn recent_mean(episodes: &VecDeque<f64>) -> Option<f64> {
 /// update's record and the episodes that finished in its rollout.
 pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[EpisodeStats])) -> Result<TrainSummary> {
     let mut learner = Learner::new(cfg)?;
-    let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed);
+    let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed)?;
     let mut rollout = Rollout::default();
     let mut recent = VecDeque::with_capacity(20);
     let mut summary = TrainSummary { env_steps: 0, updates: 0, episodes: Vec::new(), reached_target_at: None };

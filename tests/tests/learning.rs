@@ -16,7 +16,7 @@ fn cartpole(seed: u64) -> TrainConfig {
 /// Mean return of a uniformly random policy over `episodes` episodes.
 fn random_policy_mean(episodes: usize, seed: u64) -> f64 {
     let env = EnvConfig::Cartpole;
-    let mut venv = VecEnv::new((0..8).map(|_| env.make(seed)).collect(), seed);
+    let mut venv = VecEnv::new(env.make_many(8, seed).unwrap(), seed);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut returns = Vec::new();
     while returns.len() < episodes {

@@ -40,9 +40,14 @@ pub struct Step {
 }
 
 /// A physical model an environment may offer to the intrinsic module: the
-/// measurement map φ(o) and an operator g(z) from a latent physical state to
+/// measurement map φ(o) and an operator g from a latent physical state z to
 /// measurements, with its Jacobian. IMSM's decoder embeds g; see DESIGN.md.
 /// Environments without physics keep the default `None`.
+///
+/// g takes the observation whose measurements it predicts, because the
+/// measurement model depends on the sensors' configuration, which the
+/// observation carries: where the UAV is over a threat field, which PMUs are
+/// placed in a power network.
 pub trait Physics: Send + Sync {
     /// Length of the measurement vector φ.
     fn feature_dim(&self) -> usize;
@@ -50,10 +55,11 @@ pub trait Physics: Send + Sync {
     fn latent_dim(&self) -> usize;
     /// φ(o): the physical measurements carried by an observation.
     fn features(&self, obs: &[f32], phi: &mut [f32]);
-    /// g(z): the measurements that latent state z would produce.
-    fn decode(&self, z: &[f32], phi: &mut [f32]);
-    /// ∂g/∂z as a row-major `feature_dim × latent_dim` matrix.
-    fn jacobian(&self, z: &[f32], jac: &mut [f32]);
+    /// g(z): the measurements that latent state z would produce under the
+    /// sensor configuration of `obs`.
+    fn decode(&self, obs: &[f32], z: &[f32], phi: &mut [f32]);
+    /// ∂g/∂z at z as a row-major `feature_dim × latent_dim` matrix.
+    fn jacobian(&self, obs: &[f32], z: &[f32], jac: &mut [f32]);
 }
 
 /// A single environment. Seeded once by the first `reset(Some(seed))`, as in

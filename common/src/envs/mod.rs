@@ -2,6 +2,7 @@
 
 pub mod cartpole;
 pub mod deep_sea;
+pub mod threat;
 
 use serde::{Deserialize, Serialize};
 
@@ -10,6 +11,7 @@ use crate::{Error, Result};
 
 pub use cartpole::CartPole;
 pub use deep_sea::DeepSea;
+pub use threat::{ThreatConfig, ThreatEnv};
 
 /// Which environment a run uses, as written in a run's TOML `[env]` table.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -23,10 +25,12 @@ pub enum EnvConfig {
         #[serde(default)]
         mapping_seed: Option<u64>,
     },
+    /// A UAV's sensor over an unknown threat field; see [`threat`].
+    Threat(ThreatConfig),
 }
 
 impl EnvConfig {
-    /// Parses a CLI name such as `cartpole` or `deep_sea:20`.
+    /// Parses a CLI name such as `cartpole`, `deep_sea:20` or `threat:30`.
     pub fn parse(s: &str) -> Result<Self> {
         let (name, arg) = s.split_once(':').map_or((s, None), |(n, a)| (n, Some(a)));
         match (name, arg) {
@@ -38,13 +42,25 @@ impl EnvConfig {
                     .map_err(|_| Error::config("env", format!("bad deep_sea size in `{s}`")))?;
                 Ok(EnvConfig::DeepSea { size, mapping_seed: None })
             }
-            _ => Err(Error::Unknown { kind: "environment", name: s.into(), known: "cartpole, deep_sea[:N]".into() }),
+            ("threat", a) => {
+                let size = a
+                    .unwrap_or("30")
+                    .parse()
+                    .map_err(|_| Error::config("env", format!("bad threat grid size in `{s}`")))?;
+                Ok(EnvConfig::Threat(ThreatConfig::with_size(size)))
+            }
+            _ => Err(Error::Unknown {
+                kind: "environment",
+                name: s.into(),
+                known: "cartpole, deep_sea[:N], threat[:N]".into(),
+            }),
         }
     }
 
     pub fn validate(&self) -> Result<()> {
         match self {
             EnvConfig::DeepSea { size, .. } if *size < 2 => Err(Error::config("env.size", "Deep Sea needs size >= 2")),
+            EnvConfig::Threat(t) => t.validate(),
             _ => Ok(()),
         }
     }
@@ -54,17 +70,25 @@ impl EnvConfig {
         match self {
             EnvConfig::Cartpole => "cartpole".into(),
             EnvConfig::DeepSea { size, .. } => format!("deep_sea:{size}"),
+            EnvConfig::Threat(t) => format!("threat:{}", t.size),
         }
     }
 
     /// Builds one instance; `run_seed` fills unset problem seeds, so every
     /// instance of a run sees the same MDP.
-    pub fn make(&self, run_seed: u64) -> Box<dyn Env> {
-        match self {
+    pub fn make(&self, run_seed: u64) -> Result<Box<dyn Env>> {
+        self.validate()?;
+        Ok(match self {
             EnvConfig::Cartpole => Box::new(CartPole::new()),
             EnvConfig::DeepSea { size, mapping_seed } => {
                 Box::new(DeepSea::new(*size, mapping_seed.unwrap_or(run_seed)))
             }
-        }
+            EnvConfig::Threat(t) => Box::new(ThreatEnv::new(t.clone())?),
+        })
+    }
+
+    /// `n` instances, as a vectorised runner takes them.
+    pub fn make_many(&self, n: usize, run_seed: u64) -> Result<Vec<Box<dyn Env>>> {
+        (0..n).map(|_| self.make(run_seed)).collect()
     }
 }

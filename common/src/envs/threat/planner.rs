@@ -1,0 +1,314 @@
+//! Hand-written policies for the threat field: Baseline 1, the model-based
+//! planner, and two references, a lawnmower scan and a random walk.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::belief::expected_gain;
+use super::{MOVES, ThreatEnv};
+use crate::{Error, Result};
+
+/// A policy that reads the environment's state directly.
+pub trait Planner: Send {
+    fn name(&self) -> &'static str;
+    /// Called after every `reset` of the environment.
+    fn reset(&mut self, _env: &ThreatEnv) {}
+    fn act(&mut self, env: &ThreatEnv) -> usize;
+}
+
+/// Builds a planner by name: `baseline1` (alias `greedy`), `lawnmower`, `random_walk`.
+pub fn by_name(name: &str, seed: u64) -> Result<Box<dyn Planner>> {
+    match name {
+        "baseline1" | "greedy" => Ok(Box::new(GreedyInfo::new(3))),
+        "lawnmower" => Ok(Box::new(Lawnmower::default())),
+        "random_walk" | "random" => Ok(Box::new(RandomWalk::new(seed))),
+        _ => Err(Error::Unknown {
+            kind: "planner",
+            name: name.into(),
+            known: "baseline1, lawnmower, random_walk".into(),
+        }),
+    }
+}
+
+/// A uniformly random action each step.
+#[derive(Clone, Debug)]
+pub struct RandomWalk {
+    rng: ChaCha8Rng,
+}
+
+impl RandomWalk {
+    pub fn new(seed: u64) -> Self {
+        Self { rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+}
+
+impl Planner for RandomWalk {
+    fn name(&self) -> &'static str {
+        "random_walk"
+    }
+    fn act(&mut self, env: &ThreatEnv) -> usize {
+        self.rng.random_range(0..env.n_actions())
+    }
+}
+
+/// A boustrophedon scan: horizontal lanes 2r+1 rows apart, so the
+/// footprints of neighbouring lanes just touch, entered from the corner
+/// nearest the start. When the scan ends it starts over.
+#[derive(Clone, Debug, Default)]
+pub struct Lawnmower {
+    waypoints: Vec<(usize, usize)>,
+}
+
+impl Lawnmower {
+    fn plan(&mut self, env: &ThreatEnv) {
+        let n = env.config().size;
+        let r = env.config().footprint_radius;
+        let mut lanes: Vec<usize> = (r..n.saturating_sub(r)).step_by(2 * r + 1).collect();
+        if lanes.last().is_none_or(|&y| y + r < n - 1) {
+            lanes.push(n - 1 - r);
+        }
+        let (x0, y0) = env.position();
+        let mut best: Option<(usize, Vec<(usize, usize)>)> = None;
+        for (bottom_up, right_first) in [(false, false), (false, true), (true, false), (true, true)] {
+            let mut order = lanes.clone();
+            if bottom_up {
+                order.reverse();
+            }
+            let mut wps = Vec::new();
+            for (i, &y) in order.iter().enumerate() {
+                let (a, b) = if (i % 2 == 0) != right_first { (0, n - 1) } else { (n - 1, 0) };
+                wps.push((a, y));
+                wps.push((b, y));
+            }
+            let d = wps[0].0.abs_diff(x0) + wps[0].1.abs_diff(y0);
+            if best.as_ref().is_none_or(|(bd, _)| d < *bd) {
+                best = Some((d, wps));
+            }
+        }
+        let mut wps = best.map(|b| b.1).unwrap_or_default();
+        wps.reverse(); // popped from the back
+        self.waypoints = wps;
+    }
+}
+
+/// The move that brings (x, y) one step closer to (tx, ty), columns first.
+fn toward((x, y): (usize, usize), (tx, ty): (usize, usize)) -> Option<usize> {
+    use std::cmp::Ordering::*;
+    match (tx.cmp(&x), ty.cmp(&y)) {
+        (Greater, _) => Some(3),
+        (Less, _) => Some(2),
+        (Equal, Greater) => Some(1),
+        (Equal, Less) => Some(0),
+        (Equal, Equal) => None,
+    }
+}
+
+impl Planner for Lawnmower {
+    fn name(&self) -> &'static str {
+        "lawnmower"
+    }
+    fn reset(&mut self, env: &ThreatEnv) {
+        self.plan(env);
+    }
+    fn act(&mut self, env: &ThreatEnv) -> usize {
+        loop {
+            let Some(&wp) = self.waypoints.last() else {
+                self.plan(env);
+                continue;
+            };
+            match toward(env.position(), wp) {
+                Some(a) => return a,
+                None => {
+                    self.waypoints.pop();
+                }
+            }
+        }
+    }
+}
+
+/// Baseline 1: the model-based planner of Kreucher, Kastella & Hero. It knows
+/// the sensing model (footprint, gains, noise) and the belief's prior, and
+/// picks the move that starts the `depth`-step path with the greatest
+/// expected Rényi information gain. The expectation is exact: under the
+/// belief's predictive distribution a reading's gain depends only on the
+/// cell's variance ([`expected_gain`]), so the look-ahead is a deterministic
+/// search over variances.
+///
+/// A myopic planner stalls inside a region it has already mapped, where
+/// every short path gains about nothing. When the best path gains less than
+/// 5% of one fresh footprint, it heads for the nearest cell whose std is
+/// still above half the prior's.
+#[derive(Clone, Debug)]
+pub struct GreedyInfo {
+    pub depth: usize,
+    /// The local patch of variances the search updates in place.
+    patch: Vec<f64>,
+}
+
+impl GreedyInfo {
+    pub fn new(depth: usize) -> Self {
+        Self { depth: depth.max(1), patch: Vec::new() }
+    }
+
+    /// The best total expected gain of a path of `depth` moves from (x, y),
+    /// on a patch of side `side` whose (0, 0) is grid cell (ox, oy).
+    fn search(&mut self, env: &ThreatEnv, x: i64, y: i64, depth: usize, o: (i64, i64), side: i64) -> f64 {
+        if depth == 0 {
+            return 0.0;
+        }
+        let (n, alpha, nv) = (env.config().size as i64, env.config().alpha, env.noise_var());
+        let mut best = 0.0_f64;
+        let mut saved: Vec<(usize, f64)> = Vec::with_capacity(env.taps().len());
+        for &(dx, dy) in &MOVES[..env.n_actions()] {
+            let (nx, ny) = ((x + dx as i64).clamp(0, n - 1), (y + dy as i64).clamp(0, n - 1));
+            saved.clear();
+            let mut g = 0.0;
+            for tap in env.taps() {
+                let (cx, cy) = (nx + tap.dx as i64, ny + tap.dy as i64);
+                if cx < 0 || cy < 0 || cx >= n || cy >= n {
+                    continue;
+                }
+                let p = ((cy - o.1) * side + (cx - o.0)) as usize;
+                let v = self.patch[p];
+                g += expected_gain(alpha, v, tap.gain, nv);
+                saved.push((p, v));
+                self.patch[p] = 1.0 / (1.0 / v + tap.gain * tap.gain / nv);
+            }
+            let total = g + self.search(env, nx, ny, depth - 1, o, side);
+            best = best.max(total);
+            for &(p, v) in saved.iter().rev() {
+                self.patch[p] = v;
+            }
+        }
+        best
+    }
+
+    /// Total expected gain of each first move.
+    pub fn scores(&mut self, env: &ThreatEnv) -> Vec<f64> {
+        let cfg = env.config();
+        let n = cfg.size as i64;
+        let (x, y) = env.position();
+        let (x, y) = (x as i64, y as i64);
+        let reach = (self.depth + cfg.footprint_radius) as i64;
+        let side = 2 * reach + 1;
+        let o = (x - reach, y - reach);
+        self.patch.clear();
+        for py in 0..side {
+            for px in 0..side {
+                let (cx, cy) = (o.0 + px, o.1 + py);
+                let inside = cx >= 0 && cy >= 0 && cx < n && cy < n;
+                self.patch.push(if inside { env.belief().var((cy * n + cx) as usize) } else { f64::NAN });
+            }
+        }
+        let mut out = Vec::with_capacity(env.n_actions());
+        for a in 0..env.n_actions() {
+            // The first move is scored by its own gain plus the best continuation.
+            let (dx, dy) = MOVES[a];
+            let (nx, ny) = ((x + dx as i64).clamp(0, n - 1), (y + dy as i64).clamp(0, n - 1));
+            let saved = self.patch.clone();
+            let mut g = 0.0;
+            for tap in env.taps() {
+                let (cx, cy) = (nx + tap.dx as i64, ny + tap.dy as i64);
+                if cx < 0 || cy < 0 || cx >= n || cy >= n {
+                    continue;
+                }
+                let p = ((cy - o.1) * side + (cx - o.0)) as usize;
+                let v = self.patch[p];
+                g += expected_gain(cfg.alpha, v, tap.gain, env.noise_var());
+                self.patch[p] = 1.0 / (1.0 / v + tap.gain * tap.gain / env.noise_var());
+            }
+            out.push(g + self.search(env, nx, ny, self.depth - 1, o, side));
+            self.patch = saved;
+        }
+        out
+    }
+
+    /// The nearest cell whose std exceeds half the prior's, if any.
+    fn frontier(env: &ThreatEnv) -> Option<(usize, usize)> {
+        let n = env.config().size;
+        let b = env.belief();
+        let limit = 0.25 * b.prior_var;
+        let (x, y) = env.position();
+        (0..n * n)
+            .filter(|&c| b.var(c) > limit)
+            .map(|c| (c % n, c / n))
+            .min_by_key(|&(cx, cy)| cx.abs_diff(x).pow(2) + cy.abs_diff(y).pow(2))
+    }
+}
+
+impl Planner for GreedyInfo {
+    fn name(&self) -> &'static str {
+        "baseline1"
+    }
+    fn act(&mut self, env: &ThreatEnv) -> usize {
+        let scores = self.scores(env);
+        let (best_a, best) = scores
+            .iter()
+            .copied()
+            .enumerate()
+            .fold((0, f64::NEG_INFINITY), |b, (a, s)| if s > b.1 { (a, s) } else { b });
+        let cfg = env.config();
+        let fresh: f64 = env
+            .taps()
+            .iter()
+            .map(|t| expected_gain(cfg.alpha, cfg.prior_std * cfg.prior_std, t.gain, env.noise_var()))
+            .sum();
+        if best < 0.05 * fresh
+            && let Some(target) = Self::frontier(env)
+            && let Some(a) = toward(env.position(), target)
+        {
+            return a;
+        }
+        best_a
+    }
+}
+
+/// What a planner achieved over a set of episodes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlannerEval {
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub mean_return: f64,
+    /// Mean D_α(final belief ‖ prior), in nats per cell.
+    pub mean_gain_per_cell: f64,
+    /// Fraction of threats localised, over all episodes.
+    pub localised_rate: f64,
+}
+
+/// Runs `planner` for `episodes` episodes; episode i is seeded `seed + i`.
+pub fn evaluate(
+    cfg: &super::ThreatConfig,
+    planner: &mut dyn Planner,
+    episodes: usize,
+    seed: u64,
+) -> Result<PlannerEval> {
+    use crate::env::Env;
+    let mut env = ThreatEnv::new(cfg.clone())?;
+    let mut obs = vec![0.0; env.layout().len()];
+    let cells = (cfg.size * cfg.size) as f64;
+    let (mut wins, mut ret, mut gain, mut found, mut total) = (0usize, 0.0, 0.0, 0usize, 0usize);
+    for i in 0..episodes {
+        env.reset(Some(seed + i as u64), &mut obs);
+        planner.reset(&env);
+        loop {
+            let a = planner.act(&env);
+            let s = env.step(a, &mut obs);
+            ret += s.reward as f64;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        wins += env.success() as usize;
+        gain += env.episode_gain() / cells;
+        found += env.localised().iter().filter(|&&l| l).count();
+        total += env.localised().len();
+    }
+    let k = episodes.max(1) as f64;
+    Ok(PlannerEval {
+        episodes,
+        success_rate: wins as f64 / k,
+        mean_return: ret / k,
+        mean_gain_per_cell: gain / k,
+        localised_rate: found as f64 / total.max(1) as f64,
+    })
+}

@@ -1,0 +1,225 @@
+use super::*;
+use crate::envs::EnvConfig;
+use crate::train::TrainConfig;
+
+fn episode(env: &mut ThreatEnv, planner: &mut dyn Planner, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(seed), &mut obs);
+    planner.reset(env);
+    let (mut rewards, mut all_obs) = (Vec::new(), obs.clone());
+    loop {
+        let a = planner.act(env);
+        let s = env.step(a, &mut obs);
+        rewards.push(s.reward);
+        all_obs.extend_from_slice(&obs);
+        if s.terminated {
+            return (rewards, all_obs);
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_field_readings_and_rewards() {
+    let cfg = ThreatConfig { reward: RewardMode::Dense, outlier_prob: 0.05, ..ThreatConfig::default() };
+    let run = |seed| {
+        let mut env = ThreatEnv::new(cfg.clone()).unwrap();
+        let (r, o) = episode(&mut env, &mut RandomWalk::new(3), seed);
+        (env.field().to_vec(), env.threats().to_vec(), r, o)
+    };
+    let (a, b, c) = (run(11), run(11), run(12));
+    assert_eq!(a, b);
+    assert_ne!(a.0, c.0);
+    assert_ne!(a.3, c.3);
+    // Episodes after the first continue the env's RNG: a new field each time.
+    let mut env = ThreatEnv::new(cfg).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(1), &mut obs);
+    let first = env.field().to_vec();
+    env.reset(None, &mut obs);
+    assert_ne!(first, env.field());
+}
+
+#[test]
+fn baseline1_beats_the_random_walk_by_a_clear_margin() {
+    let cfg = ThreatConfig::with_size(30);
+    let b1 = planner::evaluate(&cfg, &mut GreedyInfo::new(3), 30, 1000).unwrap();
+    let rw = planner::evaluate(&cfg, &mut RandomWalk::new(5), 30, 1000).unwrap();
+    assert!(b1.success_rate >= rw.success_rate + 0.3, "baseline 1 {b1:?} vs random walk {rw:?}");
+    assert!(b1.mean_gain_per_cell > 2.0 * rw.mean_gain_per_cell, "{b1:?} vs {rw:?}");
+}
+
+#[test]
+fn lawnmower_localises_a_single_gaussian_threat_given_full_coverage() {
+    let cfg = ThreatConfig {
+        threats: 1,
+        mix: ThreatMix { point: 0.0, line: 0.0, gaussian: 1.0 },
+        horizon: 0.3, // 270 steps; the scan needs about 230
+        ..ThreatConfig::default()
+    };
+    let e = planner::evaluate(&cfg, &mut Lawnmower::default(), 10, 50).unwrap();
+    assert_eq!(e.success_rate, 1.0, "{e:?}");
+    // With too little time for the scan, it fails on some.
+    let short = ThreatConfig { horizon: 0.05, ..cfg };
+    let e = planner::evaluate(&short, &mut Lawnmower::default(), 10, 50).unwrap();
+    assert!(e.success_rate < 1.0, "{e:?}");
+}
+
+#[test]
+fn lawnmower_covers_every_cell() {
+    let cfg = ThreatConfig { horizon: 0.3, ..ThreatConfig::default() };
+    let mut env = ThreatEnv::new(cfg).unwrap();
+    episode(&mut env, &mut Lawnmower::default(), 4);
+    let b = env.belief();
+    assert!((0..b.len()).all(|c| b.var(c) < 0.5 * b.prior_var));
+}
+
+#[test]
+fn sparse_reward_pays_the_episode_gain_only_at_a_successful_end() {
+    let cfg = ThreatConfig { horizon: 0.3, ..ThreatConfig::default() };
+    let mut env = ThreatEnv::new(cfg.clone()).unwrap();
+    let (mut paid, mut unpaid) = (0, 0);
+    for seed in 0..8 {
+        let (r, _) = episode(&mut env, &mut Lawnmower::default(), seed);
+        assert_eq!(r.len(), cfg.max_steps());
+        assert!(r[..r.len() - 1].iter().all(|&x| x == 0.0));
+        let last = *r.last().unwrap() as f64;
+        if env.success() {
+            assert!((last - env.episode_gain() / 900.0).abs() < 1e-6 && last > 0.0);
+            paid += 1;
+        } else {
+            assert_eq!(last, 0.0);
+            unpaid += 1;
+        }
+    }
+    assert!(paid > 0, "no success in 8 lawnmower episodes ({unpaid} failures)");
+}
+
+#[test]
+fn dense_reward_is_the_per_step_information_gain() {
+    let cfg = ThreatConfig { reward: RewardMode::Dense, ..ThreatConfig::default() };
+    let mut env = ThreatEnv::new(cfg).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(2), &mut obs);
+    let (mut sum, mut revisit) = (0.0, f64::INFINITY);
+    for t in 0..40 {
+        // Right then left: the second pass reads known cells and gains less.
+        let s = env.step(if t < 20 { 3 } else { 2 }, &mut obs);
+        assert!((s.reward as f64 - env.step_gain() / 900.0).abs() < 1e-9);
+        assert!(s.reward > 0.0);
+        sum += env.step_gain();
+        if t >= 22 {
+            revisit = revisit.min(env.step_gain());
+        }
+    }
+    assert!(revisit < sum / 40.0);
+}
+
+#[test]
+fn physics_operator_reproduces_noise_free_readings_and_its_jacobian() {
+    let cfg = ThreatConfig { noise_std: 1e-9, ..ThreatConfig::default() };
+    let mut env = ThreatEnv::new(cfg.clone()).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(8), &mut obs);
+    let phys = ThreatPhysics::new(&cfg);
+    let m = phys.feature_dim();
+    assert_eq!(m, 13);
+    // Walk into a corner so that part of the footprint is off the grid.
+    for a in [0, 2].into_iter().cycle().take(60).chain([1, 3, 3]) {
+        env.step(a, &mut obs);
+        let (x, y) = env.position();
+        assert_eq!(phys.position(&obs), (x, y));
+        // z: the true intensity under each footprint cell (0 off the grid).
+        let z: Vec<f32> =
+            env.taps().iter().map(|t| sensor::cell(30, x, y, t).map_or(0.0, |c| env.field()[c])).collect();
+        let (mut phi, mut g) = (vec![0.0; m], vec![0.0; m]);
+        phys.features(&obs, &mut phi);
+        phys.decode(&obs, &z, &mut g);
+        for j in 0..m {
+            assert!((phi[j] - g[j]).abs() < 1e-6, "tap {j} at ({x}, {y}): {} vs {}", phi[j], g[j]);
+        }
+        // The Jacobian against central differences of g.
+        let mut jac = vec![0.0; m * m];
+        phys.jacobian(&obs, &z, &mut jac);
+        for k in 0..m {
+            let (mut zp, mut zm) = (z.clone(), z.clone());
+            zp[k] += 1e-2;
+            zm[k] -= 1e-2;
+            let (mut gp, mut gm) = (vec![0.0; m], vec![0.0; m]);
+            phys.decode(&obs, &zp, &mut gp);
+            phys.decode(&obs, &zm, &mut gm);
+            for j in 0..m {
+                assert!(((gp[j] - gm[j]) / 2e-2 - jac[j * m + k]).abs() < 1e-4);
+            }
+        }
+    }
+    assert_eq!(env.position(), (2, 1));
+    assert!(env.physics().is_some());
+}
+
+#[test]
+fn observation_has_a_fixed_size_and_says_what_it_should() {
+    let mut lens = Vec::new();
+    for n in [30, 100] {
+        let cfg = ThreatConfig::with_size(n);
+        let mut env = ThreatEnv::new(cfg.clone()).unwrap();
+        let l = env.layout();
+        lens.push(l.len());
+        let mut obs = vec![f32::NAN; l.len()];
+        env.reset(Some(1), &mut obs);
+        assert!(obs.iter().all(|v| v.is_finite()));
+        assert_eq!(obs[l.time_left()], 1.0);
+        let before: f32 = obs[l.coarse_map()].iter().sum();
+        for _ in 0..10 {
+            env.step(3, &mut obs);
+        }
+        let (x, y) = env.position();
+        let centre = l.window * l.window / 2;
+        let c = y * n + x;
+        assert_eq!(obs[l.mean()][centre], env.belief().mean(c) as f32);
+        assert_eq!(obs[l.std()][centre], env.belief().var(c).sqrt() as f32);
+        assert_eq!(&obs[l.readings()], env.readings());
+        assert!(obs[l.coarse_map()].iter().sum::<f32>() < before);
+        assert!((obs[l.time_left()] - (1.0 - 10.0 / cfg.max_steps() as f32)).abs() < 1e-6);
+    }
+    assert_eq!(lens[0], lens[1]);
+    assert_eq!(lens[0], 2 * 49 + 13 + 2 + 36 + 1);
+}
+
+#[test]
+fn malformed_configs_name_the_field() {
+    let field_of = |cfg: ThreatConfig| match cfg.validate() {
+        Err(crate::Error::Config { field, reason }) => (field, reason),
+        other => panic!("expected a config error, got {other:?}"),
+    };
+    let d = ThreatConfig::default();
+    let (f, r) = field_of(ThreatConfig { size: 4, footprint_radius: 2, ..d.clone() });
+    assert_eq!(f, "env.size");
+    assert!(r.contains("footprint"), "{r}");
+    assert_eq!(field_of(ThreatConfig { threats: 0, ..d.clone() }).0, "env.threats");
+    assert!(ThreatConfig { threats: 0, reward: RewardMode::Dense, ..d.clone() }.validate().is_ok());
+    for alpha in [0.0, -0.5, f64::NAN, f64::INFINITY] {
+        assert_eq!(field_of(ThreatConfig { alpha, ..d.clone() }).0, "env.alpha");
+    }
+    assert_eq!(field_of(ThreatConfig { noise_std: 0.0, ..d.clone() }).0, "env.noise_std");
+    assert_eq!(field_of(ThreatConfig { window: 4, ..d.clone() }).0, "env.window");
+    assert_eq!(field_of(ThreatConfig { outlier_scale: [3.0, 2.0], ..d.clone() }).0, "env.outlier_scale");
+
+    // Through a run's TOML: values, unknown keys and the env table.
+    let parse = |s: &str| {
+        toml::from_str::<TrainConfig>(s).map_err(|e| e.to_string()).and_then(|c| {
+            c.validate().map_err(|e| e.to_string())?;
+            Ok(c)
+        })
+    };
+    let ok = parse("[env]\nname = \"threat\"\nsize = 40\nalpha = 0.7\n").unwrap();
+    assert_eq!(ok.env, EnvConfig::Threat(ThreatConfig { size: 40, alpha: 0.7, ..d }));
+    let e = parse("[env]\nname = \"threat\"\nalpha = 0.0\n").unwrap_err();
+    assert!(e.contains("env.alpha"), "{e}");
+    let e = parse("[env]\nname = \"threat\"\nsise = 40\n").unwrap_err();
+    assert!(e.contains("sise"), "{e}");
+    let e = parse("[env]\nname = \"threat\"\nreward = \"sometimes\"\n").unwrap_err();
+    assert!(e.contains("sometimes") || e.contains("reward"), "{e}");
+    assert!(EnvConfig::parse("threat:x").is_err());
+    assert_eq!(EnvConfig::parse("threat:40").unwrap().id(), "threat:40");
+    assert!(EnvConfig::Threat(ThreatConfig { size: 3, ..ThreatConfig::default() }).make(0).is_err());
+}
