@@ -8,10 +8,12 @@ use tracing_subscriber::EnvFilter;
 
 use crate::metrics::DEFAULT_LOG_FILTER;
 
-/// Console logging, filtered by `RUST_LOG` (default [`DEFAULT_LOG_FILTER`]).
+/// Console logging to stderr, filtered by `RUST_LOG` (default
+/// [`DEFAULT_LOG_FILTER`]); stdout is kept for machine-readable output.
 pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(DEFAULT_LOG_FILTER)))
+        .with_writer(std::io::stderr)
         .with_target(false)
         .init();
 }

@@ -12,7 +12,7 @@ pub struct ConfigArgs {
     /// Run configuration (TOML); flags below override its fields.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Environment: `cartpole` or `deep_sea:N`.
+    /// Environment: `cartpole`, `deep_sea:N` or `threat:N`.
     #[arg(long)]
     pub env: Option<String>,
     #[arg(long)]

@@ -1,11 +1,14 @@
-//! `learner`: trains a policy. For now the single-process trainer; the
-//! distributed learner over Zenoh builds on the same `imsm_common::train`.
+//! `learner`: trains a policy, in one process (`train`) or as the
+//! distributed learner over Zenoh (`run`), both on `imsm_common::train`;
+//! and evaluates or draws policies on the threat field (`eval`, `render`).
 
 mod config_args;
 mod ingest;
 mod membership;
+mod render;
 mod serve;
 mod spawn;
+mod threat_cmd;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -26,6 +29,10 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Distributed learner: trajectories in over Zenoh, weights out.
     Run(Box<serve::RunArgs>),
+    /// Threat field: success rate of a planner or a trained policy over seeded episodes.
+    Eval(threat_cmd::EvalArgs),
+    /// Threat field: draw one episode (true field, belief, path) as a PNG.
+    Render(threat_cmd::RenderArgs),
 }
 
 fn main() -> ExitCode {
@@ -37,5 +44,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => train_cmd::run(args),
         Command::Run(args) => serve::run(*args),
+        Command::Eval(args) => threat_cmd::eval(args),
+        Command::Render(args) => threat_cmd::render(args),
     }
 }

@@ -89,3 +89,67 @@ fn example_configs_load() {
     }
     assert!(n >= 2, "expected the example configs in {}", dir.display());
 }
+
+fn json_line(out: &Output) -> serde_json::Value {
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
+}
+
+#[test]
+fn eval_reports_planner_success_rates_as_json() {
+    let b1 = json_line(&learner(&["eval", "--policy", "baseline1", "--episodes", "20", "--seed", "7"]));
+    let rw = json_line(&learner(&["eval", "--policy", "random_walk", "--episodes", "20", "--seed", "7"]));
+    assert_eq!(b1["size"], 30);
+    assert_eq!(b1["episodes"], 20);
+    let (b, r) = (b1["success_rate"].as_f64().unwrap(), rw["success_rate"].as_f64().unwrap());
+    assert!(b > r + 0.3, "baseline 1 {b} vs random walk {r}");
+    let out = learner(&["eval", "--policy", "oracle"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("baseline1, lawnmower, random_walk"));
+}
+
+#[test]
+fn render_writes_a_png_of_three_panels() {
+    let dir = scratch("render");
+    let png = dir.join("ep.png");
+    let v = json_line(&learner(&[
+        "render",
+        "--env",
+        "threat:40",
+        "--policy",
+        "lawnmower",
+        "--seed",
+        "2",
+        "--out",
+        png.to_str().unwrap(),
+    ]));
+    assert_eq!(v["steps"], 400, "T = 0.25 · 40²");
+    assert_eq!(v["localised"].as_array().unwrap().len(), 3);
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    let (w, h) =
+        (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()));
+    // Three 40-cell panels of 12 px per cell with 12 px padding.
+    assert_eq!((w, h), (3 * 480 + 4 * 12, 480 + 2 * 12));
+}
+
+#[test]
+fn malformed_threat_configs_fail_with_the_file_and_field() {
+    let dir = scratch("bad-threat");
+    for (body, field) in [
+        ("[env]\nname = \"threat\"\nalpha = -1.0\n", "env.alpha"),
+        ("[env]\nname = \"threat\"\nsize = 3\nfootprint_radius = 2\n", "env.size"),
+        ("[env]\nname = \"threat\"\nthreats = 0\n", "env.threats"),
+        ("[env]\nname = \"threat\"\nfootprint = 2\n", "footprint"),
+    ] {
+        let file = dir.join("bad.toml");
+        std::fs::write(&file, body).unwrap();
+        for cmd in ["eval", "train"] {
+            let out = learner(&[cmd, "--config", file.to_str().unwrap()]);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{cmd} accepted {body:?}");
+            assert!(err.contains(field) && err.contains("bad.toml"), "{cmd} on {body:?}: {err}");
+            assert!(!err.contains("panicked"), "{err}");
+        }
+    }
+}

@@ -42,12 +42,21 @@ impl Threat {
         self.amplitude * (-e).exp()
     }
 
-    /// Distance from (x, y) to the threat: to its centre, or to the segment
-    /// for a line. This is the distance the success test uses.
+    /// Distance from (x, y) to the threat's core, which the success test
+    /// uses: to the centre of a point, to the segment of a line, and to the
+    /// 1-σ ellipse of a Gaussian (0 inside it), measured along the ray from
+    /// its centre. An extended threat is found anywhere in its core.
     pub fn distance(&self, x: f64, y: f64) -> f64 {
         match &self.shape {
-            Shape::Point { at } | Shape::Gaussian { mean: at, .. } => dist2(x - at[0], y - at[1]).sqrt(),
+            Shape::Point { at } => dist2(x - at[0], y - at[1]).sqrt(),
             Shape::Line { a, b } => seg_dist2([x, y], *a, *b).sqrt(),
+            Shape::Gaussian { mean, inv_cov: [p, q, s] } => {
+                let (dx, dy) = (x - mean[0], y - mean[1]);
+                let mahalanobis = (p * dx * dx + 2.0 * q * dx * dy + s * dy * dy).sqrt();
+                // The ray meets the ellipse at Euclidean distance d / m.
+                let d = dist2(dx, dy).sqrt();
+                if mahalanobis > 1.0 { d * (1.0 - 1.0 / mahalanobis) } else { 0.0 }
+            }
         }
     }
 
@@ -157,6 +166,10 @@ mod tests {
         };
         let e = (-0.5_f64).exp();
         assert!((g.intensity(7.0, 5.0) - e).abs() < 1e-12 && (g.intensity(5.0, 6.0) - e).abs() < 1e-12);
+        // Its core is the 1-σ ellipse: (7, 5) and (5, 6) lie on it, (8, 5) is 1 cell out.
+        assert_eq!(g.distance(6.0, 5.0), 0.0);
+        assert!(g.distance(7.0, 5.0).abs() < 1e-12 && g.distance(5.0, 6.0).abs() < 1e-12);
+        assert!((g.distance(8.0, 5.0) - 1.0).abs() < 1e-12 && (g.distance(5.0, 8.0) - 2.0).abs() < 1e-12);
     }
 
     #[test]

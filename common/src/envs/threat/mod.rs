@@ -9,12 +9,14 @@
 //! paid per step (dense). Rewards are in nats per cell: the gain divided by N².
 //!
 //! **Success.** Threat k is localised when, among the cells within
-//! `success_radius + 2` of it (of its centre; of its segment for a line), the
-//! cell ĉ with the largest lower confidence bound μ − κσ of the belief lies
-//! within `success_radius` of the threat, and that bound reaches
-//! `success_fraction` × the threat's own peak intensity on the grid. So the
-//! belief must both point at the right place and be sure of it. Where two
-//! threats overlap, the stronger one can hide the weaker.
+//! `success_radius + 2` of its core, the cell ĉ with the largest lower
+//! confidence bound μ − κσ of the belief lies within `success_radius` of the
+//! core, and that bound reaches `success_fraction` × the threat's own peak
+//! intensity on the grid. The core is the centre of a point threat, the
+//! segment of a line, and the 1-σ ellipse of a Gaussian
+//! ([`Threat::distance`]). So the belief must both point at the right place
+//! and be sure of it. Where two threats overlap, the stronger can hide the
+//! weaker. Success is decided at the end of the episode.
 //!
 //! **Observation** (fixed size for any N; see [`ObsLayout`]): a k×k window of
 //! belief mean and std/σ₀ around the UAV (0 off the grid), the last readings
@@ -310,7 +312,8 @@ impl ThreatEnv {
         gain
     }
 
-    fn write_obs(&self, obs: &mut [f32]) {
+    /// Writes the current observation into `obs` (what the last step returned).
+    pub fn write_obs(&self, obs: &mut [f32]) {
         let l = self.physics.layout;
         let (n, k) = (self.cfg.size as i64, l.window as i64);
         let half = k / 2;
@@ -372,10 +375,16 @@ impl ThreatEnv {
     }
 }
 
-/// The corners of the box around a threat's centre or segment.
+/// The corners of the box around a threat's core.
 fn bbox(t: &Threat) -> ([f64; 2], [f64; 2]) {
     match &t.shape {
-        Shape::Point { at } | Shape::Gaussian { mean: at, .. } => (*at, *at),
+        Shape::Point { at } => (*at, *at),
+        Shape::Gaussian { mean: m, inv_cov: [p, q, s] } => {
+            // The 1-σ ellipse spans ±√Σxx and ±√Σyy, with Σ = (Σ⁻¹)⁻¹.
+            let det = p * s - q * q;
+            let (hx, hy) = ((s / det).sqrt(), (p / det).sqrt());
+            ([m[0] - hx, m[1] - hy], [m[0] + hx, m[1] + hy])
+        }
         Shape::Line { a, b } => ([a[0].min(b[0]), a[1].min(b[1])], [a[0].max(b[0]), a[1].max(b[1])]),
     }
 }

@@ -1,0 +1,87 @@
+//! The threat field through the trainer and through the real actor and
+//! learner processes.
+
+use std::time::Duration;
+
+use imsm_common::checkpoint;
+use imsm_common::envs::EnvConfig;
+use imsm_common::envs::threat::{RandomWalk, RewardMode, ThreatConfig, planner};
+use imsm_common::train::{TrainConfig, train};
+use imsm_tests::{Proc, endpoint, free_port, scratch};
+
+/// A 12×12 field with two threats and the dense reward: small enough to
+/// learn in about a second.
+fn small_dense() -> ThreatConfig {
+    ThreatConfig { size: 12, threats: 2, reward: RewardMode::Dense, ..ThreatConfig::default() }
+}
+
+#[test]
+fn a2c_learns_the_dense_threat_field_and_beats_the_random_walk() {
+    let env = small_dense();
+    let random = planner::evaluate(&env, &mut RandomWalk::new(9), 400, 5000).unwrap();
+    for seed in [1, 2] {
+        let cfg =
+            TrainConfig { seed, env: EnvConfig::Threat(env.clone()), total_steps: 300_000, ..TrainConfig::default() };
+        let s = train(&cfg, |_, _| {}).unwrap();
+        let last: Vec<_> = s.episodes.iter().rev().take(400).collect();
+        let ret = last.iter().map(|e| e.ret).sum::<f64>() / last.len() as f64;
+        let success = last.iter().filter(|e| e.success).count() as f64 / last.len() as f64;
+        assert!(ret > 1.8 * random.mean_return, "seed {seed}: return {ret} vs random walk {}", random.mean_return);
+        assert!(
+            success > random.success_rate + 0.15,
+            "seed {seed}: success {success} vs random walk {}",
+            random.success_rate
+        );
+    }
+}
+
+#[test]
+fn the_actor_and_learner_train_on_the_threat_field_and_render_draws_the_result() {
+    let dir = scratch("threat-dist");
+    let cfg = dir.join("threat.toml");
+    std::fs::write(&cfg, "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\nreward = \"dense\"\n").unwrap();
+    let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
+    let ep = endpoint(free_port());
+    let mut l = Proc::spawn(
+        &dir,
+        "learner",
+        "learner",
+        &[
+            "run",
+            "--run",
+            "threat",
+            "--listen",
+            &ep,
+            "--config",
+            cfg.to_str().unwrap(),
+            "--spawn-actors",
+            "1",
+            "--sync",
+            "--max-updates",
+            "30",
+            "--metrics",
+            m.to_str().unwrap(),
+            "--checkpoint-dir",
+            ck.to_str().unwrap(),
+        ],
+    );
+    let status = l.wait_timeout(Duration::from_secs(90)).expect("learner did not finish within 90 s");
+    assert!(status.success(), "learner failed");
+    let ckpt = checkpoint::load(&ck).unwrap();
+    assert_eq!(ckpt.version, 30);
+    assert!(ckpt.config_toml.contains("threat"));
+    let episodes = imsm_tests::jsonl(&m).into_iter().filter(|v| v["kind"] == "episode").count();
+    assert!(episodes > 0, "the learner saw no finished threat episodes");
+
+    // The trained policy, drawn and evaluated from its checkpoint.
+    let png = dir.join("trained.png");
+    let mut r = Proc::spawn(
+        &dir,
+        "render",
+        "learner",
+        &["render", "--checkpoint", ck.to_str().unwrap(), "--seed", "3", "--out", png.to_str().unwrap()],
+    );
+    assert!(r.wait_timeout(Duration::from_secs(30)).expect("render finished").success());
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    assert!(r.log().contains("\"policy\":\"checkpoint\""), "{}", r.log());
+}
