@@ -31,6 +31,8 @@ pub struct UpdateRecord {
     pub grad_norm: f64,
     /// Mean return of the last (up to) 20 finished episodes.
     pub mean_return_20: Option<f64>,
+    /// Fraction of those episodes that met the environment's goal.
+    pub success_rate_20: Option<f64>,
     pub episodes: u64,
     /// Seconds since the run (this process) started.
     pub time_s: f64,
@@ -111,7 +113,8 @@ pub fn trace_update(r: &UpdateRecord) {
         value_loss = format_args!("{:.4}", r.value_loss),
         entropy = format_args!("{:.4}", r.entropy),
         grad_norm = format_args!("{:.3}", r.grad_norm),
-        mean_return_20 = r.mean_return_20.map(|v| format!("{v:.1}")).unwrap_or_default(),
+        mean_return_20 = r.mean_return_20.map(|v| format!("{v:.3}")).unwrap_or_default(),
+        success_rate_20 = r.success_rate_20.map(|v| format!("{v:.2}")).unwrap_or_default(),
         episodes = r.episodes,
         actors = r.actors_alive,
         lag_max = r.lag_max,

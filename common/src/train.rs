@@ -304,9 +304,31 @@ pub struct TrainSummary {
     pub reached_target_at: Option<u64>,
 }
 
-/// Mean return of the last `k` episodes.
-pub fn recent_mean(episodes: &VecDeque<f64>) -> Option<f64> {
-    (!episodes.is_empty()).then(|| episodes.iter().sum::<f64>() / episodes.len() as f64)
+/// The last 20 finished episodes, for the running means in the metrics.
+#[derive(Clone, Debug, Default)]
+pub struct RecentEpisodes(VecDeque<(f64, bool)>);
+
+impl RecentEpisodes {
+    pub const LEN: usize = 20;
+
+    pub fn push(&mut self, e: &EpisodeStats) {
+        if self.0.len() == Self::LEN {
+            self.0.pop_front();
+        }
+        self.0.push_back((e.ret, e.success));
+    }
+
+    pub fn is_full(&self) -> bool {
+        self.0.len() == Self::LEN
+    }
+
+    pub fn mean_return(&self) -> Option<f64> {
+        (!self.0.is_empty()).then(|| self.0.iter().map(|e| e.0).sum::<f64>() / self.0.len() as f64)
+    }
+
+    pub fn success_rate(&self) -> Option<f64> {
+        (!self.0.is_empty()).then(|| self.0.iter().filter(|e| e.1).count() as f64 / self.0.len() as f64)
+    }
 }
 
 /// Single-process training: collect, update, repeat. `on_update` sees each
@@ -315,7 +337,7 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
     let mut learner = Learner::new(cfg)?;
     let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed)?;
     let mut rollout = Rollout::default();
-    let mut recent = VecDeque::with_capacity(20);
+    let mut recent = RecentEpisodes::default();
     let mut summary = TrainSummary { env_steps: 0, updates: 0, episodes: Vec::new(), reached_target_at: None };
     let start = Instant::now();
     while summary.env_steps < cfg.total_steps {
@@ -324,14 +346,9 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
         let stats = learner.update(&rollout);
         summary.env_steps += rollout.steps() as u64;
         summary.updates += 1;
-        for e in &rollout.episodes {
-            if recent.len() == 20 {
-                recent.pop_front();
-            }
-            recent.push_back(e.ret);
-        }
+        rollout.episodes.iter().for_each(|e| recent.push(e));
         summary.episodes.extend_from_slice(&rollout.episodes);
-        let mean = recent_mean(&recent);
+        let mean = recent.mean_return();
         let secs = start.elapsed().as_secs_f64().max(1e-9);
         let rec = UpdateRecord {
             version: summary.updates,
@@ -344,13 +361,14 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
             entropy: stats.loss.entropy,
             grad_norm: stats.grad_norm,
             mean_return_20: mean,
+            success_rate_20: recent.success_rate(),
             episodes: summary.episodes.len() as u64,
             time_s: secs,
             ..UpdateRecord::default()
         };
         on_update(&rec, &rollout.episodes);
         if let (Some(target), Some(mean)) = (cfg.target_return, mean)
-            && recent.len() == 20
+            && recent.is_full()
             && mean >= target
         {
             summary.reached_target_at = Some(summary.env_steps);

@@ -9,7 +9,7 @@
 //!
 //! Training runs on a plain thread; the tokio workers only move bytes.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -20,7 +20,7 @@ use clap::Args;
 use imsm_common::checkpoint::{self, Checkpoint};
 use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
 use imsm_common::rl::Rollout;
-use imsm_common::train::{Learner, TrainConfig, env_dims, recent_mean};
+use imsm_common::train::{Learner, RecentEpisodes, TrainConfig, env_dims};
 use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs};
 use imsm_common::wire::{AcksMsg, RunConfigMsg, TrajectoryMsg, WeightsMsg, encode};
 use rand::{Rng, SeedableRng};
@@ -393,7 +393,7 @@ impl TrainLoop {
         let sync = cfg.distributed.sync_actors;
         // Async: trajectories in arrival order. Sync: one per actor, by id.
         let mut pending: Vec<(String, TrajectoryMsg, u64)> = Vec::new();
-        let mut recent = VecDeque::with_capacity(20);
+        let mut recent = RecentEpisodes::default();
         let (start, start_updates, start_steps) = (Instant::now(), core.version, core.env_steps);
         let mut episodes = 0u64;
         let mut accepted: BTreeMap<String, u64> = BTreeMap::new();
@@ -451,12 +451,7 @@ impl TrainLoop {
                 core.checkpoint(&self.dir)?;
             }
 
-            for e in &rollout.episodes {
-                if recent.len() == 20 {
-                    recent.pop_front();
-                }
-                recent.push_back(e.ret);
-            }
+            rollout.episodes.iter().for_each(|e| recent.push(e));
             episodes += rollout.episodes.len() as u64;
             let lags: Vec<u64> = batch.iter().map(|(.., l)| *l).collect();
             let secs = start.elapsed().as_secs_f64().max(1e-9);
@@ -474,7 +469,8 @@ impl TrainLoop {
                 value_loss: stats.loss.value,
                 entropy: stats.loss.entropy,
                 grad_norm: stats.grad_norm,
-                mean_return_20: recent_mean(&recent),
+                mean_return_20: recent.mean_return(),
+                success_rate_20: recent.success_rate(),
                 episodes,
                 time_s: secs,
                 actors_alive: alive,
@@ -506,7 +502,7 @@ impl TrainLoop {
                 w.flush()?;
             }
             if let (Some(target), Some(mean)) = (cfg.target_return, rec.mean_return_20) {
-                reached_target = recent.len() == 20 && mean >= target;
+                reached_target = recent.is_full() && mean >= target;
                 if reached_target {
                     tracing::info!(version = core.version, env_steps = core.env_steps, mean, "target return reached");
                 }

@@ -223,3 +223,31 @@ fn malformed_configs_name_the_field() {
     assert_eq!(EnvConfig::parse("threat:40").unwrap().id(), "threat:40");
     assert!(EnvConfig::Threat(ThreatConfig { size: 3, ..ThreatConfig::default() }).make(0).is_err());
 }
+
+#[test]
+fn outliers_appear_at_the_configured_rate() {
+    // Fraction of readings more than 4σ from h·f. Without outliers that is
+    // 2Φ(−4) ≈ 6e-5. With prob p the noise is scaled by m ~ U[5, 10], and
+    // then exceeds 4σ with probability E_m[2Φ(−4/m)] ≈ 0.56.
+    let tail = |p: f64| {
+        let cfg = ThreatConfig { outlier_prob: p, ..ThreatConfig::default() };
+        let mut env = ThreatEnv::new(cfg).unwrap();
+        let mut obs = vec![0.0; env.layout().len()];
+        env.reset(Some(6), &mut obs);
+        let (mut far, mut all) = (0usize, 0usize);
+        for t in 0..20_000 {
+            env.move_and_read([0, 1, 2, 3][(t * 7 + t / 3) % 4]);
+            let (x, y) = env.position();
+            for (tap, r) in env.taps().iter().zip(env.readings()) {
+                if let Some(c) = sensor::cell(30, x, y, tap) {
+                    all += 1;
+                    far += ((*r as f64 - tap.gain * env.field()[c] as f64).abs() > 0.8) as usize;
+                }
+            }
+        }
+        far as f64 / all as f64
+    };
+    let (clean, dirty) = (tail(0.0), tail(0.1));
+    assert!(clean < 0.001, "{clean}");
+    assert!((0.045..0.067).contains(&dirty), "{dirty}");
+}
