@@ -12,7 +12,7 @@ use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use imsm_common::agent::ActorCritic;
 use imsm_common::env::EpisodeStats;
-use imsm_common::intrinsic::{self, IntrinsicModule, NoIntrinsic};
+use imsm_common::intrinsic::{self, IntrinsicModule};
 use imsm_common::rl::Rollout;
 use imsm_common::train::{Collector, TrainConfig, env_dims};
 use imsm_common::transport::{DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs, actor_seed};
@@ -201,8 +201,10 @@ impl Rollouts {
         let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed)?;
         let sync = cfg.distributed.sync_actors.is_some();
         let mut rollout = Rollout::default();
-        // Scores transitions locally; the no-op until the intrinsic modules land.
-        let mut module: Box<dyn IntrinsicModule> = Box::new(NoIntrinsic);
+        // Scores transitions locally with this actor's copy of the module,
+        // whose weights arrive with the policy's.
+        let mut module: Box<dyn IntrinsicModule> =
+            intrinsic::build(&cfg.intrinsic, &cfg.env, obs_dim, n_actions, cfg.seed)?;
         let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
         let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent
         let (mut seq, mut steps) = (0u64, 0u64);
@@ -242,6 +244,7 @@ impl Rollouts {
             if let Some(w) = self.slot.latest().filter(|w| (w.learner, w.version) != applied) {
                 let blob = w.blobs.get("policy").context("weights without a `policy` blob")?;
                 agent.load_blob(blob).context("weights do not fit this run's policy")?;
+                module.load_blobs(&w.blobs).context("weights do not fit this run's intrinsic module")?;
                 applied = (w.learner, w.version);
                 last_new_weights = Instant::now();
             }

@@ -33,6 +33,11 @@ pub struct UpdateRecord {
     pub mean_return_20: Option<f64>,
     /// Fraction of those episodes that met the environment's goal.
     pub success_rate_20: Option<f64>,
+    /// Mean raw intrinsic and extrinsic reward per step of the batch.
+    pub intrinsic_mean: f64,
+    pub extrinsic_mean: f64,
+    /// The intrinsic module's main loss (0 without a module).
+    pub intrinsic_loss: f64,
     pub episodes: u64,
     /// Seconds since the run (this process) started.
     pub time_s: f64,

@@ -15,7 +15,7 @@ use crate::agent::{AcCache, ActorCritic, PolicyConfig};
 use crate::dist::Categorical;
 use crate::env::{EpisodeStats, Space, VecEnv};
 use crate::envs::EnvConfig;
-use crate::intrinsic::{self, NoIntrinsic};
+use crate::intrinsic::{self, IntrinsicConfig, IntrinsicModule, RewardNormaliser};
 use crate::metrics::UpdateRecord;
 use crate::nn::{Adam, AdamConfig};
 use crate::rl::{LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, vtrace};
@@ -37,6 +37,8 @@ pub struct TrainConfig {
     pub loss: LossConfig,
     pub adam: AdamConfig,
     pub policy: PolicyConfig,
+    /// The intrinsic reward and how it is mixed with the extrinsic one.
+    pub intrinsic: IntrinsicConfig,
     /// Stop early once the mean return of the last 20 episodes reaches this.
     pub target_return: Option<f64>,
     /// Actor–learner settings; the single-process trainer ignores them.
@@ -118,6 +120,7 @@ impl Default for TrainConfig {
             loss: LossConfig::default(),
             adam: AdamConfig { lr: 1e-3, max_grad_norm: Some(0.5), ..AdamConfig::default() },
             policy: PolicyConfig::default(),
+            intrinsic: IntrinsicConfig::default(),
             target_return: None,
             distributed: DistributedConfig::default(),
         }
@@ -140,6 +143,13 @@ impl TrainConfig {
         self.loss.validate()?;
         self.adam.validate()?;
         self.policy.validate()?;
+        self.intrinsic.validate()?;
+        if self.intrinsic.method == intrinsic::Method::Imsm && self.env.physics().is_none() {
+            return Err(Error::config(
+                "intrinsic.method",
+                format!("imsm needs an environment with physics; `{}` has none", self.env.id()),
+            ));
+        }
         self.distributed.validate()
     }
 }
@@ -213,15 +223,20 @@ impl Collector {
 }
 
 /// What one update did.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct UpdateStats {
     pub loss: LossStats,
     pub grad_norm: f64,
     /// Mean importance ratio π/μ over the batch (1 when on-policy).
     pub mean_rho: f64,
+    /// Mean raw J_i and J_e per step of the batch.
+    pub intrinsic_mean: f64,
+    pub extrinsic_mean: f64,
+    /// The intrinsic module's own losses.
+    pub intrinsic_losses: Vec<(&'static str, f64)>,
 }
 
-/// The policy, its optimiser and the update rule.
+/// The policy, its optimiser, the intrinsic module and the update rule.
 #[derive(Debug)]
 pub struct Learner {
     pub agent: ActorCritic,
@@ -229,8 +244,18 @@ pub struct Learner {
     pub gamma: f32,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
+    /// The intrinsic module the learner trains; actors score with copies.
+    pub module: Box<dyn IntrinsicModule>,
+    pub normaliser: RewardNormaliser,
+    pub mix: IntrinsicConfig,
     cache: AcCache<f32>,
     aux: AcCache<f32>,
+}
+
+impl std::fmt::Debug for Box<dyn IntrinsicModule> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "IntrinsicModule({})", self.name())
+    }
 }
 
 impl Learner {
@@ -240,12 +265,16 @@ impl Learner {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let agent = ActorCritic::new(obs_dim, n_actions, &cfg.policy, &mut rng);
         let adam = Adam::new(cfg.adam.clone(), agent.params.len());
+        let module = intrinsic::build(&cfg.intrinsic, &cfg.env, obs_dim, n_actions, cfg.seed)?;
         Ok(Self {
             agent,
             adam,
             gamma: cfg.gamma as f32,
             vtrace: cfg.vtrace.clone(),
             loss: cfg.loss.clone(),
+            module,
+            normaliser: RewardNormaliser::new(cfg.intrinsic.gamma),
+            mix: cfg.intrinsic.clone(),
             cache: AcCache::default(),
             aux: AcCache::default(),
         })
@@ -256,9 +285,17 @@ impl Learner {
         let (n, m, a) = (r.steps(), r.num_envs, self.agent.n_actions);
         let gamma = self.gamma;
 
-        // Rewards and discounts. A time-limit cut ends the trace but is paid
-        // the discounted value of the state it cut off.
-        let mut rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| e + i).collect();
+        // Rewards: c1·J_e + c2·J_i, with J_i scaled by the running std of its
+        // discounted return. Discounts: a time-limit cut ends the trace but is
+        // paid the discounted value of the state it cut off.
+        let done: Vec<bool> = r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| d || t).collect();
+        let mut scale = 1.0;
+        if self.mix.method != intrinsic::Method::None && self.mix.normalise {
+            self.normaliser.observe(&r.intrinsic, &done, m);
+            scale = self.normaliser.scale();
+        }
+        let (c1, c2) = (self.mix.c1 as f32, (self.mix.c2 * scale) as f32);
+        let mut rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| c1 * e + c2 * i).collect();
         let discounts: Vec<f32> =
             r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
         if !r.truncated_obs.is_empty() {
@@ -290,7 +327,13 @@ impl Learner {
         let p = &mut self.agent.params;
         let s = self.adam.step(&mut p.values, &p.grads);
         let mean_rho = log_rhos.iter().map(|l| (*l as f64).exp()).sum::<f64>() / n as f64;
-        UpdateStats { loss, grad_norm: s.grad_norm, mean_rho }
+        let mut intrinsic_losses = Vec::new();
+        for _ in 0..self.mix.epochs {
+            intrinsic_losses = self.module.update(r);
+        }
+        let intrinsic_mean = r.intrinsic.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let extrinsic_mean = r.rewards.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        UpdateStats { loss, grad_norm: s.grad_norm, mean_rho, intrinsic_mean, extrinsic_mean, intrinsic_losses }
     }
 }
 
@@ -342,7 +385,8 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
     let start = Instant::now();
     while summary.env_steps < cfg.total_steps {
         collector.collect(&learner.agent, cfg.rollout_len, &mut rollout);
-        intrinsic::score(&mut NoIntrinsic, &mut rollout);
+        // One process: the learner's module scores, as an actor's copy would.
+        intrinsic::score(learner.module.as_mut(), &mut rollout);
         let stats = learner.update(&rollout);
         summary.env_steps += rollout.steps() as u64;
         summary.updates += 1;
@@ -362,6 +406,9 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
             grad_norm: stats.grad_norm,
             mean_return_20: mean,
             success_rate_20: recent.success_rate(),
+            intrinsic_mean: stats.intrinsic_mean,
+            extrinsic_mean: stats.extrinsic_mean,
+            intrinsic_loss: stats.intrinsic_losses.first().map_or(0.0, |l| l.1),
             episodes: summary.episodes.len() as u64,
             time_s: secs,
             ..UpdateRecord::default()

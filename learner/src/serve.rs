@@ -97,6 +97,7 @@ impl Core {
         let mut core = Self::new(cfg)?;
         let blob = ck.blobs.get("policy").context("checkpoint has no `policy` blob")?;
         core.learner.agent.load_blob(blob)?;
+        core.learner.module.load_blobs(&ck.blobs).context("the checkpoint's intrinsic module")?;
         core.learner.adam = ck.optimisers.get("policy").context("checkpoint has no `policy` optimiser")?.clone();
         core.version = ck.version;
         core.env_steps = ck.env_steps;
@@ -109,7 +110,11 @@ impl Core {
             run: self.cfg.distributed.run.clone(),
             learner: self.id,
             version: self.version,
-            blobs: BTreeMap::from([("policy".to_string(), self.learner.agent.to_blob())]),
+            blobs: {
+                let mut b = self.learner.module.blobs();
+                b.insert("policy".to_string(), self.learner.agent.to_blob());
+                b
+            },
         }
     }
 
@@ -471,6 +476,9 @@ impl TrainLoop {
                 grad_norm: stats.grad_norm,
                 mean_return_20: recent.mean_return(),
                 success_rate_20: recent.success_rate(),
+                intrinsic_mean: stats.intrinsic_mean,
+                extrinsic_mean: stats.extrinsic_mean,
+                intrinsic_loss: stats.intrinsic_losses.first().map_or(0.0, |l| l.1),
                 episodes,
                 time_s: secs,
                 actors_alive: alive,

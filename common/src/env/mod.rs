@@ -56,10 +56,24 @@ pub trait Physics: Send + Sync {
     /// φ(o): the physical measurements carried by an observation.
     fn features(&self, obs: &[f32], phi: &mut [f32]);
     /// g(z): the measurements that latent state z would produce under the
-    /// sensor configuration of `obs`.
-    fn decode(&self, obs: &[f32], z: &[f32], phi: &mut [f32]);
+    /// sensor configuration of `obs`. In f64, so that gradient checks of
+    /// the models built on it are exact to f64 precision.
+    fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]);
     /// ∂g/∂z at z as a row-major `feature_dim × latent_dim` matrix.
-    fn jacobian(&self, obs: &[f32], z: &[f32], jac: &mut [f32]);
+    fn jacobian(&self, obs: &[f32], z: &[f64], jac: &mut [f64]);
+    /// The vector–Jacobian product (∂g/∂z)ᵀ·r, which backprop needs. The
+    /// default forms the Jacobian; sparse models override it.
+    fn vjp(&self, obs: &[f32], z: &[f64], r: &[f64], dz: &mut [f64]) {
+        let (f, d) = (self.feature_dim(), self.latent_dim());
+        let mut jac = vec![0.0; f * d];
+        self.jacobian(obs, z, &mut jac);
+        dz.fill(0.0);
+        for (row, &rj) in jac.chunks_exact(d).zip(r) {
+            for (o, &j) in dz.iter_mut().zip(row) {
+                *o += j * rj;
+            }
+        }
+    }
 }
 
 /// A single environment. Seeded once by the first `reset(Some(seed))`, as in

@@ -9,7 +9,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Env, Space, Step};
+use crate::env::{Env, Physics, Space, Step};
 
 pub const UNSCALED_MOVE_COST: f32 = 0.01;
 
@@ -107,6 +107,39 @@ impl Env for DeepSea {
 
     fn success(&self) -> bool {
         self.found_treasure
+    }
+}
+
+/// Deep Sea's physics for IMSM: the latent state is the agent's one-hot
+/// position, and under the known dynamics the observation *is* that
+/// position, so φ(o) = o and g is the identity.
+#[derive(Clone, Copy, Debug)]
+pub struct DeepSeaPhysics {
+    pub size: usize,
+}
+
+impl Physics for DeepSeaPhysics {
+    fn feature_dim(&self) -> usize {
+        self.size * self.size
+    }
+    fn latent_dim(&self) -> usize {
+        self.size * self.size
+    }
+    fn features(&self, obs: &[f32], phi: &mut [f32]) {
+        phi.copy_from_slice(obs);
+    }
+    fn decode(&self, _obs: &[f32], z: &[f64], phi: &mut [f64]) {
+        phi.copy_from_slice(z);
+    }
+    fn jacobian(&self, _obs: &[f32], _z: &[f64], jac: &mut [f64]) {
+        let n = self.feature_dim();
+        jac.fill(0.0);
+        for i in 0..n {
+            jac[i * n + i] = 1.0;
+        }
+    }
+    fn vjp(&self, _obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
+        dz.copy_from_slice(r);
     }
 }
 

@@ -6,7 +6,7 @@ pub mod threat;
 
 use serde::{Deserialize, Serialize};
 
-use crate::env::Env;
+use crate::env::{Env, Physics};
 use crate::{Error, Result};
 
 pub use cartpole::CartPole;
@@ -85,6 +85,15 @@ impl EnvConfig {
             }
             EnvConfig::Threat(t) => Box::new(ThreatEnv::new(t.clone())?),
         })
+    }
+
+    /// The environment's physical model, for IMSM's decoder, if it has one.
+    pub fn physics(&self) -> Option<Box<dyn Physics>> {
+        match self {
+            EnvConfig::Cartpole => None,
+            EnvConfig::DeepSea { size, .. } => Some(Box::new(deep_sea::DeepSeaPhysics { size: *size })),
+            EnvConfig::Threat(t) => Some(Box::new(threat::ThreatPhysics::new(t))),
+        }
     }
 
     /// `n` instances, as a vectorised runner takes them.

@@ -53,7 +53,7 @@ pub struct Adam<T> {
     v: Vec<T>,
 }
 
-impl<T: Real + Serialize> Adam<T> {
+impl<T: Real> Adam<T> {
     pub fn new(config: AdamConfig, len: usize) -> Self {
         Self { config, step: 0, m: vec![T::zero(); len], v: vec![T::zero(); len] }
     }

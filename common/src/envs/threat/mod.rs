@@ -111,9 +111,9 @@ impl ThreatPhysics {
     }
 
     /// The gain hⱼ of each footprint cell seen from `obs`'s position; 0 off the grid.
-    fn gains(&self, obs: &[f32]) -> impl Iterator<Item = f32> + '_ {
+    fn gains(&self, obs: &[f32]) -> impl Iterator<Item = f64> + '_ {
         let (x, y) = self.position(obs);
-        self.taps.iter().map(move |t| if sensor::cell(self.n, x, y, t).is_some() { t.gain as f32 } else { 0.0 })
+        self.taps.iter().map(move |t| if sensor::cell(self.n, x, y, t).is_some() { t.gain } else { 0.0 })
     }
 }
 
@@ -130,17 +130,23 @@ impl Physics for ThreatPhysics {
         phi.copy_from_slice(&obs[self.layout.readings()]);
     }
 
-    fn decode(&self, obs: &[f32], z: &[f32], phi: &mut [f32]) {
+    fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]) {
         for ((p, h), z) in phi.iter_mut().zip(self.gains(obs)).zip(z) {
             *p = h * z;
         }
     }
 
-    fn jacobian(&self, obs: &[f32], _z: &[f32], jac: &mut [f32]) {
+    fn jacobian(&self, obs: &[f32], _z: &[f64], jac: &mut [f64]) {
         let m = self.taps.len();
         jac.fill(0.0);
         for (j, h) in self.gains(obs).enumerate() {
             jac[j * m + j] = h;
+        }
+    }
+
+    fn vjp(&self, obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
+        for ((d, h), r) in dz.iter_mut().zip(self.gains(obs)).zip(r) {
+            *d = h * r;
         }
     }
 }

@@ -129,27 +129,34 @@ fn physics_operator_reproduces_noise_free_readings_and_its_jacobian() {
         let (x, y) = env.position();
         assert_eq!(phys.position(&obs), (x, y));
         // z: the true intensity under each footprint cell (0 off the grid).
-        let z: Vec<f32> =
-            env.taps().iter().map(|t| sensor::cell(30, x, y, t).map_or(0.0, |c| env.field()[c])).collect();
+        let z: Vec<f64> =
+            env.taps().iter().map(|t| sensor::cell(30, x, y, t).map_or(0.0, |c| env.field()[c] as f64)).collect();
         let (mut phi, mut g) = (vec![0.0; m], vec![0.0; m]);
         phys.features(&obs, &mut phi);
         phys.decode(&obs, &z, &mut g);
         for j in 0..m {
-            assert!((phi[j] - g[j]).abs() < 1e-6, "tap {j} at ({x}, {y}): {} vs {}", phi[j], g[j]);
+            assert!((phi[j] as f64 - g[j]).abs() < 1e-6, "tap {j} at ({x}, {y}): {} vs {}", phi[j], g[j]);
         }
-        // The Jacobian against central differences of g.
+        // The Jacobian against central differences of g, and the VJP against Jᵀr.
         let mut jac = vec![0.0; m * m];
         phys.jacobian(&obs, &z, &mut jac);
         for k in 0..m {
             let (mut zp, mut zm) = (z.clone(), z.clone());
-            zp[k] += 1e-2;
-            zm[k] -= 1e-2;
+            zp[k] += 1e-6;
+            zm[k] -= 1e-6;
             let (mut gp, mut gm) = (vec![0.0; m], vec![0.0; m]);
             phys.decode(&obs, &zp, &mut gp);
             phys.decode(&obs, &zm, &mut gm);
             for j in 0..m {
-                assert!(((gp[j] - gm[j]) / 2e-2 - jac[j * m + k]).abs() < 1e-4);
+                assert!(((gp[j] - gm[j]) / 2e-6 - jac[j * m + k]).abs() < 1e-8);
             }
+        }
+        let r: Vec<f64> = (0..m).map(|j| j as f64 - 6.0).collect();
+        let mut dz = vec![0.0; m];
+        phys.vjp(&obs, &z, &r, &mut dz);
+        for k in 0..m {
+            let jtr: f64 = (0..m).map(|j| jac[j * m + k] * r[j]).sum();
+            assert!((dz[k] - jtr).abs() < 1e-12);
         }
     }
     assert_eq!(env.position(), (2, 1));

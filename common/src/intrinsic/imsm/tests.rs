@@ -1,0 +1,124 @@
+use super::*;
+use crate::envs::deep_sea::DeepSeaPhysics;
+use crate::envs::threat::{ThreatConfig, ThreatPhysics};
+use crate::num::central_diff;
+use rand::Rng;
+
+fn small_threat() -> ThreatConfig {
+    ThreatConfig { size: 5, footprint_radius: 1, window: 1, coarse: 1, ..ThreatConfig::default() }
+}
+
+fn cfg() -> IntrinsicConfig {
+    IntrinsicConfig { hidden: vec![6], latent_dim: 3, sigma_phi: 0.5, recon_weight: 0.7, ..IntrinsicConfig::default() }
+}
+
+/// Random transitions whose observations carry a valid threat position.
+fn transitions(obs_dim: usize, n: usize, n_actions: usize, seed: u64) -> Transitions<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut obs = |_| -> Vec<f64> { (0..obs_dim).map(|_| rng.random_range(0.0..1.0)).collect() };
+    let o: Vec<f64> = (0..n).flat_map(&mut obs).collect();
+    let next: Vec<f64> = (0..n).flat_map(&mut obs).collect();
+    let actions = (0..n).map(|i| (i % n_actions) as u32).collect();
+    Transitions { obs_dim, obs: o, actions, next, index: (0..n).collect() }
+}
+
+fn check_gradient(make: impl Fn() -> Imsm<f64>, tr: &Transitions<f64>) {
+    let mut m = make();
+    let eps: Vec<f64> = {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        (0..tr.len() * m.latent_dim()).map(|_| StandardNormal.sample(&mut rng)).collect()
+    };
+    m.loss_and_grad(tr, &eps);
+    let analytic = m.params.grads.clone();
+    let num = central_diff(
+        |p| {
+            let mut m = make();
+            m.params.values.copy_from_slice(p);
+            m.loss_and_grad(tr, &eps).loss
+        },
+        &m.params.values,
+    );
+    for (i, (n, a)) in num.iter().zip(&analytic).enumerate() {
+        assert!((n - a).abs() < 1e-6 * (1.0 + n.abs()), "param {i} of {}: numeric {n} vs analytic {a}", num.len());
+    }
+}
+
+#[test]
+fn elbo_gradient_with_the_physics_decoder_matches_finite_differences() {
+    let t = small_threat();
+    let phys = ThreatPhysics::new(&t);
+    let obs_dim = 2 + 5 + 2 + 1 + 1;
+    let tr = transitions(obs_dim, 7, 4, 1);
+    check_gradient(|| Imsm::<f64>::new(&cfg(), Decoder::Physics(Box::new(phys.clone())), obs_dim, 4, 9), &tr);
+}
+
+#[test]
+fn elbo_gradient_with_the_learned_decoder_matches_finite_differences() {
+    let tr = transitions(5, 6, 3, 2);
+    check_gradient(|| Imsm::<f64>::new(&cfg(), Decoder::Learned { latent_dim: 3 }, 5, 3, 9), &tr);
+}
+
+#[test]
+fn surprise_is_zero_when_the_posterior_equals_the_prior() {
+    let mut m = Imsm::<f64>::new(&cfg(), Decoder::Physics(Box::new(DeepSeaPhysics { size: 2 })), 4, 2, 0);
+    let tr = transitions(4, 5, 2, 3);
+    assert!(m.surprise(&tr).iter().all(|&s| s > 0.0), "random heads differ");
+    // Zero both output layers: both heads then say N(0, 1) whatever the input.
+    for name in ["prior", "posterior"] {
+        let last = m
+            .params
+            .layout()
+            .tensors()
+            .iter()
+            .filter(|t| t.name.starts_with(name))
+            .map(|t| t.range())
+            .collect::<Vec<_>>();
+        for r in last.iter().rev().take(2) {
+            m.params.values[r.clone()].fill(0.0);
+        }
+    }
+    assert!(m.surprise(&tr).iter().all(|&s| s == 0.0));
+}
+
+/// Deep Sea's known dynamics: from one-hot cell (row, col), action "right"
+/// leads to (row+1, col+1). After training on those transitions, a
+/// transition to the cell the dynamics predict is less surprising than one
+/// to a cell that contradicts them.
+#[test]
+fn a_contradicting_next_state_is_more_surprising_than_a_confirming_one() {
+    let n = 4;
+    let onehot = |r: usize, c: usize| -> Vec<f32> {
+        let mut v = vec![0.0; n * n];
+        v[r * n + c] = 1.0;
+        v
+    };
+    let cfg = IntrinsicConfig {
+        hidden: vec![32],
+        adam: crate::nn::AdamConfig { lr: 3e-3, ..Default::default() },
+        ..Default::default()
+    };
+    let mut m = Imsm::<f32>::new(&cfg, Decoder::Physics(Box::new(DeepSeaPhysics { size: n })), n * n, 2, 0);
+    let seen = [(0, 0), (1, 1), (2, 2), (0, 1), (1, 2)];
+    let batch = |next: &dyn Fn(usize, usize) -> (usize, usize)| {
+        let mut tr = Transitions::<f32> { obs_dim: n * n, ..Default::default() };
+        for &(r, c) in &seen {
+            let (nr, nc) = next(r, c);
+            tr.obs.extend(onehot(r, c));
+            tr.next.extend(onehot(nr, nc));
+            tr.actions.push(1);
+            tr.index.push(tr.index.len());
+        }
+        tr
+    };
+    let confirm = batch(&|r, c| (r + 1, c + 1));
+    let contradict = batch(&|r, c| (r + 1, c.saturating_sub(1)));
+    for _ in 0..1500 {
+        let eps = m.noise(confirm.len());
+        m.loss_and_grad(&confirm, &eps);
+        m.adam.step(&mut m.params.values, &m.params.grads);
+    }
+    let (a, b) = (m.surprise(&confirm), m.surprise(&contradict));
+    for (k, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert!(*b > 3.0 * a, "transition {k}: contradicting {b} vs confirming {a}");
+    }
+}

@@ -1,0 +1,229 @@
+//! Intrinsic rewards, computed where the data is collected (on the actor)
+//! and carried in the trajectory, so every actor scores its own transitions
+//! with its copy of the module; the learner trains the module.
+//!
+//! One module per method: [`imsm`] (physical surprise, and its LBS ablation
+//! with a learned decoder), [`rnd`]. They share [`Transitions`], the
+//! reward normaliser and the config.
+
+pub mod imsm;
+mod norm;
+pub mod rnd;
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::envs::EnvConfig;
+use crate::nn::AdamConfig;
+use crate::rl::Rollout;
+use crate::wire::Blob;
+use crate::{Error, Result};
+pub use norm::{RewardNormaliser, RunningMeanStd};
+
+/// Which intrinsic reward a run uses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    #[default]
+    None,
+    /// Physical surprise: KL[q(z'|o,a,o') ‖ p(z'|o,a)] with the env's physics as decoder.
+    Imsm,
+    /// The same with a learned MLP decoder of the next observation: no physics.
+    Lbs,
+    /// Random network distillation.
+    Rnd,
+}
+
+/// The `[intrinsic]` table of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IntrinsicConfig {
+    pub method: Method,
+    /// The policy maximises c1·J_e + c2·J_i.
+    pub c1: f64,
+    pub c2: f64,
+    /// Hidden widths of the module's networks.
+    pub hidden: Vec<usize>,
+    pub adam: AdamConfig,
+    /// Gradient steps of the module per batch.
+    pub epochs: usize,
+    /// Divide J_i by a running std of its discounted return (RND, LBS).
+    pub normalise: bool,
+    /// Discount of that return.
+    pub gamma: f64,
+    /// IMSM/LBS: std of the likelihood p(φ'|z') = N(g(z'), σ_φ²).
+    pub sigma_phi: f64,
+    /// IMSM/LBS: weight of the reconstruction term in the negative ELBO.
+    pub recon_weight: f64,
+    /// LBS: size of the latent state (IMSM takes the physics' own).
+    pub latent_dim: usize,
+    /// RND: output size of the target and predictor networks.
+    pub rnd_dim: usize,
+}
+
+impl Default for IntrinsicConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::None,
+            c1: 1.0,
+            c2: 0.1,
+            hidden: vec![64, 64],
+            adam: AdamConfig { lr: 5e-4, max_grad_norm: Some(1.0), ..AdamConfig::default() },
+            epochs: 1,
+            normalise: true,
+            gamma: 0.99,
+            sigma_phi: 0.1,
+            recon_weight: 1.0,
+            latent_dim: 16,
+            rnd_dim: 32,
+        }
+    }
+}
+
+impl IntrinsicConfig {
+    pub fn validate(&self) -> Result<()> {
+        let f = |field: &str, reason: &str| Err(Error::config(format!("intrinsic.{field}"), reason));
+        for (v, name) in [(self.c1, "c1"), (self.c2, "c2")] {
+            if !(0.0..=1.0).contains(&v) {
+                return f(name, "must be in [0, 1]");
+            }
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return f("hidden", "needs at least one layer, all widths > 0");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return f("gamma", "must be in [0, 1]");
+        }
+        if !(self.sigma_phi > 0.0 && self.sigma_phi.is_finite()) {
+            return f("sigma_phi", "must be finite and > 0");
+        }
+        if !(self.recon_weight >= 0.0 && self.recon_weight.is_finite()) {
+            return f("recon_weight", "must be finite and >= 0");
+        }
+        if self.epochs == 0 {
+            return f("epochs", "must be > 0");
+        }
+        if self.latent_dim == 0 || self.rnd_dim == 0 {
+            return f("latent_dim", "latent_dim and rnd_dim must be > 0");
+        }
+        self.adam.validate().map_err(|e| match e {
+            Error::Config { field, reason } => Error::config(format!("intrinsic.{field}"), reason),
+            e => e,
+        })
+    }
+}
+
+/// A source of intrinsic reward for transitions (o, a, o').
+pub trait IntrinsicModule: Send {
+    /// The name used in configs and as the prefix of the module's blobs.
+    fn name(&self) -> &'static str;
+    /// Actor side: one raw intrinsic reward per transition of `rollout`
+    /// (time-major) into `out`, with no gradients. Transitions that end an
+    /// episode get 0: their o' was replaced by the reset observation.
+    fn rewards(&mut self, rollout: &Rollout, out: &mut [f32]);
+    /// Learner side: one gradient step on a rollout; returns named losses.
+    fn update(&mut self, _rollout: &Rollout) -> Vec<(&'static str, f64)> {
+        Vec::new()
+    }
+    /// The module's parameters and statistics as named blobs: what the
+    /// weights message and checkpoints carry.
+    fn blobs(&self) -> BTreeMap<String, Blob> {
+        BTreeMap::new()
+    }
+    /// Loads what [`Self::blobs`] produced.
+    fn load_blobs(&mut self, _blobs: &BTreeMap<String, Blob>) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// No intrinsic reward.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NoIntrinsic;
+
+impl IntrinsicModule for NoIntrinsic {
+    fn name(&self) -> &'static str {
+        "none"
+    }
+
+    fn rewards(&mut self, _rollout: &Rollout, out: &mut [f32]) {
+        out.fill(0.0);
+    }
+}
+
+/// Builds the module a config names for an environment.
+pub fn build(
+    cfg: &IntrinsicConfig,
+    env: &EnvConfig,
+    obs_dim: usize,
+    n_actions: usize,
+    seed: u64,
+) -> Result<Box<dyn IntrinsicModule>> {
+    cfg.validate()?;
+    Ok(match cfg.method {
+        Method::None => Box::new(NoIntrinsic),
+        Method::Rnd => Box::new(rnd::Rnd::<f32>::new(cfg, obs_dim, seed)),
+        Method::Lbs => {
+            Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::learned(cfg, obs_dim), obs_dim, n_actions, seed))
+        }
+        Method::Imsm => {
+            let physics = env.physics().ok_or_else(|| {
+                Error::config(
+                    "intrinsic.method",
+                    format!("imsm needs an environment with physics; `{}` has none", env.id()),
+                )
+            })?;
+            Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::Physics(physics), obs_dim, n_actions, seed))
+        }
+    })
+}
+
+/// Fills `rollout.intrinsic` from `module`.
+pub fn score(module: &mut dyn IntrinsicModule, rollout: &mut Rollout) {
+    let mut out = std::mem::take(&mut rollout.intrinsic);
+    out.resize(rollout.steps(), 0.0);
+    module.rewards(rollout, &mut out);
+    rollout.intrinsic = out;
+}
+
+/// The transitions (o, a, o') of a rollout that stay inside an episode,
+/// with their time-major index.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Transitions<T> {
+    pub obs_dim: usize,
+    pub obs: Vec<T>,
+    pub actions: Vec<u32>,
+    pub next: Vec<T>,
+    pub index: Vec<usize>,
+}
+
+impl<T: crate::num::Real> Transitions<T> {
+    pub fn from_rollout(r: &Rollout) -> Self {
+        let (m, d) = (r.num_envs, r.obs_dim);
+        let mut tr = Transitions { obs_dim: d, ..Self::default() };
+        for k in 0..r.steps() {
+            if r.terminated[k] || r.truncated[k] {
+                continue;
+            }
+            let next = if k + m < r.steps() {
+                &r.obs[(k + m) * d..(k + m + 1) * d]
+            } else {
+                let i = k % m;
+                &r.bootstrap_obs[i * d..(i + 1) * d]
+            };
+            tr.obs.extend(r.obs[k * d..(k + 1) * d].iter().map(|&v| T::c(v as f64)));
+            tr.next.extend(next.iter().map(|&v| T::c(v as f64)));
+            tr.actions.push(r.actions[k]);
+            tr.index.push(k);
+        }
+        tr
+    }
+
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+}
