@@ -3,9 +3,10 @@
 //! with its copy of the module; the learner trains the module.
 //!
 //! One module per method: [`imsm`] (physical surprise, and its LBS ablation
-//! with a learned decoder), [`rnd`]. They share [`Transitions`], the
+//! with a learned decoder), [`icm`], [`rnd`]. They share [`Transitions`], the
 //! reward normaliser and the config.
 
+pub mod icm;
 pub mod imsm;
 mod norm;
 pub mod rnd;
@@ -33,6 +34,8 @@ pub enum Method {
     Lbs,
     /// Random network distillation.
     Rnd,
+    /// The intrinsic curiosity module: forward-model error in inverse-model features.
+    Icm,
 }
 
 /// The `[intrinsic]` table of a run.
@@ -60,6 +63,10 @@ pub struct IntrinsicConfig {
     pub latent_dim: usize,
     /// RND: output size of the target and predictor networks.
     pub rnd_dim: usize,
+    /// ICM: feature size, forward-loss weight β and reward scale η.
+    pub icm_feature_dim: usize,
+    pub icm_beta: f64,
+    pub icm_eta: f64,
 }
 
 impl Default for IntrinsicConfig {
@@ -77,6 +84,9 @@ impl Default for IntrinsicConfig {
             recon_weight: 1.0,
             latent_dim: 16,
             rnd_dim: 32,
+            icm_feature_dim: 32,
+            icm_beta: 0.2,
+            icm_eta: 1.0,
         }
     }
 }
@@ -104,8 +114,14 @@ impl IntrinsicConfig {
         if self.epochs == 0 {
             return f("epochs", "must be > 0");
         }
-        if self.latent_dim == 0 || self.rnd_dim == 0 {
-            return f("latent_dim", "latent_dim and rnd_dim must be > 0");
+        if self.latent_dim == 0 || self.rnd_dim == 0 || self.icm_feature_dim == 0 {
+            return f("latent_dim", "latent_dim, rnd_dim and icm_feature_dim must be > 0");
+        }
+        if !(0.0..=1.0).contains(&self.icm_beta) {
+            return f("icm_beta", "must be in [0, 1]");
+        }
+        if !(self.icm_eta > 0.0 && self.icm_eta.is_finite()) {
+            return f("icm_eta", "must be finite and > 0");
         }
         self.adam.validate().map_err(|e| match e {
             Error::Config { field, reason } => Error::config(format!("intrinsic.{field}"), reason),
@@ -163,6 +179,7 @@ pub fn build(
     Ok(match cfg.method {
         Method::None => Box::new(NoIntrinsic),
         Method::Rnd => Box::new(rnd::Rnd::<f32>::new(cfg, obs_dim, seed)),
+        Method::Icm => Box::new(icm::Icm::<f32>::new(cfg, obs_dim, n_actions, seed)),
         Method::Lbs => {
             Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::learned(cfg, obs_dim), obs_dim, n_actions, seed))
         }
