@@ -98,6 +98,12 @@ impl Core {
         let blob = ck.blobs.get("policy").context("checkpoint has no `policy` blob")?;
         core.learner.agent.load_blob(blob)?;
         core.learner.module.load_blobs(&ck.blobs).context("the checkpoint's intrinsic module")?;
+        if let Some(adam) = ck.optimisers.get("intrinsic") {
+            core.learner.module.set_optimiser(adam.clone()).context("the checkpoint's intrinsic optimiser")?;
+        }
+        if let Some(b) = ck.blobs.get("intrinsic_norm") {
+            core.learner.normaliser.stats.load_blob(b).context("the checkpoint's intrinsic normaliser")?;
+        }
         core.learner.adam = ck.optimisers.get("policy").context("checkpoint has no `policy` optimiser")?.clone();
         core.version = ck.version;
         core.env_steps = ck.env_steps;
@@ -123,8 +129,18 @@ impl Core {
             version: self.version,
             env_steps: self.env_steps,
             config_toml: toml::to_string(&self.cfg)?,
-            blobs: self.weights().blobs,
-            optimisers: BTreeMap::from([("policy".to_string(), self.learner.adam.clone())]),
+            blobs: {
+                let mut b = self.weights().blobs;
+                b.insert("intrinsic_norm".to_string(), self.learner.normaliser.stats.to_blob());
+                b
+            },
+            optimisers: {
+                let mut o = BTreeMap::from([("policy".to_string(), self.learner.adam.clone())]);
+                if let Some(a) = self.learner.module.optimiser() {
+                    o.insert("intrinsic".to_string(), a.clone());
+                }
+                o
+            },
             rng: self.rng.clone(),
         };
         checkpoint::save(dir, &ck)?;

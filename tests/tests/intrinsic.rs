@@ -78,4 +78,34 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
     assert!(last < 0.5 * first, "ELBO loss {first} -> {last}");
     let ckpt = checkpoint::load(&ck).unwrap();
     assert!(ckpt.blobs.contains_key("imsm/model"), "blobs: {:?}", ckpt.blobs.keys().collect::<Vec<_>>());
+    assert!(ckpt.blobs.contains_key("intrinsic_norm"));
+    assert_eq!(ckpt.optimisers["intrinsic"].step, 40, "one module step per update");
+
+    // Resuming continues the module's optimiser, not a fresh one.
+    let m2 = dir.join("learner2.jsonl");
+    let mut l2 = Proc::spawn(
+        &dir,
+        "learner2",
+        "learner",
+        &[
+            "run",
+            "--resume",
+            ck.to_str().unwrap(),
+            "--listen",
+            &endpoint(free_port()),
+            "--spawn-actors",
+            "1",
+            "--max-updates",
+            "5",
+            "--metrics",
+            m2.to_str().unwrap(),
+            "--checkpoint-dir",
+            ck.to_str().unwrap(),
+        ],
+    );
+    let status = l2.wait_timeout(Duration::from_secs(90)).expect("resumed learner did not finish within 90 s");
+    assert!(status.success(), "resumed learner failed");
+    let ckpt2 = checkpoint::load(&ck).unwrap();
+    assert_eq!(ckpt2.version, 45);
+    assert_eq!(ckpt2.optimisers["intrinsic"].step, 45);
 }

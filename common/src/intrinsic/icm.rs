@@ -188,6 +188,14 @@ impl IntrinsicModule for Icm<f32> {
         let b = blobs.get("icm/model").ok_or_else(|| Error::Layout("missing blob `icm/model`".into()))?;
         self.params.load(&b.layout, &b.values)
     }
+
+    fn optimiser(&self) -> Option<&Adam<f32>> {
+        Some(&self.adam)
+    }
+
+    fn set_optimiser(&mut self, adam: Adam<f32>) -> Result<()> {
+        super::replace_optimiser(&mut self.adam, adam)
+    }
 }
 
 #[cfg(test)]

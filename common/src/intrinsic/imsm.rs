@@ -323,6 +323,14 @@ impl IntrinsicModule for Imsm<f32> {
         let b = blobs.get(&key).ok_or_else(|| Error::Layout(format!("missing blob `{key}`")))?;
         self.params.load(&b.layout, &b.values)
     }
+
+    fn optimiser(&self) -> Option<&Adam<f32>> {
+        Some(&self.adam)
+    }
+
+    fn set_optimiser(&mut self, adam: Adam<f32>) -> Result<()> {
+        super::replace_optimiser(&mut self.adam, adam)
+    }
 }
 
 #[cfg(test)]

@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::envs::EnvConfig;
-use crate::nn::AdamConfig;
+use crate::nn::{Adam, AdamConfig};
 use crate::rl::Rollout;
 use crate::wire::Blob;
 use crate::{Error, Result};
@@ -151,6 +151,22 @@ pub trait IntrinsicModule: Send {
     fn load_blobs(&mut self, _blobs: &BTreeMap<String, Blob>) -> Result<()> {
         Ok(())
     }
+    /// The optimiser's state, which checkpoints keep (the learner's side only).
+    fn optimiser(&self) -> Option<&Adam<f32>> {
+        None
+    }
+    fn set_optimiser(&mut self, _adam: Adam<f32>) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// Replaces `slot` with `adam` if it is for as many parameters.
+pub(crate) fn replace_optimiser(slot: &mut Adam<f32>, adam: Adam<f32>) -> Result<()> {
+    if adam.len() != slot.len() {
+        return Err(Error::shape("intrinsic optimiser state", slot.len(), adam.len()));
+    }
+    *slot = adam;
+    Ok(())
 }
 
 /// No intrinsic reward.

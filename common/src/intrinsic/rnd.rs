@@ -135,6 +135,14 @@ impl IntrinsicModule for Rnd<f32> {
         self.target_params.load(&t.layout, &t.values)?;
         self.obs_norm.load_blob(get("rnd/obs_norm")?)
     }
+
+    fn optimiser(&self) -> Option<&Adam<f32>> {
+        Some(&self.adam)
+    }
+
+    fn set_optimiser(&mut self, adam: Adam<f32>) -> Result<()> {
+        super::replace_optimiser(&mut self.adam, adam)
+    }
 }
 
 #[cfg(test)]

@@ -58,6 +58,15 @@ impl<T: Real> Adam<T> {
         Self { config, step: 0, m: vec![T::zero(); len], v: vec![T::zero(); len] }
     }
 
+    /// Number of parameters the state is for.
+    pub fn len(&self) -> usize {
+        self.m.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.m.is_empty()
+    }
+
     /// One update `params ← params − lr · m̂ / (√v̂ + eps)`.
     pub fn step(&mut self, params: &mut [T], grads: &[T]) -> AdamStats {
         assert_eq!(params.len(), self.m.len(), "Adam state length");

@@ -1,0 +1,77 @@
+"""Curves from `learner train --metrics` JSONL files: mean ± std over seeds.
+
+Usage: plot-curves.py RUN_DIR "METHODS" "SEEDS" OUT.png; prints a Markdown table.
+Episodes are binned by env steps; each bin's value is the mean over the
+episodes that ended in it, per seed, then mean and std over seeds.
+"""
+import json
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+run_dir, methods, seeds, out = sys.argv[1], sys.argv[2].split(), sys.argv[3].split(), sys.argv[4]
+BINS = 40
+
+
+def episodes(path):
+    with open(path) as f:
+        rows = [json.loads(line) for line in f]
+    return [r for r in rows if r["kind"] == "episode"]
+
+
+def binned(eps, edges, key):
+    steps = np.array([e["env_steps"] for e in eps])
+    vals = np.array([float(e[key]) for e in eps])
+    out = np.full(len(edges) - 1, np.nan)
+    for i in range(len(edges) - 1):
+        m = (steps > edges[i]) & (steps <= edges[i + 1])
+        if m.any():
+            out[i] = vals[m].mean()
+    return out
+
+
+data = {m: {s: episodes(f"{run_dir}/{m}-{s}.jsonl") for s in seeds} for m in methods}
+max_steps = max(e["env_steps"] for m in data.values() for eps in m.values() for e in eps)
+edges = np.linspace(0, max_steps, BINS + 1)
+mid = (edges[:-1] + edges[1:]) / 2
+
+fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+rows = []
+for m in methods:
+    for ax, key, label in [(axes[0], "return", "extrinsic return"), (axes[1], "success", "success rate")]:
+        curves = np.array([binned(data[m][s], edges, key) for s in seeds])
+        mean, std = np.nanmean(curves, axis=0), np.nanstd(curves, axis=0)
+        ax.plot(mid, mean, label=m)
+        ax.fill_between(mid, mean - std, mean + std, alpha=0.2)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+    # Final success: the last 10% of each seed's episodes. Convergence: the
+    # first env step at which the running success rate over 100 episodes
+    # reaches 0.5 (None if never).
+    finals, conv = [], []
+    for s in seeds:
+        eps = data[m][s]
+        tail = eps[int(0.9 * len(eps)):]
+        finals.append(np.mean([e["success"] for e in tail]))
+        succ = np.array([e["success"] for e in eps], dtype=float)
+        run = np.convolve(succ, np.ones(100) / 100, mode="valid")
+        hit = np.nonzero(run >= 0.5)[0]
+        conv.append(eps[hit[0] + 99]["env_steps"] if len(hit) else None)
+    reached = [c for c in conv if c is not None]
+    rows.append((m, np.mean(finals), np.std(finals), len(reached), np.mean(reached) if reached else None))
+axes[0].set_title("Threat field N = 30, sparse reward: extrinsic return (mean ± std over seeds)")
+axes[1].set_title("success rate")
+axes[1].legend()
+fig.tight_layout()
+fig.savefig(out, dpi=100)
+
+print(f"Seeds {' '.join(seeds)}; {max_steps} env steps per run.\n")
+print("| method | final success (last 10% of episodes) | seeds reaching 0.5 | mean env steps to 0.5 |")
+print("|---|---|---|---|")
+for m, mu, sd, k, c in rows:
+    cs = f"{c:,.0f}" if c is not None else "never"
+    print(f"| {m} | {mu:.2f} ± {sd:.2f} | {k}/{len(seeds)} | {cs} |")
