@@ -109,3 +109,99 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
     assert_eq!(ckpt2.version, 45);
     assert_eq!(ckpt2.optimisers["intrinsic"].step, 45);
 }
+
+mod noisy_tv {
+    use imsm_common::env::Env;
+    use imsm_common::envs::threat::{NoisyTv, RewardMode, ThreatConfig, ThreatEnv};
+    use imsm_common::intrinsic::{self, IntrinsicConfig, Method};
+    use imsm_common::rl::Rollout;
+
+    /// A rollout of `len` steps of one env whose UAV sweeps back and forth
+    /// over the cells around (cx, cy).
+    fn sweep(env: &mut ThreatEnv, obs: &mut Vec<f32>, len: usize, (cx, cy): (usize, usize), t0: usize) -> Rollout {
+        let d = obs.len();
+        let mut r = Rollout { num_envs: 1, len, obs_dim: d, ..Rollout::default() };
+        for t in 0..len {
+            r.obs.extend_from_slice(obs);
+            let (x, y) = env.position();
+            let a = if y < cy {
+                1
+            } else if y > cy {
+                0
+            } else if x < cx - 2 {
+                3
+            } else if x > cx + 2 {
+                2
+            } else if (t0 + t) / 4 % 2 == 0 {
+                3
+            } else {
+                2
+            };
+            let s = env.step(a, obs);
+            r.actions.push(a as u32);
+            r.behaviour_logp.push(-(4f32.ln()));
+            r.rewards.push(s.reward);
+            r.terminated.push(false);
+            r.truncated.push(false);
+        }
+        r.bootstrap_obs.extend_from_slice(obs);
+        r.intrinsic = vec![0.0; len];
+        r
+    }
+
+    fn measure(method: Method, sigma_phi: f64) -> (f64, f64) {
+        let cfg = ThreatConfig {
+            size: 16,
+            threats: 1,
+            reward: RewardMode::Dense,
+            horizon: 100.0,
+            noisy_tv: Some(NoisyTv { x: 12, y: 8, radius: 2.0, std: 1.0 }),
+            ..ThreatConfig::default()
+        };
+        let mut env = ThreatEnv::new(cfg).unwrap();
+        let mut obs = vec![0.0; env.layout().len()];
+        env.reset(Some(3), &mut obs);
+        let icfg = IntrinsicConfig { method, sigma_phi, ..IntrinsicConfig::default() };
+        let env_cfg = imsm_common::envs::EnvConfig::Threat(env.config().clone());
+        let mut m = intrinsic::build(&icfg, &env_cfg, obs.len(), 4, 1).unwrap();
+        let mut mean_tv = Vec::new();
+        for k in 0..400 {
+            let mut r = sweep(&mut env, &mut obs, 64, (12, 8), k * 64);
+            intrinsic::score(m.as_mut(), &mut r);
+            mean_tv.push(r.intrinsic[16..].iter().map(|&v| v as f64).sum::<f64>() / 48.0);
+            m.update(&r);
+        }
+        let early = mean_tv[5..25].iter().sum::<f64>() / 20.0;
+        let late = mean_tv[380..].iter().sum::<f64>() / 20.0;
+        (early, late)
+    }
+
+    /// The noisy TV: cells whose readings are pure N(0, τ²) noise, τ = 1.
+    /// The UAV sweeps over it while each module trains on what it sees.
+    ///
+    /// Measured, and asserted with margins:
+    /// - ICM's curiosity decays there. Its inverse-model features ignore
+    ///   what the action does not change.
+    /// - IMSM's surprise does **not** decay when σ_φ is below the noise. The
+    ///   posterior learns to encode each noisy reading, which the prior
+    ///   cannot predict, so KL[q‖p] rises towards the mutual information
+    ///   of the model, ½·ln(τ²/σ_φ²) per noisy reading. With σ_φ = τ that
+    ///   limit is 0 and the surprise stays small.
+    ///
+    /// This is the opposite of the direction the issue expected for
+    /// IMSM at the default σ_φ = 0.1.
+    #[test]
+    fn on_a_noisy_tv_icm_decays_and_imsm_tends_to_the_mutual_information() {
+        let (icm_early, icm_late) = measure(Method::Icm, 0.1);
+        assert!(icm_late < 0.3 * icm_early, "ICM: {icm_early} -> {icm_late}");
+
+        let (early, late) = measure(Method::Imsm, 0.1);
+        // 13 footprint readings; at most all of them on the TV.
+        let limit = 13.0 * 0.5 * (1.0f64 / 0.01).ln();
+        assert!(late > 10.0 * early, "IMSM σφ=0.1: {early} -> {late}");
+        assert!(late > 0.3 * limit && late < 1.2 * limit, "IMSM σφ=0.1: late {late} vs limit {limit}");
+
+        let (_, matched) = measure(Method::Imsm, 1.0);
+        assert!(matched < 0.05 * late, "IMSM σφ=τ: {matched} vs {late} at σφ=0.1");
+    }
+}

@@ -32,6 +32,17 @@ impl Default for ThreatMix {
     }
 }
 
+/// A "noisy TV": cells within `radius` of (x, y) read pure noise,
+/// N(0, std²), whatever the field holds. Unlearnable by construction.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoisyTv {
+    pub x: usize,
+    pub y: usize,
+    pub radius: f64,
+    pub std: f64,
+}
+
 /// Every knob of the environment. Distances are in cells.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -74,6 +85,8 @@ pub struct ThreatConfig {
     pub window: usize,
     /// G: the coarse map of remaining uncertainty is G×G blocks.
     pub coarse: usize,
+    /// Off by default; for testing how intrinsic rewards treat unlearnable noise.
+    pub noisy_tv: Option<NoisyTv>,
 }
 
 impl Default for ThreatConfig {
@@ -98,6 +111,7 @@ impl Default for ThreatConfig {
             success_fraction: 0.5,
             window: 7,
             coarse: 6,
+            noisy_tv: None,
         }
     }
 }
@@ -177,6 +191,14 @@ impl ThreatConfig {
         }
         if self.coarse == 0 || self.coarse > n {
             return f("coarse", format!("must be in 1..={n}, got {}", self.coarse));
+        }
+        if let Some(tv) = self.noisy_tv {
+            if tv.x >= n || tv.y >= n {
+                return f("noisy_tv", format!("({}, {}) is off the {n}×{n} grid", tv.x, tv.y));
+            }
+            if !(tv.std > 0.0 && tv.std.is_finite() && tv.radius >= 0.0 && tv.radius.is_finite()) {
+                return f("noisy_tv", "std must be finite and > 0, radius finite and >= 0".into());
+            }
         }
         if self.max_steps() > u32::MAX as usize {
             return f("horizon", "the episode would be longer than 2^32 steps".into());

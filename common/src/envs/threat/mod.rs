@@ -36,7 +36,7 @@ use rand_distr::StandardNormal;
 use crate::Result;
 use crate::env::{Env, Physics, Space, Step};
 pub use belief::Belief;
-pub use config::{RewardMode, ThreatConfig, ThreatMix};
+pub use config::{NoisyTv, RewardMode, ThreatConfig, ThreatMix};
 pub use field::{Shape, Threat};
 pub use planner::{GreedyInfo, Lawnmower, Planner, RandomWalk};
 use sensor::Tap;
@@ -287,6 +287,12 @@ impl ThreatEnv {
         let (p_out, [lo, hi]) = (self.cfg.outlier_prob, self.cfg.outlier_scale);
         for (j, tap) in self.physics.taps.iter().enumerate() {
             match sensor::cell(n, self.x, self.y, tap) {
+                Some(c) if self.on_tv(c) => {
+                    let std = self.cfg.noisy_tv.map_or(0.0, |tv| tv.std);
+                    self.readings[j] = (std * self.rng.sample::<f64, _>(StandardNormal)) as f32;
+                    // The belief is not told: a TV reading is assimilated like any other.
+                    self.cells[j] = Some(c as u32);
+                }
                 Some(c) => {
                     let mut noise = sigma * self.rng.sample::<f64, _>(StandardNormal);
                     if p_out > 0.0 && self.rng.random_bool(p_out) {
@@ -301,6 +307,14 @@ impl ThreatEnv {
                 }
             }
         }
+    }
+
+    /// Whether cell `c` lies on the noisy TV, if one is configured.
+    fn on_tv(&self, c: usize) -> bool {
+        self.cfg.noisy_tv.is_some_and(|tv| {
+            let (x, y) = ((c % self.cfg.size) as f64, (c / self.cfg.size) as f64);
+            (x - tv.x as f64).powi(2) + (y - tv.y as f64).powi(2) <= tv.radius * tv.radius
+        })
     }
 
     /// Folds the last readings into the belief; returns their information gain.

@@ -210,6 +210,10 @@ fn malformed_configs_name_the_field() {
     assert_eq!(field_of(ThreatConfig { noise_std: 0.0, ..d.clone() }).0, "env.noise_std");
     assert_eq!(field_of(ThreatConfig { window: 4, ..d.clone() }).0, "env.window");
     assert_eq!(field_of(ThreatConfig { outlier_scale: [3.0, 2.0], ..d.clone() }).0, "env.outlier_scale");
+    let tv = NoisyTv { x: 30, y: 3, radius: 2.0, std: 1.0 };
+    assert_eq!(field_of(ThreatConfig { noisy_tv: Some(tv), ..d.clone() }).0, "env.noisy_tv");
+    let tv = NoisyTv { x: 3, y: 3, radius: 2.0, std: 0.0 };
+    assert_eq!(field_of(ThreatConfig { noisy_tv: Some(tv), ..d.clone() }).0, "env.noisy_tv");
 
     // Through a run's TOML: values, unknown keys and the env table.
     let parse = |s: &str| {
@@ -229,6 +233,43 @@ fn malformed_configs_name_the_field() {
     assert!(EnvConfig::parse("threat:x").is_err());
     assert_eq!(EnvConfig::parse("threat:40").unwrap().id(), "threat:40");
     assert!(EnvConfig::Threat(ThreatConfig { size: 3, ..ThreatConfig::default() }).make(0).is_err());
+}
+
+#[test]
+fn noisy_tv_cells_read_pure_noise() {
+    let tv = NoisyTv { x: 10, y: 10, radius: 2.0, std: 1.5 };
+    let cfg = ThreatConfig { noisy_tv: Some(tv), ..ThreatConfig::default() };
+    let mut env = ThreatEnv::new(cfg).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(1), &mut obs);
+    let (mut tv_sq, mut tv_n, mut other_sq, mut other_n) = (0.0, 0, 0.0, 0);
+    for t in 0..4000 {
+        // Stay around (10, 10): right, left, down, up.
+        env.move_and_read([3, 2, 1, 0][t % 4]);
+        if t == 0 {
+            for _ in 0..40 {
+                let (x, y) = env.position();
+                let a = if x < 10 { 3 } else if x > 10 { 2 } else if y < 10 { 1 } else { 0 };
+                env.move_and_read(a);
+            }
+        }
+        let (x, y) = env.position();
+        for (tap, r) in env.taps().iter().zip(env.readings()) {
+            let Some(c) = sensor::cell(30, x, y, tap) else { continue };
+            let (cx, cy) = ((c % 30) as f64, (c / 30) as f64);
+            let resid = *r as f64 - tap.gain * env.field()[c] as f64;
+            if (cx - 10.0).powi(2) + (cy - 10.0).powi(2) <= 4.0 {
+                tv_sq += (*r as f64).powi(2);
+                tv_n += 1;
+            } else {
+                other_sq += resid * resid;
+                other_n += 1;
+            }
+        }
+    }
+    let (tv_std, other_std) = ((tv_sq / tv_n as f64).sqrt(), (other_sq / other_n as f64).sqrt());
+    assert!((tv_std - 1.5).abs() < 0.05, "TV readings std {tv_std}");
+    assert!((other_std - 0.2).abs() < 0.01, "other residual std {other_std}");
 }
 
 #[test]
