@@ -118,7 +118,7 @@ mod noisy_tv {
 
     /// A rollout of `len` steps of one env whose UAV sweeps back and forth
     /// over the cells around (cx, cy).
-    fn sweep(env: &mut ThreatEnv, obs: &mut Vec<f32>, len: usize, (cx, cy): (usize, usize), t0: usize) -> Rollout {
+    fn sweep(env: &mut ThreatEnv, obs: &mut [f32], len: usize, (cx, cy): (usize, usize), t0: usize) -> Rollout {
         let d = obs.len();
         let mut r = Rollout { num_envs: 1, len, obs_dim: d, ..Rollout::default() };
         for t in 0..len {
@@ -132,7 +132,7 @@ mod noisy_tv {
                 3
             } else if x > cx + 2 {
                 2
-            } else if (t0 + t) / 4 % 2 == 0 {
+            } else if ((t0 + t) / 4).is_multiple_of(2) {
                 3
             } else {
                 2

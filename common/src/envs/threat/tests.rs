@@ -249,7 +249,15 @@ fn noisy_tv_cells_read_pure_noise() {
         if t == 0 {
             for _ in 0..40 {
                 let (x, y) = env.position();
-                let a = if x < 10 { 3 } else if x > 10 { 2 } else if y < 10 { 1 } else { 0 };
+                let a = if x < 10 {
+                    3
+                } else if x > 10 {
+                    2
+                } else if y < 10 {
+                    1
+                } else {
+                    0
+                };
                 env.move_and_read(a);
             }
         }
