@@ -27,10 +27,12 @@ fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
 }
 
 #[test]
-fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd() {
+fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_imsm_and_rnd() {
     let none = good_fraction(Method::None, 20, 1);
     assert!(none < 0.1, "no intrinsic reward: {none} good episodes");
     for seed in [1, 2] {
+        let imsm = good_fraction(Method::Imsm, 20, seed);
+        assert!(imsm >= 0.1, "IMSM, seed {seed}: only {imsm} good episodes");
         let rnd = good_fraction(Method::Rnd, 20, seed);
         assert!(rnd >= 0.1, "RND, seed {seed}: only {rnd} good episodes");
     }
@@ -40,7 +42,7 @@ fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd() {
 fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
     let dir = scratch("imsm-dist");
     let cfg = dir.join("imsm.toml");
-    std::fs::write(&cfg, "[env]\nname = \"deep_sea\"\nsize = 6\n[intrinsic]\nmethod = \"imsm\"\n").unwrap();
+    std::fs::write(&cfg, "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n").unwrap();
     let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
     let ep = endpoint(free_port());
     let mut l = Proc::spawn(

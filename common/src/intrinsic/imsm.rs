@@ -53,7 +53,7 @@ pub struct Imsm<T = f32> {
     pub params: Params<T>,
     prior: Mlp,
     posterior: Mlp,
-    /// `Some` for the learned decoder (LBS).
+    /// The learned decoder (LBS), or the learned residual on the physics (IMSM with `residual`).
     decoder_net: Option<Mlp>,
     physics: Option<Box<dyn Physics>>,
     latent: usize,
@@ -98,12 +98,17 @@ impl<T: Real> Imsm<T> {
         };
         let prior = mlp(&mut params, "prior", obs_dim + n_actions, 2 * latent);
         let posterior = mlp(&mut params, "posterior", 2 * obs_dim + n_actions, 2 * latent);
-        let decoder_net = physics.is_none().then(|| mlp(&mut params, "decoder", latent, obs_dim));
+        let decoder_net = match physics {
+            None => Some(mlp(&mut params, "decoder", latent, obs_dim)),
+            Some(_) if cfg.residual => Some(mlp(&mut params, "residual", latent, features)),
+            Some(_) => None,
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a5e);
         prior.init(&mut params, &mut rng, 0.1);
         posterior.init(&mut params, &mut rng, 0.1);
         if let Some(d) = &decoder_net {
-            d.init(&mut params, &mut rng, 1.0);
+            // The residual starts small, so the physics leads.
+            d.init(&mut params, &mut rng, if physics.is_some() { 0.01 } else { 1.0 });
         }
         let adam = Adam::new(cfg.adam.clone(), params.len());
         Self {
@@ -213,21 +218,42 @@ impl<T: Real> Imsm<T> {
         let mut recon = 0.0;
         let mut dz = vec![T::zero(); n * l];
         match (&self.physics, &self.decoder_net) {
-            (Some(ph), _) => {
+            (Some(ph), residual) => {
                 let d = self.obs_dim;
+                // The optional learned residual r(z), added to g(z).
+                let extra =
+                    residual.as_ref().map(|net| net.forward(&self.params.values, &z, n, &mut self.caches[2]).to_vec());
                 let (mut g, mut r, mut dzb) = (vec![0.0; f], vec![0.0; f], vec![0.0; l]);
+                let mut dres = vec![T::zero(); if extra.is_some() { n * f } else { 0 }];
                 for b in 0..n {
                     let next: Vec<f32> = tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect();
                     let zb: Vec<f64> = z[b * l..(b + 1) * l].iter().map(|v| v.f64()).collect();
                     ph.decode(&next, &zb, &mut g);
                     for j in 0..f {
-                        r[j] = g[j] - targets[b * f + j];
+                        let pred = g[j] + extra.as_ref().map_or(0.0, |e| e[b * f + j].f64());
+                        r[j] = pred - targets[b * f + j];
                         recon += 0.5 * r[j] * r[j] * inv_var;
                         r[j] *= inv_var * self.recon_weight * inv_n;
+                        if extra.is_some() {
+                            dres[b * f + j] = T::c(r[j]);
+                        }
                     }
                     ph.vjp(&next, &zb, &r, &mut dzb);
                     for k in 0..l {
                         dz[b * l + k] = T::c(dzb[k]);
+                    }
+                }
+                if let Some(net) = residual {
+                    let mut dz_res = vec![T::zero(); n * l];
+                    net.backward(
+                        &self.params.values,
+                        &mut self.params.grads,
+                        &mut self.caches[2],
+                        &dres,
+                        Some(&mut dz_res),
+                    );
+                    for (a, b) in dz.iter_mut().zip(&dz_res) {
+                        *a += *b;
                     }
                 }
             }

@@ -59,6 +59,8 @@ pub struct IntrinsicConfig {
     pub sigma_phi: f64,
     /// IMSM/LBS: weight of the reconstruction term in the negative ELBO.
     pub recon_weight: f64,
+    /// IMSM: add a small learned MLP residual to the physics decoder, g(z) + r(z).
+    pub residual: bool,
     /// LBS: size of the latent state (IMSM takes the physics' own).
     pub latent_dim: usize,
     /// RND: output size of the target and predictor networks.
@@ -82,6 +84,7 @@ impl Default for IntrinsicConfig {
             gamma: 0.99,
             sigma_phi: 0.1,
             recon_weight: 1.0,
+            residual: false,
             latent_dim: 16,
             rnd_dim: 32,
             icm_feature_dim: 32,

@@ -53,6 +53,35 @@ fn elbo_gradient_with_the_physics_decoder_matches_finite_differences() {
 }
 
 #[test]
+fn elbo_gradient_with_physics_plus_a_learned_residual_matches_finite_differences() {
+    let t = small_threat();
+    let phys = ThreatPhysics::new(&t);
+    let obs_dim = 2 + 5 + 2 + 1 + 1;
+    let tr = transitions(obs_dim, 5, 4, 6);
+    let cfg = IntrinsicConfig { residual: true, ..cfg() };
+    let make = || {
+        let mut m = Imsm::<f64>::new(&cfg, Decoder::Physics(Box::new(phys.clone())), obs_dim, 4, 9);
+        // Larger residual weights than the init, so its gradient is exercised.
+        let r = m
+            .params
+            .layout()
+            .tensors()
+            .iter()
+            .filter(|t| t.name.starts_with("residual"))
+            .map(|t| t.range())
+            .collect::<Vec<_>>();
+        for (i, range) in r.into_iter().enumerate() {
+            for (k, v) in m.params.values[range].iter_mut().enumerate() {
+                *v = 0.3 * ((i * 7 + k) as f64).sin();
+            }
+        }
+        m
+    };
+    assert!(make().params.layout().tensors().iter().any(|t| t.name.starts_with("residual")));
+    check_gradient(make, &tr);
+}
+
+#[test]
 fn elbo_gradient_with_the_learned_decoder_matches_finite_differences() {
     let tr = transitions(5, 6, 3, 2);
     check_gradient(|| Imsm::<f64>::new(&cfg(), Decoder::Learned { latent_dim: 3 }, 5, 3, 9), &tr);
