@@ -157,14 +157,9 @@ impl IntrinsicModule for Icm<f32> {
     }
 
     fn rewards(&mut self, rollout: &Rollout, out: &mut [f32]) {
-        out.fill(0.0);
         let tr = Transitions::<f32>::from_rollout(rollout);
-        if tr.is_empty() {
-            return;
-        }
-        for (c, &k) in self.curiosity(&tr).iter().zip(&tr.index) {
-            out[k] = *c;
-        }
+        let values = if tr.is_empty() { Vec::new() } else { self.curiosity(&tr) };
+        super::scatter(&values, &tr.index, out);
     }
 
     fn update(&mut self, rollout: &Rollout) -> Vec<(&'static str, f64)> {

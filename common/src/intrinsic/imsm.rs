@@ -318,14 +318,9 @@ impl IntrinsicModule for Imsm<f32> {
     }
 
     fn rewards(&mut self, rollout: &Rollout, out: &mut [f32]) {
-        out.fill(0.0);
         let tr = Transitions::<f32>::from_rollout(rollout);
-        if tr.is_empty() {
-            return;
-        }
-        for (s, &k) in self.surprise(&tr).iter().zip(&tr.index) {
-            out[k] = *s;
-        }
+        let values = if tr.is_empty() { Vec::new() } else { self.surprise(&tr) };
+        super::scatter(&values, &tr.index, out);
     }
 
     fn update(&mut self, rollout: &Rollout) -> Vec<(&'static str, f64)> {

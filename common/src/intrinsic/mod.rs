@@ -163,6 +163,15 @@ pub trait IntrinsicModule: Send {
     }
 }
 
+/// Writes per-transition `values` to their time-major slots of `out`, and 0
+/// to the rest (the transitions that end an episode).
+pub(crate) fn scatter(values: &[f32], index: &[usize], out: &mut [f32]) {
+    out.fill(0.0);
+    for (v, &k) in values.iter().zip(index) {
+        out[k] = *v;
+    }
+}
+
 /// Replaces `slot` with `adam` if it is for as many parameters.
 pub(crate) fn replace_optimiser(slot: &mut Adam<f32>, adam: Adam<f32>) -> Result<()> {
     if adam.len() != slot.len() {

@@ -95,15 +95,10 @@ impl IntrinsicModule for Rnd<f32> {
     }
 
     fn rewards(&mut self, rollout: &Rollout, out: &mut [f32]) {
-        out.fill(0.0);
         let tr = Transitions::<f32>::from_rollout(rollout);
-        if tr.is_empty() {
-            return;
-        }
         let x = self.normalise(&tr.next);
-        for (e, &k) in self.errors(&x, tr.len()).iter().zip(&tr.index) {
-            out[k] = *e;
-        }
+        let values = if tr.is_empty() { Vec::new() } else { self.errors(&x, tr.len()) };
+        super::scatter(&values, &tr.index, out);
     }
 
     fn update(&mut self, rollout: &Rollout) -> Vec<(&'static str, f64)> {

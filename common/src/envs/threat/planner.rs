@@ -150,48 +150,72 @@ impl GreedyInfo {
         Self { depth: depth.max(1), patch: Vec::new() }
     }
 
-    /// The best total expected gain of a path of `depth` moves from (x, y),
-    /// on a patch of side `side` whose (0, 0) is grid cell (ox, oy).
-    fn search(&mut self, env: &ThreatEnv, x: i64, y: i64, depth: usize, o: (i64, i64), side: i64) -> f64 {
+    /// Moves to (nx, ny) on the patch: adds each footprint cell's expected
+    /// gain, updates its variance, and records the old one in `saved`.
+    fn visit(
+        &mut self,
+        env: &ThreatEnv,
+        (nx, ny): (i64, i64),
+        o: (i64, i64),
+        side: i64,
+        saved: &mut Vec<(usize, f64)>,
+    ) -> f64 {
+        let (n, alpha, nv) = (env.config().size as i64, env.config().alpha, env.noise_var());
+        let mut g = 0.0;
+        for tap in env.taps() {
+            let (cx, cy) = (nx + tap.dx as i64, ny + tap.dy as i64);
+            if cx < 0 || cy < 0 || cx >= n || cy >= n {
+                continue;
+            }
+            let p = ((cy - o.1) * side + (cx - o.0)) as usize;
+            let v = self.patch[p];
+            g += expected_gain(alpha, v, tap.gain, nv);
+            saved.push((p, v));
+            self.patch[p] = 1.0 / (1.0 / v + tap.gain * tap.gain / nv);
+        }
+        g
+    }
+
+    fn undo(&mut self, saved: &[(usize, f64)]) {
+        for &(p, v) in saved.iter().rev() {
+            self.patch[p] = v;
+        }
+    }
+
+    /// The cell that `a` moves (x, y) to; moving into the edge stays put.
+    fn moved(env: &ThreatEnv, (x, y): (i64, i64), a: usize) -> (i64, i64) {
+        let n = env.config().size as i64;
+        let (dx, dy) = MOVES[a];
+        ((x + dx as i64).clamp(0, n - 1), (y + dy as i64).clamp(0, n - 1))
+    }
+
+    /// The best total expected gain of a path of `depth` moves from `at`,
+    /// on a patch of side `side` whose (0, 0) is grid cell `o`.
+    fn search(&mut self, env: &ThreatEnv, at: (i64, i64), depth: usize, o: (i64, i64), side: i64) -> f64 {
         if depth == 0 {
             return 0.0;
         }
-        let (n, alpha, nv) = (env.config().size as i64, env.config().alpha, env.noise_var());
         let mut best = 0.0_f64;
-        let mut saved: Vec<(usize, f64)> = Vec::with_capacity(env.taps().len());
-        for &(dx, dy) in &MOVES[..env.n_actions()] {
-            let (nx, ny) = ((x + dx as i64).clamp(0, n - 1), (y + dy as i64).clamp(0, n - 1));
+        let mut saved = Vec::with_capacity(env.taps().len());
+        for a in 0..env.n_actions() {
+            let next = Self::moved(env, at, a);
             saved.clear();
-            let mut g = 0.0;
-            for tap in env.taps() {
-                let (cx, cy) = (nx + tap.dx as i64, ny + tap.dy as i64);
-                if cx < 0 || cy < 0 || cx >= n || cy >= n {
-                    continue;
-                }
-                let p = ((cy - o.1) * side + (cx - o.0)) as usize;
-                let v = self.patch[p];
-                g += expected_gain(alpha, v, tap.gain, nv);
-                saved.push((p, v));
-                self.patch[p] = 1.0 / (1.0 / v + tap.gain * tap.gain / nv);
-            }
-            let total = g + self.search(env, nx, ny, depth - 1, o, side);
+            let total = self.visit(env, next, o, side, &mut saved) + self.search(env, next, depth - 1, o, side);
             best = best.max(total);
-            for &(p, v) in saved.iter().rev() {
-                self.patch[p] = v;
-            }
+            self.undo(&saved);
         }
         best
     }
 
-    /// Total expected gain of each first move.
+    /// Total expected gain of each first move: its own plus the best continuation.
     pub fn scores(&mut self, env: &ThreatEnv) -> Vec<f64> {
         let cfg = env.config();
         let n = cfg.size as i64;
         let (x, y) = env.position();
-        let (x, y) = (x as i64, y as i64);
+        let at = (x as i64, y as i64);
         let reach = (self.depth + cfg.footprint_radius) as i64;
         let side = 2 * reach + 1;
-        let o = (x - reach, y - reach);
+        let o = (at.0 - reach, at.1 - reach);
         self.patch.clear();
         for py in 0..side {
             for px in 0..side {
@@ -200,27 +224,17 @@ impl GreedyInfo {
                 self.patch.push(if inside { env.belief().var((cy * n + cx) as usize) } else { f64::NAN });
             }
         }
-        let mut out = Vec::with_capacity(env.n_actions());
-        for a in 0..env.n_actions() {
-            // The first move is scored by its own gain plus the best continuation.
-            let (dx, dy) = MOVES[a];
-            let (nx, ny) = ((x + dx as i64).clamp(0, n - 1), (y + dy as i64).clamp(0, n - 1));
-            let saved = self.patch.clone();
-            let mut g = 0.0;
-            for tap in env.taps() {
-                let (cx, cy) = (nx + tap.dx as i64, ny + tap.dy as i64);
-                if cx < 0 || cy < 0 || cx >= n || cy >= n {
-                    continue;
-                }
-                let p = ((cy - o.1) * side + (cx - o.0)) as usize;
-                let v = self.patch[p];
-                g += expected_gain(cfg.alpha, v, tap.gain, env.noise_var());
-                self.patch[p] = 1.0 / (1.0 / v + tap.gain * tap.gain / env.noise_var());
-            }
-            out.push(g + self.search(env, nx, ny, self.depth - 1, o, side));
-            self.patch = saved;
-        }
-        out
+        let mut saved = Vec::with_capacity(env.taps().len());
+        (0..env.n_actions())
+            .map(|a| {
+                let next = Self::moved(env, at, a);
+                saved.clear();
+                let total =
+                    self.visit(env, next, o, side, &mut saved) + self.search(env, next, self.depth - 1, o, side);
+                self.undo(&saved);
+                total
+            })
+            .collect()
     }
 
     /// The nearest cell whose std exceeds half the prior's, if any.
