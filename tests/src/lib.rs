@@ -153,3 +153,40 @@ pub async fn loopback_session(connect: &str, extra: &[(&str, &str)]) -> zenoh::S
     }
     zenoh::open(cfg).await.expect("open zenoh session")
 }
+
+/// A synchronous learner run with one spawned actor: writes `config` to
+/// `<dir>/run.toml`, runs `updates` versions, and waits up to 90 s for it to
+/// finish successfully. Returns the metrics file and the checkpoint dir.
+pub fn sync_run_with_one_actor(dir: &Path, run: &str, config: &str, updates: u64) -> (PathBuf, PathBuf) {
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, config).expect("config file");
+    let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
+    let (ep, n) = (endpoint(free_port()), updates.to_string());
+    let (cfg_s, m_s, ck_s) = (cfg.to_str().unwrap(), m.to_str().unwrap(), ck.to_str().unwrap());
+    let mut l = Proc::spawn(
+        dir,
+        "learner",
+        "learner",
+        &[
+            "run",
+            "--run",
+            run,
+            "--listen",
+            &ep,
+            "--config",
+            cfg_s,
+            "--spawn-actors",
+            "1",
+            "--sync",
+            "--max-updates",
+            &n,
+            "--metrics",
+            m_s,
+            "--checkpoint-dir",
+            ck_s,
+        ],
+    );
+    let status = l.wait_timeout(Duration::from_secs(90)).expect("learner did not finish within 90 s");
+    assert!(status.success(), "learner failed");
+    (m, ck)
+}

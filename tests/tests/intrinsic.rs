@@ -41,35 +41,12 @@ fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_imsm_and_rnd()
 #[test]
 fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
     let dir = scratch("imsm-dist");
-    let cfg = dir.join("imsm.toml");
-    std::fs::write(&cfg, "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n").unwrap();
-    let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
-    let ep = endpoint(free_port());
-    let mut l = Proc::spawn(
+    let (m, ck) = imsm_tests::sync_run_with_one_actor(
         &dir,
-        "learner",
-        "learner",
-        &[
-            "run",
-            "--run",
-            "imsm",
-            "--listen",
-            &ep,
-            "--config",
-            cfg.to_str().unwrap(),
-            "--spawn-actors",
-            "1",
-            "--sync",
-            "--max-updates",
-            "40",
-            "--metrics",
-            m.to_str().unwrap(),
-            "--checkpoint-dir",
-            ck.to_str().unwrap(),
-        ],
+        "imsm",
+        "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n",
+        40,
     );
-    let status = l.wait_timeout(Duration::from_secs(90)).expect("learner did not finish within 90 s");
-    assert!(status.success(), "learner failed");
     let ups = imsm_tests::updates(&m);
     assert_eq!(ups.len(), 40);
     // The actor computed surprise: every trajectory carries positive J_i.

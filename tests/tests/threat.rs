@@ -7,7 +7,7 @@ use imsm_common::checkpoint;
 use imsm_common::envs::EnvConfig;
 use imsm_common::envs::threat::{RandomWalk, RewardMode, ThreatConfig, planner};
 use imsm_common::train::{TrainConfig, train};
-use imsm_tests::{Proc, endpoint, free_port, scratch};
+use imsm_tests::{Proc, scratch};
 
 /// A 12×12 field with two threats and the dense reward: small enough to
 /// learn in about a second.
@@ -38,35 +38,12 @@ fn a2c_learns_the_dense_threat_field_and_beats_the_random_walk() {
 #[test]
 fn the_actor_and_learner_train_on_the_threat_field_and_render_draws_the_result() {
     let dir = scratch("threat-dist");
-    let cfg = dir.join("threat.toml");
-    std::fs::write(&cfg, "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\nreward = \"dense\"\n").unwrap();
-    let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
-    let ep = endpoint(free_port());
-    let mut l = Proc::spawn(
+    let (m, ck) = imsm_tests::sync_run_with_one_actor(
         &dir,
-        "learner",
-        "learner",
-        &[
-            "run",
-            "--run",
-            "threat",
-            "--listen",
-            &ep,
-            "--config",
-            cfg.to_str().unwrap(),
-            "--spawn-actors",
-            "1",
-            "--sync",
-            "--max-updates",
-            "30",
-            "--metrics",
-            m.to_str().unwrap(),
-            "--checkpoint-dir",
-            ck.to_str().unwrap(),
-        ],
+        "threat",
+        "[env]\nname = \"threat\"\nsize = 12\nthreats = 2\nreward = \"dense\"\n",
+        30,
     );
-    let status = l.wait_timeout(Duration::from_secs(90)).expect("learner did not finish within 90 s");
-    assert!(status.success(), "learner failed");
     let ckpt = checkpoint::load(&ck).unwrap();
     assert_eq!(ckpt.version, 30);
     assert!(ckpt.config_toml.contains("threat"));
