@@ -50,15 +50,25 @@ pub async fn fetch<M: Message>(session: &zenoh::Session, key: &str, patience: Du
 pub struct Ack {
     value: Mutex<u64>,
     changed: Condvar,
+    dropped: Mutex<(u64, Option<Instant>)>,
 }
 
 impl Ack {
-    pub fn raise(&self, v: u64) {
+    /// A new ack, with how many of this actor's trajectories the learner's
+    /// full queue has dropped so far (said at most every 10 s).
+    pub fn raise(&self, v: u64, dropped: u64) {
         let mut cur = self.value.lock().expect("ack");
         if v > *cur {
             *cur = v;
             self.changed.notify_all();
         }
+        drop(cur);
+        let mut d = self.dropped.lock().expect("ack");
+        if dropped > d.0 && d.1.is_none_or(|t| t.elapsed() > Duration::from_secs(10)) {
+            tracing::warn!(dropped, "the learner's queue is full: it dropped some of this actor's trajectories");
+            d.1 = Some(Instant::now());
+        }
+        d.0 = d.0.max(dropped);
     }
 
     /// Waits up to `timeout` until fewer than `window` of `sent` messages are unacknowledged.
@@ -101,5 +111,32 @@ impl WeightsSlot {
             })
             .expect("weights slot");
         cur.as_ref().filter(|w| w.learner != learner || w.version > version).cloned()
+    }
+}
+
+/// Weights that failed to decode or load. Each failure is an error in the
+/// log, at most once a second, with the count and the reason: an actor that
+/// keeps rolling out stale weights must say so loudly.
+#[derive(Debug, Default)]
+pub struct LoadFailures {
+    state: Mutex<(u64, Option<Instant>)>,
+}
+
+impl LoadFailures {
+    pub fn failed(&self, why: &str) {
+        let mut s = self.state.lock().expect("load failures");
+        s.0 += 1;
+        if s.1.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+            s.1 = Some(Instant::now());
+            tracing::error!(
+                failures = s.0,
+                reason = why,
+                "cannot use the learner's weights; still rolling out older ones"
+            );
+        }
+    }
+
+    pub fn clear(&self) {
+        self.state.lock().expect("load failures").0 = 0;
     }
 }

@@ -24,7 +24,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
-use crate::remote::{Ack, WeightsSlot, fetch, query_once};
+use crate::remote::{Ack, LoadFailures, WeightsSlot, fetch, query_once};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -67,7 +67,9 @@ async fn serve(a: RunArgs) -> Result<()> {
     if endpoints.connect.is_empty() && endpoints.config_file.is_none() {
         endpoints.connect.push(DEFAULT_LEARNER_ENDPOINT.into());
     }
-    let session = imsm_common::transport::open(&endpoints).await?;
+    let mut zcfg = imsm_common::transport::zenoh_config(&endpoints)?;
+    imsm_common::transport::limit_message_size(&mut zcfg, DEFAULT_MAX_MESSAGE_BYTES)?;
+    let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("opening zenoh session: {e}"))?;
     let z = |what: &'static str| move |e: zenoh::Error| anyhow!("{what}: {e}");
     let patience = Duration::from_secs_f64(a.learner_timeout);
     let max_bytes = DEFAULT_MAX_MESSAGE_BYTES;
@@ -94,16 +96,20 @@ async fn serve(a: RunArgs) -> Result<()> {
     tracing::info!(actor = id, run = a.run, connect = ?endpoints.connect, "actor up; waiting for a learner");
     let cfg_msg: RunConfigMsg = fetch(&session, &keys.config(), patience, max_bytes).await?;
     let cfg: TrainConfig = toml::from_str(&cfg_msg.toml).context("run config from the learner")?;
+    // Checked like a local config file, so a bad one is an error naming the
+    // field, not an assertion deep in the rollout loop.
+    cfg.validate().context("run config from the learner")?;
 
     let slot = Arc::new(WeightsSlot::default());
-    let sl = slot.clone();
+    let failures = Arc::new(LoadFailures::default());
+    let (sl, fl) = (slot.clone(), failures.clone());
     let _weights = session
         .declare_subscriber(keys.weights_to(&id))
         .callback(move |s| match decode::<WeightsMsg>(&s.payload().to_bytes(), max_bytes) {
             Ok(w) => {
                 sl.offer(w);
             }
-            Err(e) => tracing::warn!(error = %e, "bad weights message"),
+            Err(e) => fl.failed(&e.to_string()),
         })
         .await
         .map_err(z("weights subscriber"))?;
@@ -117,7 +123,7 @@ async fn serve(a: RunArgs) -> Result<()> {
                 && m.run == run
                 && let Some(&a) = m.acks.get(&me)
             {
-                ack.raise(a);
+                ack.raise(a, m.dropped.get(&me).copied().unwrap_or(0));
             }
         })
         .await
@@ -132,14 +138,19 @@ async fn serve(a: RunArgs) -> Result<()> {
     let stats_pub = session.declare_publisher(keys.stats(&id)).await.map_err(z("stats publisher"))?;
 
     let seed = a.seed.unwrap_or_else(|| actor_seed(cfg.seed, &id));
+    // After a resume in synchronous mode, continue this actor's episode
+    // streams from the learner's checkpoint.
+    let resume_state = cfg_msg.actor_states.get(&id).cloned().filter(|_| cfg.distributed.sync_actors.is_some());
     let ctx = Rollouts {
         cfg,
+        resume_state,
         run: a.run.clone(),
         id: id.clone(),
         seed,
         max_steps: a.max_steps,
         patience,
         slot,
+        failures,
         acked,
         presence,
         stop,
@@ -164,12 +175,14 @@ async fn serve(a: RunArgs) -> Result<()> {
 
 struct Rollouts {
     cfg: TrainConfig,
+    resume_state: Option<Vec<u8>>,
     run: String,
     id: String,
     seed: u64,
     max_steps: Option<u64>,
     patience: Duration,
     slot: Arc<WeightsSlot>,
+    failures: Arc<LoadFailures>,
     /// One past the highest sequence number the learner has consumed.
     acked: Arc<Ack>,
     presence: Arc<Mutex<LearnerPresence>>,
@@ -198,14 +211,20 @@ impl Rollouts {
         let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
         let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, &cfg.policy, &mut rng);
-        let mut collector = Collector::new(&cfg.env, cfg.num_envs, self.seed)?;
+        // The run's seed fixes the problem, this actor's seed only its episodes.
+        let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed, self.seed)?;
         let sync = cfg.distributed.sync_actors.is_some();
+        if let Some(state) = &self.resume_state {
+            collector.load_state(state).context("this actor's state in the learner's checkpoint")?;
+            tracing::info!(actor = self.id, "continuing the episode streams of the checkpoint");
+        }
         let mut rollout = Rollout::default();
         // Scores transitions locally with this actor's copy of the module,
         // whose weights arrive with the policy's.
         let mut module: Box<dyn IntrinsicModule> =
             intrinsic::build(&cfg.intrinsic, &cfg.env, obs_dim, n_actions, cfg.seed)?;
         let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
+        let mut refused: Option<(u64, u64)> = None; // the last weights that failed to load
         let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent
         let (mut seq, mut steps) = (0u64, 0u64);
         let mut last_new_weights = Instant::now();
@@ -241,11 +260,31 @@ impl Rollouts {
                     self.pull();
                 }
             }
-            if let Some(w) = self.slot.latest().filter(|w| (w.learner, w.version) != applied) {
-                let blob = w.blobs.get("policy").context("weights without a `policy` blob")?;
-                agent.load_blob(blob).context("weights do not fit this run's policy")?;
-                module.load_blobs(&w.blobs).context("weights do not fit this run's intrinsic module")?;
-                applied = (w.learner, w.version);
+            if let Some(w) = self
+                .slot
+                .latest()
+                .filter(|w| (w.learner, w.version) != applied && Some((w.learner, w.version)) != refused)
+            {
+                // Weights that do not load are refused loudly, and the actor
+                // goes on with the ones it has rather than stopping.
+                let loaded = w
+                    .blobs
+                    .get("policy")
+                    .ok_or_else(|| anyhow!("weights without a `policy` blob"))
+                    .and_then(|b| agent.load_blob(b).context("weights do not fit this run's policy"))
+                    .and_then(|()| {
+                        module.load_blobs(&w.blobs).context("weights do not fit this run's intrinsic module")
+                    });
+                match loaded {
+                    Ok(()) => {
+                        applied = (w.learner, w.version);
+                        self.failures.clear();
+                    }
+                    Err(e) => {
+                        self.failures.failed(&format!("version {}: {e:#}", w.version));
+                        refused = Some((w.learner, w.version));
+                    }
+                }
                 last_new_weights = Instant::now();
             }
             if sync && published.is_some_and(|p| p == applied) {
@@ -263,10 +302,11 @@ impl Rollouts {
                 policy_version: applied.1,
                 env: cfg.env.id(),
                 rollout: std::mem::take(&mut rollout),
+                resume_state: sync.then(|| collector.save_state()),
             };
             publish(encode(&msg))?;
             rollout = msg.rollout;
-            seq += 1;
+            seq = seq.saturating_add(1);
             published = Some(applied);
 
             if last_report.elapsed() > Duration::from_secs(1) {

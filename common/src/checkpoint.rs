@@ -10,7 +10,6 @@ use std::fs::{self, File};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::Adam;
@@ -19,7 +18,7 @@ use crate::{Error, Result};
 
 pub const FILE_NAME: &str = "checkpoint.bin";
 const MAGIC: &[u8; 8] = b"IMSMCKPT";
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 
 /// Everything needed to continue training exactly where it stopped.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -32,7 +31,11 @@ pub struct Checkpoint {
     pub blobs: BTreeMap<String, Blob>,
     /// Optimiser state by model name.
     pub optimisers: BTreeMap<String, Adam<f32>>,
-    pub rng: ChaCha8Rng,
+    /// Everything else a bit-exact resume needs, by name, as bytes: the
+    /// intrinsic module's RNG and statistics (`intrinsic`), the reward
+    /// normaliser (`normaliser`), and in synchronous mode each actor's
+    /// collector state (`actor/<id>`).
+    pub states: BTreeMap<String, Vec<u8>>,
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
@@ -101,7 +104,7 @@ mod tests {
         p.alloc("w", &[3]);
         let mut adam = Adam::new(AdamConfig::default(), 3);
         adam.step(&mut p.values, &[1.0, -2.0, 0.5]);
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let _: u64 = rng.random();
         Checkpoint {
             version: 12,
@@ -109,7 +112,7 @@ mod tests {
             config_toml: "seed = 1\n".into(),
             blobs: BTreeMap::from([("policy".into(), Blob { layout: p.layout().clone(), values: p.values.clone() })]),
             optimisers: BTreeMap::from([("policy".into(), adam)]),
-            rng,
+            states: BTreeMap::from([("rng".into(), crate::env::snapshot(&rng))]),
         }
     }
 
@@ -133,7 +136,8 @@ mod tests {
         a.step(&mut pa, &[0.3, 0.3, 0.3]);
         b.step(&mut pb, &[0.3, 0.3, 0.3]);
         assert_eq!(pa, pb);
-        let (mut ra, mut rb) = (ck.rng.clone(), back.rng);
+        let restore = |c: &Checkpoint| -> rand_chacha::ChaCha8Rng { crate::env::restore(&c.states["rng"]).unwrap() };
+        let (mut ra, mut rb) = (restore(&ck), restore(&back));
         assert_eq!(ra.random::<u64>(), rb.random::<u64>());
         let _ = fs::remove_dir_all(&dir);
     }

@@ -23,6 +23,9 @@ pub enum Error {
     /// Zenoh could not be configured or a session operation failed.
     #[error("zenoh: {0}")]
     Transport(String),
+    /// Saved state (of an environment, a collector, a module) does not fit.
+    #[error("saved state does not fit: {0}")]
+    State(String),
     /// A checkpoint could not be read.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: String, reason: String },

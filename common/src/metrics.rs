@@ -49,14 +49,20 @@ pub struct UpdateRecord {
     pub lag_max: u64,
     /// Messages waiting in the ingest queue.
     pub queue_depth: usize,
+    /// Updates skipped because their loss or gradient was not finite.
+    pub skipped_updates: u64,
     /// Rejected messages so far, all reasons.
     pub rejected: u64,
     /// Rejected messages so far, by reason.
     pub rejected_by_reason: BTreeMap<String, u64>,
-    /// Trajectory messages decoded so far (trained on or rejected), by actor.
+    /// Trajectory messages decoded so far (trained on or rejected), by live actor.
     pub received_by_actor: BTreeMap<String, u64>,
-    /// Trajectories trained on so far, by actor.
+    /// Trajectories trained on so far, by live actor.
     pub accepted_by_actor: BTreeMap<String, u64>,
+    /// Trajectories the full ingest queue dropped unread, by live actor.
+    pub dropped_by_actor: BTreeMap<String, u64>,
+    /// Actor ids the learner keeps counts for (bounded by `max_tracked_actors`).
+    pub tracked_actors: usize,
     /// Last reported env steps/s of each actor.
     pub actor_env_steps_per_s: BTreeMap<String, f64>,
 }

@@ -17,7 +17,7 @@ use crate::env::{EpisodeStats, Space, VecEnv};
 use crate::envs::EnvConfig;
 use crate::intrinsic::{self, IntrinsicConfig, IntrinsicModule, RewardNormaliser};
 use crate::metrics::UpdateRecord;
-use crate::nn::{Adam, AdamConfig};
+use crate::nn::{Adam, AdamConfig, AdamStats};
 use crate::rl::{LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, vtrace};
 use crate::{Error, Result};
 
@@ -64,6 +64,15 @@ pub struct DistributedConfig {
     /// Trajectories an actor may send beyond the learner's last ack.
     pub max_in_flight: u64,
     pub max_message_bytes: usize,
+    /// Trajectories with a larger |observation|, |reward| or |J_i| are
+    /// rejected (`magnitude`): finite but large enough to overflow f32 in the update.
+    pub max_abs_obs: f64,
+    pub max_abs_reward: f64,
+    pub max_abs_intrinsic: f64,
+    /// At most this many actor ids are tracked (acks, counts); more are forgotten.
+    pub max_tracked_actors: usize,
+    /// Seconds an actor's counts are kept after it left.
+    pub actor_grace_s: f64,
     /// Synchronous mode: each version takes exactly one trajectory from each
     /// of this many actors, ordered by actor id, so a seeded run is reproducible.
     pub sync_actors: Option<usize>,
@@ -80,6 +89,11 @@ impl Default for DistributedConfig {
             queue_capacity: 8,
             max_in_flight: 2,
             max_message_bytes: crate::wire::DEFAULT_MAX_MESSAGE_BYTES,
+            max_abs_obs: 1e6,
+            max_abs_reward: 1e6,
+            max_abs_intrinsic: 1e6,
+            max_tracked_actors: 1024,
+            actor_grace_s: 30.0,
             sync_actors: None,
         }
     }
@@ -95,9 +109,23 @@ impl DistributedConfig {
             (self.queue_capacity as u64, "distributed.queue_capacity"),
             (self.max_in_flight, "distributed.max_in_flight"),
             (self.max_message_bytes as u64, "distributed.max_message_bytes"),
+            (self.max_tracked_actors as u64, "distributed.max_tracked_actors"),
         ] {
             if v == 0 {
                 return Err(Error::config(f, "must be > 0"));
+            }
+        }
+        if self.max_message_bytes > crate::wire::MAX_MESSAGE_BYTES_LIMIT {
+            return Err(Error::config("distributed.max_message_bytes", "must be at most 1 GiB"));
+        }
+        for (v, f) in [
+            (self.max_abs_obs, "distributed.max_abs_obs"),
+            (self.max_abs_reward, "distributed.max_abs_reward"),
+            (self.max_abs_intrinsic, "distributed.max_abs_intrinsic"),
+            (self.actor_grace_s, "distributed.actor_grace_s"),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::config(f, "must be finite and > 0"));
             }
         }
         if self.sync_actors == Some(0) {
@@ -181,16 +209,32 @@ pub struct Collector {
 }
 
 impl Collector {
-    pub fn new(env: &EnvConfig, num_envs: usize, seed: u64) -> Result<Self> {
-        let envs = env.make_many(num_envs, seed)?;
+    /// `problem_seed` fixes the MDP (e.g. Deep Sea's action mapping) and
+    /// must be the run's seed, so every actor of a run plays the same
+    /// problem; `stream_seed` fixes this collector's episodes and actions.
+    pub fn new(env: &EnvConfig, num_envs: usize, problem_seed: u64, stream_seed: u64) -> Result<Self> {
+        let envs = env.make_many(num_envs, problem_seed)?;
         Ok(Self {
-            venv: VecEnv::new(envs, seed),
-            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_ac70),
+            venv: VecEnv::new(envs, stream_seed),
+            rng: ChaCha8Rng::seed_from_u64(stream_seed ^ 0x5eed_ac70),
             cache: AcCache::default(),
             actions: Vec::new(),
             step_actions: Vec::new(),
             logp: Vec::new(),
         })
+    }
+
+    /// The environments and the action RNG: what a synchronous actor sends
+    /// with each trajectory, so a resumed run continues its episode streams.
+    pub fn save_state(&self) -> Vec<u8> {
+        crate::env::snapshot(&(self.venv.save_state(), &self.rng))
+    }
+
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
+        let (venv, rng): (Vec<u8>, ChaCha8Rng) = crate::env::restore(bytes)?;
+        self.venv.load_state(&venv)?;
+        self.rng = rng;
+        Ok(())
     }
 
     /// Fills `out` with `len` steps of every environment under `agent`.
@@ -227,6 +271,8 @@ impl Collector {
 pub struct UpdateStats {
     pub loss: LossStats,
     pub grad_norm: f64,
+    /// The loss or the gradient was not finite, so the policy did not change.
+    pub skipped: bool,
     /// Mean importance ratio π/μ over the batch (1 when on-policy).
     pub mean_rho: f64,
     /// Mean raw J_i and J_e per step of the batch.
@@ -248,6 +294,8 @@ pub struct Learner {
     pub module: Box<dyn IntrinsicModule>,
     pub normaliser: RewardNormaliser,
     pub mix: IntrinsicConfig,
+    /// Updates whose loss or gradient was not finite and so changed nothing.
+    pub skipped_updates: u64,
     cache: AcCache<f32>,
     aux: AcCache<f32>,
 }
@@ -275,13 +323,23 @@ impl Learner {
             module,
             normaliser: RewardNormaliser::new(cfg.intrinsic.gamma),
             mix: cfg.intrinsic.clone(),
+            skipped_updates: 0,
             cache: AcCache::default(),
             aux: AcCache::default(),
         })
     }
 
-    /// One gradient step on a rollout, correcting for the behaviour policy with V-trace.
+    /// One gradient step on a rollout whose environment `i` is stream `i`
+    /// (the single-process trainer's case).
     pub fn update(&mut self, r: &Rollout) -> UpdateStats {
+        let streams: Vec<String> = (0..r.num_envs).map(|i| i.to_string()).collect();
+        self.update_streams(r, &streams)
+    }
+
+    /// One gradient step on a rollout, correcting for the behaviour policy
+    /// with V-trace. `streams` names each column's environment stream (e.g.
+    /// `actor-0/3`), across which the intrinsic normaliser carries its return.
+    pub fn update_streams(&mut self, r: &Rollout, streams: &[String]) -> UpdateStats {
         let (n, m, a) = (r.steps(), r.num_envs, self.agent.n_actions);
         let gamma = self.gamma;
 
@@ -291,7 +349,7 @@ impl Learner {
         let done: Vec<bool> = r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| d || t).collect();
         let mut scale = 1.0;
         if self.mix.method != intrinsic::Method::None && self.mix.normalise {
-            self.normaliser.observe(&r.intrinsic, &done, m);
+            self.normaliser.observe(&r.intrinsic, &done, streams);
             scale = self.normaliser.scale();
         }
         let (c1, c2) = (self.mix.c1 as f32, (self.mix.c2 * scale) as f32);
@@ -325,7 +383,14 @@ impl Learner {
         self.agent.params.zero_grad();
         self.agent.backward(&mut self.cache, &dlogits, &dvalues);
         let p = &mut self.agent.params;
-        let s = self.adam.step(&mut p.values, &p.grads);
+        // A non-finite loss or gradient leaves the policy as it was (Adam
+        // refuses the step); the batch is counted as skipped.
+        let s = if loss.total.is_finite() {
+            self.adam.step(&mut p.values, &p.grads)
+        } else {
+            AdamStats { grad_norm: f64::NAN, clip_scale: 0.0, skipped: true }
+        };
+        self.skipped_updates += s.skipped as u64;
         let mean_rho = log_rhos.iter().map(|l| (*l as f64).exp()).sum::<f64>() / n as f64;
         let mut intrinsic_losses = Vec::new();
         for _ in 0..self.mix.epochs {
@@ -333,7 +398,15 @@ impl Learner {
         }
         let intrinsic_mean = r.intrinsic.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
         let extrinsic_mean = r.rewards.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
-        UpdateStats { loss, grad_norm: s.grad_norm, mean_rho, intrinsic_mean, extrinsic_mean, intrinsic_losses }
+        UpdateStats {
+            loss,
+            grad_norm: s.grad_norm,
+            skipped: s.skipped,
+            mean_rho,
+            intrinsic_mean,
+            extrinsic_mean,
+            intrinsic_losses,
+        }
     }
 }
 
@@ -378,7 +451,7 @@ impl RecentEpisodes {
 /// update's record and the episodes that finished in its rollout.
 pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[EpisodeStats])) -> Result<TrainSummary> {
     let mut learner = Learner::new(cfg)?;
-    let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed)?;
+    let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed, cfg.seed)?;
     let mut rollout = Rollout::default();
     let mut recent = RecentEpisodes::default();
     let mut summary = TrainSummary { env_steps: 0, updates: 0, episodes: Vec::new(), reached_target_at: None };
@@ -404,6 +477,7 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
             value_loss: stats.loss.value,
             entropy: stats.loss.entropy,
             grad_norm: stats.grad_norm,
+            skipped_updates: learner.skipped_updates,
             mean_return_20: mean,
             success_rate_20: recent.success_rate(),
             intrinsic_mean: stats.intrinsic_mean,
@@ -423,4 +497,35 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
         }
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_update_on_extreme_values_is_skipped_and_the_policy_stays_finite() {
+        let cfg = TrainConfig::default();
+        let mut learner = Learner::new(&cfg).unwrap();
+        let mut collector = Collector::new(&cfg.env, cfg.num_envs, 1, 1).unwrap();
+        let mut good = Rollout::default();
+        collector.collect(&learner.agent, cfg.rollout_len, &mut good);
+        assert!(!learner.update(&good).skipped);
+        let before = learner.agent.params.values.clone();
+        // Finite inputs whose activations overflow f32 (the worked example of the issue).
+        let mut huge_obs = good.clone();
+        huge_obs.obs.iter_mut().for_each(|v| *v = 1e30);
+        let mut huge_reward = good.clone();
+        huge_reward.rewards.iter_mut().for_each(|v| *v = 1e30);
+        for r in [&huge_obs, &huge_reward] {
+            assert!(r.validate().is_ok(), "finite, so the wire check alone lets it through");
+            let s = learner.update(r);
+            assert!(s.skipped, "loss {:?}, grad norm {}", s.loss, s.grad_norm);
+            assert_eq!(learner.agent.params.values, before, "a skipped update changed the policy");
+        }
+        assert_eq!(learner.skipped_updates, 2);
+        assert_eq!(learner.adam.step, 1);
+        assert!(!learner.update(&good).skipped, "training goes on after a skipped batch");
+        assert!(learner.agent.params.values.iter().all(|v| v.is_finite()));
+    }
 }

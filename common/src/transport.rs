@@ -84,6 +84,15 @@ impl ZenohArgs {
     }
 }
 
+/// Makes Zenoh itself refuse messages over `max_bytes` (plus room for its
+/// own framing): without this its defragmentation buffer accepts up to
+/// 1 GiB before our size check ever sees the message.
+pub fn limit_message_size(cfg: &mut zenoh::Config, max_bytes: usize) -> Result<()> {
+    let limit = max_bytes.saturating_add(64 << 10);
+    cfg.insert_json5("transport/link/rx/max_message_size", &limit.to_string())
+        .map_err(|e| transport_err("transport/link/rx/max_message_size", e))
+}
+
 /// Opens a Zenoh session.
 pub async fn open(ep: &Endpoints) -> Result<zenoh::Session> {
     zenoh::open(zenoh_config(ep)?).await.map_err(|e| transport_err("opening session", e))
@@ -104,9 +113,8 @@ impl Keys {
     /// `run` may hold letters, digits, `-`, `_` and `.`, so it can never
     /// widen a key expression.
     pub fn new(run: &str) -> Result<Self> {
-        let ok = !run.is_empty() && run.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
-        if !ok {
-            return Err(Error::config("run", format!("`{run}` must be non-empty [A-Za-z0-9._-]")));
+        if !crate::wire::valid_name(run) {
+            return Err(Error::config("run", format!("`{run}` must be 1 to 128 of [A-Za-z0-9._-]")));
         }
         Ok(Self { prefix: format!("imsm/{run}") })
     }

@@ -18,16 +18,51 @@ use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
 /// Bumped on any incompatible change of a message body.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 const HEADER: usize = 7;
-/// Bincode never claims more than this while decoding, whatever the lengths in
-/// a hostile message say; the runtime cap on the message size is checked first.
-const DECODE_LIMIT: usize = 256 << 20;
 /// Default cap on one message, in bytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// The largest cap a config may set.
+pub const MAX_MESSAGE_BYTES_LIMIT: usize = 1 << 30;
 
-fn bincode_config() -> impl bincode::config::Config {
-    bincode::config::standard().with_little_endian().with_limit::<DECODE_LIMIT>()
+fn encode_config() -> impl bincode::config::Config {
+    bincode::config::standard().with_little_endian()
+}
+
+/// Decodes a body with an allocation limit that follows its own size.
+///
+/// Through serde, bincode claims allocations only for strings (sequences
+/// grow with the elements actually read), so a valid body never claims more
+/// than its length. The limit is that length rounded up to a power of two
+/// (at least 4 KiB): a hostile 20-byte message cannot make us reserve more
+/// than 4 KiB, whatever its length prefixes say. (`with_limit` takes a
+/// constant, hence the table.)
+fn decode_body<M: DeserializeOwned>(body: &[u8]) -> Result<(M, usize), bincode::error::DecodeError> {
+    macro_rules! limited {
+        ($($shift:literal)*) => {
+            match body.len() {
+                $(n if n <= 1usize << $shift => bincode::serde::decode_from_slice(
+                    body,
+                    bincode::config::standard().with_little_endian().with_limit::<{ 1usize << $shift }>(),
+                ),)*
+                _ => bincode::serde::decode_from_slice(
+                    body,
+                    bincode::config::standard().with_little_endian().with_limit::<MAX_MESSAGE_BYTES_LIMIT>(),
+                ),
+            }
+        };
+    }
+    limited!(12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29)
+}
+
+/// A run or actor name: non-empty, at most 128 of [A-Za-z0-9._-], so it
+/// can never widen a key expression.
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty() && s.len() <= 128 && s.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+}
+
+fn check_name(what: &str, s: &str) -> Result<(), String> {
+    if valid_name(s) { Ok(()) } else { Err(format!("{what} `{}` is not a valid name", s.escape_debug())) }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -88,11 +123,21 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
     out.push(M::KIND as u8);
     // Encoding plain data into a Vec cannot fail.
-    bincode::serde::encode_into_std_write(msg, &mut out, bincode_config()).expect("encoding into a Vec");
+    bincode::serde::encode_into_std_write(msg, &mut out, encode_config()).expect("encoding into a Vec");
     out
 }
 
 pub fn decode<M: Message>(bytes: &[u8], max_bytes: usize) -> Result<M, WireError> {
+    check_header(bytes, M::KIND, max_bytes)?;
+    let (msg, used): (M, usize) = decode_body(&bytes[HEADER..]).map_err(|e| WireError::Body(e.to_string()))?;
+    if used != bytes.len() - HEADER {
+        return Err(WireError::Body(format!("{} trailing bytes", bytes.len() - HEADER - used)));
+    }
+    msg.validate().map_err(WireError::Invalid)?;
+    Ok(msg)
+}
+
+fn check_header(bytes: &[u8], kind: Kind, max_bytes: usize) -> Result<(), WireError> {
     if bytes.len() > max_bytes {
         return Err(WireError::TooLarge { len: bytes.len(), max: max_bytes });
     }
@@ -106,16 +151,30 @@ pub fn decode<M: Message>(bytes: &[u8], max_bytes: usize) -> Result<M, WireError
     if version != PROTOCOL_VERSION {
         return Err(WireError::Version { got: version });
     }
-    if bytes[6] != M::KIND as u8 {
-        return Err(WireError::WrongKind { got: bytes[6], expected: M::KIND });
+    if bytes[6] != kind as u8 {
+        return Err(WireError::WrongKind { got: bytes[6], expected: kind });
     }
-    let (msg, used): (M, usize) = bincode::serde::decode_from_slice(&bytes[HEADER..], bincode_config())
-        .map_err(|e| WireError::Body(e.to_string()))?;
-    if used != bytes.len() - HEADER {
-        return Err(WireError::Body(format!("{} trailing bytes", bytes.len() - HEADER - used)));
-    }
-    msg.validate().map_err(WireError::Invalid)?;
-    Ok(msg)
+    Ok(())
+}
+
+/// The first fields of a trajectory message, read without decoding the
+/// rollout: what the receive callback needs to count and acknowledge a
+/// message it has to drop.
+#[derive(Clone, Debug, PartialEq, Eq, Deserialize)]
+pub struct TrajectoryHead {
+    pub run: String,
+    pub actor: String,
+    pub seq: u64,
+}
+
+/// Reads the [`TrajectoryHead`] of an encoded [`TrajectoryMsg`].
+pub fn peek_trajectory(bytes: &[u8], max_bytes: usize) -> Result<TrajectoryHead, WireError> {
+    check_header(bytes, Kind::Trajectory, max_bytes)?;
+    // The head is a prefix of the body: decode it alone, ignoring the rest.
+    let prefix = &bytes[HEADER..bytes.len().min(HEADER + 1024)];
+    let (head, _): (TrajectoryHead, usize) = decode_body(prefix).map_err(|e| WireError::Body(e.to_string()))?;
+    check_name("actor", &head.actor).map_err(WireError::Invalid)?;
+    Ok(head)
 }
 
 /// A batch of T steps of M environments from one actor.
@@ -129,11 +188,20 @@ pub struct TrajectoryMsg {
     pub policy_version: u64,
     pub env: String,
     pub rollout: Rollout,
+    /// Synchronous mode: the actor's collector state after this rollout
+    /// (environments, RNG), which the learner checkpoints so a resumed run
+    /// continues the same episode streams bit for bit.
+    pub resume_state: Option<Vec<u8>>,
 }
 
 impl Message for TrajectoryMsg {
     const KIND: Kind = Kind::Trajectory;
     fn validate(&self) -> Result<(), String> {
+        check_name("run", &self.run)?;
+        check_name("actor", &self.actor)?;
+        if self.seq == u64::MAX {
+            return Err("sequence number at its maximum".into());
+        }
         self.rollout.validate()
     }
 }
@@ -170,9 +238,15 @@ pub struct WeightsMsg {
 impl Message for WeightsMsg {
     const KIND: Kind = Kind::Weights;
     fn validate(&self) -> Result<(), String> {
+        check_name("run", &self.run)?;
         self.blobs.iter().try_for_each(|(name, b)| b.validate(name))
     }
 }
+
+/// Bound on the episodes one stats report may carry.
+pub const MAX_REPORTED_EPISODES: usize = 100_000;
+/// Bound on the actors one acks message may name.
+pub const MAX_ACKED_ACTORS: usize = 100_000;
 
 /// An actor's periodic report; `leaving` marks its last one.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -189,6 +263,20 @@ pub struct ActorStatsMsg {
 
 impl Message for ActorStatsMsg {
     const KIND: Kind = Kind::ActorStats;
+    fn validate(&self) -> Result<(), String> {
+        check_name("run", &self.run)?;
+        check_name("actor", &self.actor)?;
+        if !(self.env_steps_per_s.is_finite() && self.env_steps_per_s >= 0.0) {
+            return Err(format!("env_steps_per_s = {} is not a rate", self.env_steps_per_s));
+        }
+        if self.recent_episodes.len() > MAX_REPORTED_EPISODES {
+            return Err(format!("{} episodes in one report", self.recent_episodes.len()));
+        }
+        if self.recent_episodes.iter().any(|e| !e.ret.is_finite()) {
+            return Err("an episode return is not finite".into());
+        }
+        Ok(())
+    }
 }
 
 /// Flow control: per actor, one past the highest sequence number the
@@ -199,10 +287,20 @@ impl Message for ActorStatsMsg {
 pub struct AcksMsg {
     pub run: String,
     pub acks: BTreeMap<String, u64>,
+    /// Per actor, trajectories dropped unread because the learner's queue
+    /// was full (their slots are acknowledged all the same).
+    pub dropped: BTreeMap<String, u64>,
 }
 
 impl Message for AcksMsg {
     const KIND: Kind = Kind::Acks;
+    fn validate(&self) -> Result<(), String> {
+        check_name("run", &self.run)?;
+        if self.acks.len() > MAX_ACKED_ACTORS || self.dropped.len() > MAX_ACKED_ACTORS {
+            return Err(format!("{} acks in one message", self.acks.len()));
+        }
+        self.acks.keys().chain(self.dropped.keys()).try_for_each(|a| check_name("actor", a))
+    }
 }
 
 /// The run's configuration as TOML, served to joining actors.
@@ -210,10 +308,18 @@ impl Message for AcksMsg {
 pub struct RunConfigMsg {
     pub run: String,
     pub toml: String,
+    /// Synchronous mode after a resume: each actor's checkpointed collector state.
+    pub actor_states: BTreeMap<String, Vec<u8>>,
 }
 
 impl Message for RunConfigMsg {
     const KIND: Kind = Kind::RunConfig;
+    /// The TOML itself is parsed and validated by the actor, which names
+    /// the field that is wrong.
+    fn validate(&self) -> Result<(), String> {
+        check_name("run", &self.run)?;
+        self.actor_states.keys().try_for_each(|a| check_name("actor", a))
+    }
 }
 
 #[cfg(test)]
@@ -244,6 +350,7 @@ mod tests {
                 bootstrap_obs: vec![0.5; m * d],
                 episodes: vec![EpisodeStats { ret: 3.0, len: 3, success: false }],
             },
+            resume_state: None,
         }
     }
 
@@ -293,6 +400,59 @@ mod tests {
         huge.extend_from_slice(&[1, b'r', 1, b'a', 7, 3, 8]);
         huge.extend_from_slice(&[0xfd, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x0f]);
         assert!(decode::<TrajectoryMsg>(&huge, cap).is_err());
+        // Spoofed or overflowing identities and sequence numbers.
+        let mut bad = traj();
+        bad.actor = "a/*".into();
+        assert_eq!(reason(&encode(&bad)), "invalid");
+        let mut bad = traj();
+        bad.seq = u64::MAX;
+        assert_eq!(reason(&encode(&bad)), "invalid");
+    }
+
+    #[test]
+    fn a_tiny_message_cannot_claim_a_large_allocation() {
+        // A string whose length prefix claims 200 MiB, in a 20-byte body: the
+        // limit follows the body's size, so bincode refuses before allocating.
+        let mut b = MAGIC.to_vec();
+        b.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+        b.push(Kind::RunConfig as u8);
+        b.extend_from_slice(&[0xfc, 0x00, 0x00, 0x80, 0x0c]); // varint u32: 200 MiB
+        b.extend_from_slice(&[b'x'; 8]);
+        let e = decode::<RunConfigMsg>(&b, DEFAULT_MAX_MESSAGE_BYTES).unwrap_err();
+        assert_eq!(e.reason(), "body");
+        assert!(e.to_string().to_lowercase().contains("limit"), "{e}");
+        // A valid message of any size still decodes.
+        let big = RunConfigMsg { run: "r".into(), toml: "x".repeat(3 << 20), actor_states: BTreeMap::new() };
+        assert_eq!(decode::<RunConfigMsg>(&encode(&big), DEFAULT_MAX_MESSAGE_BYTES).unwrap(), big);
+    }
+
+    #[test]
+    fn every_message_kind_is_validated() {
+        let cap = 1 << 20;
+        let stats = ActorStatsMsg {
+            run: "r".into(),
+            actor: "a".into(),
+            pid: 1,
+            env_steps: 10,
+            env_steps_per_s: f64::NAN,
+            policy_version: 0,
+            leaving: false,
+            recent_episodes: vec![],
+        };
+        assert_eq!(decode::<ActorStatsMsg>(&encode(&stats), cap).unwrap_err().reason(), "invalid");
+        let acks =
+            AcksMsg { run: "r".into(), acks: BTreeMap::from([("x y".to_string(), 1)]), dropped: BTreeMap::new() };
+        assert_eq!(decode::<AcksMsg>(&encode(&acks), cap).unwrap_err().reason(), "invalid");
+        let cfg = RunConfigMsg { run: "../r".into(), toml: String::new(), actor_states: BTreeMap::new() };
+        assert_eq!(decode::<RunConfigMsg>(&encode(&cfg), cap).unwrap_err().reason(), "invalid");
+    }
+
+    #[test]
+    fn the_head_of_a_trajectory_is_read_without_the_rollout() {
+        let msg = traj();
+        let head = peek_trajectory(&encode(&msg), 1 << 20).unwrap();
+        assert_eq!(head, TrajectoryHead { run: "r".into(), actor: "a".into(), seq: 7 });
+        assert_eq!(peek_trajectory(&[0; 3], 1 << 20).unwrap_err().reason(), "truncated");
     }
 
     #[test]

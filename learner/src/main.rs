@@ -4,6 +4,7 @@
 
 mod config_args;
 mod ingest;
+mod ledger;
 mod membership;
 mod render;
 mod serve;
@@ -33,6 +34,10 @@ enum Command {
     Eval(threat_cmd::EvalArgs),
     /// Threat field: draw one episode (true field, belief, path) as a PNG.
     Render(threat_cmd::RenderArgs),
+    /// The actor's commands (`learner actor run …`), so one binary can run
+    /// both sides; `--spawn-actors` starts its local actors this way.
+    #[command(subcommand, hide = true)]
+    Actor(actor::Command),
 }
 
 fn main() -> ExitCode {
@@ -46,5 +51,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run(args) => serve::run(*args),
         Command::Eval(args) => threat_cmd::eval(args),
         Command::Render(args) => threat_cmd::render(args),
+        Command::Actor(command) => actor::run(command),
     }
 }

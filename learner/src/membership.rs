@@ -56,10 +56,14 @@ pub fn on_token(m: &Shared, sample: &Sample, changes: &tokio::sync::mpsc::Unboun
     }
 }
 
-/// Stats callback: an actor's periodic report.
+/// Stats callback: an actor's periodic report. Only live actors' reports
+/// count, and only on their own key, so invented ids cannot grow the maps.
 pub fn on_stats(m: &Shared, sample: &Sample, max_bytes: usize) {
     let Ok(s) = decode::<ActorStatsMsg>(&sample.payload().to_bytes(), max_bytes) else { return };
     let mut m = m.lock().expect("membership lock");
+    if s.actor != Keys::actor_of(sample.key_expr().as_str()) || !m.alive.contains(&s.actor) {
+        return;
+    }
     if s.leaving {
         m.leaving.insert(s.actor.clone());
     }

@@ -11,31 +11,32 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use imsm_common::checkpoint::{self, Checkpoint};
+use imsm_common::intrinsic::RewardNormaliser;
 use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
 use imsm_common::rl::Rollout;
 use imsm_common::train::{Learner, RecentEpisodes, TrainConfig, env_dims};
 use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs};
-use imsm_common::wire::{AcksMsg, RunConfigMsg, TrajectoryMsg, WeightsMsg, encode};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use imsm_common::wire::{Message, RunConfigMsg, TrajectoryMsg, WeightsMsg, encode, peek_trajectory};
+use rand::Rng;
 use tokio::sync::watch;
 use zenoh::bytes::Encoding;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
-use zenoh::pubsub::Subscriber;
+use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
 use crate::config_args::ConfigArgs;
 use crate::ingest::{Expect, Ingest};
+use crate::ledger::{Ledger, SharedLedger};
 use crate::membership::{self, Membership};
-use crate::spawn::{LocalActors, actor_binary};
+use crate::spawn::{ActorProgram, LocalActors};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -68,7 +69,7 @@ pub struct RunArgs {
     /// Stop after this many updates (versions).
     #[arg(long)]
     max_updates: Option<u64>,
-    /// The actor binary for --spawn-actors (default: next to this one).
+    /// The actor binary for --spawn-actors (default: this executable, in its actor mode).
     #[arg(long)]
     actor_bin: Option<PathBuf>,
 }
@@ -79,35 +80,84 @@ struct Core {
     learner: Learner,
     version: u64,
     env_steps: u64,
-    rng: ChaCha8Rng,
+    /// Synchronous mode: each actor's collector state after the trajectory
+    /// it last contributed, so a resume continues its episode streams.
+    actor_states: BTreeMap<String, Vec<u8>>,
     /// Random per process, so actors can tell a restarted learner from an old one.
     id: u64,
+}
+
+/// Refuses a resume whose config changes what the checkpoint's state is
+/// for, naming the field; every other field takes effect.
+fn check_resumable(stored: &TrainConfig, cfg: &TrainConfig, has_actor_states: bool) -> Result<()> {
+    let (s, c) = (&stored.intrinsic, &cfg.intrinsic);
+    let fixed = [
+        ("env", stored.env != cfg.env, format!("{} -> {}", stored.env.id(), cfg.env.id())),
+        (
+            "seed",
+            stored.seed != cfg.seed,
+            format!("{} -> {} (it fixes the problem, e.g. Deep Sea's mapping)", stored.seed, cfg.seed),
+        ),
+        ("policy", stored.policy != cfg.policy, "the network's shape".into()),
+        ("intrinsic.method", s.method != c.method, format!("{:?} -> {:?}", s.method, c.method)),
+        (
+            "intrinsic (network shape)",
+            (&s.hidden, s.latent_dim, s.rnd_dim, s.icm_feature_dim, s.residual)
+                != (&c.hidden, c.latent_dim, c.rnd_dim, c.icm_feature_dim, c.residual),
+            "hidden, latent_dim, rnd_dim, icm_feature_dim or residual".into(),
+        ),
+        (
+            "num_envs",
+            has_actor_states && stored.num_envs != cfg.num_envs,
+            "the checkpointed actor states are for the old value".into(),
+        ),
+    ];
+    match fixed.into_iter().find(|(_, changed, _)| *changed) {
+        Some((field, _, detail)) => bail!("--resume cannot change `{field}` ({detail}); start a new run instead"),
+        None => Ok(()),
+    }
 }
 
 impl Core {
     fn new(cfg: TrainConfig) -> Result<Self> {
         let learner = Learner::new(&cfg)?;
-        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1ea2_4e2d);
-        Ok(Self { cfg, learner, version: 0, env_steps: 0, rng, id: rand::rng().random() })
+        Ok(Self { cfg, learner, version: 0, env_steps: 0, actor_states: BTreeMap::new(), id: rand::rng().random() })
     }
 
-    fn restore(dir: &Path) -> Result<Self> {
-        let ck = checkpoint::load(dir)?;
-        let cfg: TrainConfig = toml::from_str(&ck.config_toml).context("config stored in the checkpoint")?;
+    /// A learner for `cfg` carrying on from `ck`. The optimisers keep their
+    /// moments and step count but take `cfg`'s hyper-parameters, so `--lr`
+    /// on a resume takes effect.
+    fn restore(ck: Checkpoint, cfg: TrainConfig) -> Result<Self> {
         let mut core = Self::new(cfg)?;
+        let l = &mut core.learner;
         let blob = ck.blobs.get("policy").context("checkpoint has no `policy` blob")?;
-        core.learner.agent.load_blob(blob)?;
-        core.learner.module.load_blobs(&ck.blobs).context("the checkpoint's intrinsic module")?;
+        l.agent.load_blob(blob).context("the checkpoint's policy")?;
+        l.module.load_blobs(&ck.blobs).context("the checkpoint's intrinsic module")?;
         if let Some(adam) = ck.optimisers.get("intrinsic") {
-            core.learner.module.set_optimiser(adam.clone()).context("the checkpoint's intrinsic optimiser")?;
+            let adam = adam.clone().with_config(core.cfg.intrinsic.adam.clone());
+            l.module.set_optimiser(adam).context("the checkpoint's intrinsic optimiser")?;
         }
-        if let Some(b) = ck.blobs.get("intrinsic_norm") {
-            core.learner.normaliser.stats.load_blob(b).context("the checkpoint's intrinsic normaliser")?;
+        let adam = ck.optimisers.get("policy").context("checkpoint has no `policy` optimiser")?;
+        anyhow::ensure!(adam.len() == l.agent.params.len(), "the checkpoint's policy optimiser has the wrong size");
+        l.adam = adam.clone().with_config(core.cfg.adam.clone());
+        for (name, bytes) in &ck.states {
+            match name.split_once('/') {
+                None if name == "intrinsic" => {
+                    l.module.load_state(bytes).context("the checkpoint's intrinsic state")?
+                }
+                None if name == "normaliser" => {
+                    let n: RewardNormaliser =
+                        imsm_common::env::restore(bytes).context("the checkpoint's normaliser")?;
+                    l.normaliser = RewardNormaliser { gamma: core.cfg.intrinsic.gamma, ..n };
+                }
+                Some(("actor", id)) => {
+                    core.actor_states.insert(id.to_string(), bytes.clone());
+                }
+                _ => tracing::warn!(state = name, "ignoring an unknown state in the checkpoint"),
+            }
         }
-        core.learner.adam = ck.optimisers.get("policy").context("checkpoint has no `policy` optimiser")?.clone();
         core.version = ck.version;
         core.env_steps = ck.env_steps;
-        core.rng = ck.rng;
         Ok(core)
     }
 
@@ -125,15 +175,18 @@ impl Core {
     }
 
     fn checkpoint(&self, dir: &Path) -> Result<()> {
+        let weights = self.weights();
+        weights.validate().map_err(|e| anyhow::anyhow!("refusing to checkpoint: {e}"))?;
+        let mut states = BTreeMap::from([
+            ("intrinsic".to_string(), self.learner.module.save_state()),
+            ("normaliser".to_string(), imsm_common::env::snapshot(&self.learner.normaliser)),
+        ]);
+        states.extend(self.actor_states.iter().map(|(id, s)| (format!("actor/{id}"), s.clone())));
         let ck = Checkpoint {
             version: self.version,
             env_steps: self.env_steps,
             config_toml: toml::to_string(&self.cfg)?,
-            blobs: {
-                let mut b = self.weights().blobs;
-                b.insert("intrinsic_norm".to_string(), self.learner.normaliser.stats.to_blob());
-                b
-            },
+            blobs: weights.blobs,
             optimisers: {
                 let mut o = BTreeMap::from([("policy".to_string(), self.learner.adam.clone())]);
                 if let Some(a) = self.learner.module.optimiser() {
@@ -141,7 +194,7 @@ impl Core {
                 }
                 o
             },
-            rng: self.rng.clone(),
+            states,
         };
         checkpoint::save(dir, &ck)?;
         Ok(())
@@ -149,20 +202,13 @@ impl Core {
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
-    let mut core = match &a.resume {
-        Some(dir) => {
-            let core = Core::restore(dir)?;
-            tracing::info!(dir = %dir.display(), version = core.version, env_steps = core.env_steps, "resuming");
-            core
-        }
-        None => {
-            let cfg = a.cfg.apply(None)?;
-            a.cfg.validate(&cfg)?;
-            Core::new(cfg)?
-        }
+    let ck = a.resume.as_deref().map(checkpoint::load).transpose()?;
+    let stored = match &ck {
+        Some(ck) => Some(toml::from_str::<TrainConfig>(&ck.config_toml).context("config stored in the checkpoint")?),
+        None => None,
     };
-    // Flags override the stored config on resume too.
-    let mut cfg = if a.resume.is_some() { a.cfg.apply(Some(core.cfg.clone()))? } else { core.cfg.clone() };
+    // Flags (and a --config) override the stored config on resume too.
+    let mut cfg = a.cfg.apply(stored.clone())?;
     if let Some(run) = &a.run {
         cfg.distributed.run = run.clone();
     }
@@ -175,15 +221,26 @@ pub fn run(a: RunArgs) -> Result<()> {
         cfg.distributed.broadcast_every = 1;
     }
     a.cfg.validate(&cfg)?;
+    if let (Some(stored), Some(ck)) = (&stored, &ck) {
+        check_resumable(stored, &cfg, ck.states.keys().any(|k| k.starts_with("actor/")))?;
+    }
     if a.cfg.print_config {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
     }
-    core.cfg = cfg;
+    let core = match ck {
+        Some(ck) => {
+            let core = Core::restore(ck, cfg)?;
+            tracing::info!(version = core.version, env_steps = core.env_steps, "resuming");
+            core
+        }
+        None => Core::new(cfg)?,
+    };
+    // A resumed run keeps checkpointing where it came from unless told otherwise.
     let dir = a
-        .resume
+        .checkpoint_dir
         .clone()
-        .or_else(|| a.checkpoint_dir.clone())
+        .or_else(|| a.resume.clone())
         .unwrap_or_else(|| PathBuf::from("runs").join(&core.cfg.distributed.run));
     checkpoint::write_atomic(&dir, "config.toml", toml::to_string(&core.cfg)?.as_bytes())?;
 
@@ -205,6 +262,7 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
         zcfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "250000")
             .map_err(|e| anyhow::anyhow!("wait_before_close: {e}"))?;
     }
+    transport::limit_message_size(&mut zcfg, cfg.distributed.max_message_bytes)?;
     let session = zenoh::open(zcfg.clone()).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
     let z = |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
     tracing::info!(run = cfg.distributed.run, listen = ?endpoints.listen, connect = ?endpoints.connect, version = core.version, "learner up");
@@ -226,9 +284,30 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
         .callback(move |s| membership::on_stats(&m, &s, cap))
         .await
         .map_err(z("stats subscriber"))?;
-    let trajectories = session
+    // The receive callback runs on Zenoh's few receive threads, so it never
+    // blocks: with the queue full it drops the message, counts it against its
+    // actor and frees the actor's slot, whose next ack says so.
+    let ledger =
+        Ledger::shared(cfg.distributed.max_tracked_actors, Duration::from_secs_f64(cfg.distributed.actor_grace_s));
+    let queue = Arc::new(Queue::default());
+    let (traj_tx, traj_rx) = std::sync::mpsc::sync_channel::<Sample>(cfg.distributed.queue_capacity);
+    let (l, q, run, cap) =
+        (ledger.clone(), queue.clone(), cfg.distributed.run.clone(), cfg.distributed.max_message_bytes);
+    let _trajectories = session
         .declare_subscriber(keys.traj_all())
-        .with(FifoChannel::new(cfg.distributed.queue_capacity))
+        .callback(move |sample| {
+            q.depth.fetch_add(1, Ordering::SeqCst);
+            if let Err(TrySendError::Full(sample)) = traj_tx.try_send(sample) {
+                q.depth.fetch_sub(1, Ordering::SeqCst);
+                let key_actor = Keys::actor_of(sample.key_expr().as_str());
+                let mut l = l.lock().expect("ledger lock");
+                match peek_trajectory(&sample.payload().to_bytes(), cap) {
+                    Ok(h) if h.actor == key_actor && h.run == run => l.dropped(&h.actor, h.seq),
+                    Ok(_) => l.reject("identity"),
+                    Err(e) => l.reject(e.reason()),
+                }
+            }
+        })
         .await
         .map_err(z("trajectory subscriber"))?;
 
@@ -243,7 +322,11 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     // Acks may be dropped under congestion: an actor waits at most a second for one.
     let (acks_tx, acks_rx) = watch::channel(Arc::new(Vec::new()));
     publish_latest(&session, keys.acks(), CongestionControl::Drop, Encoding::ZENOH_BYTES, acks_rx).await?;
-    let config_msg = encode(&RunConfigMsg { run: cfg.distributed.run.clone(), toml: toml::to_string(&cfg)? });
+    let config_msg = encode(&RunConfigMsg {
+        run: cfg.distributed.run.clone(),
+        toml: toml::to_string(&cfg)?,
+        actor_states: core.actor_states.clone(),
+    });
     let (_config_tx, config_rx) = watch::channel(Arc::new(config_msg));
     serve_queryable(&session, keys.config(), config_rx).await?;
 
@@ -256,15 +339,17 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     let mut local = match a.spawn_actors {
         0 => None,
         n => {
-            let bin = actor_binary(a.actor_bin.as_deref())?;
+            let prog = ActorProgram::resolve(a.actor_bin.as_deref())?;
             let endpoint = loopback_endpoint(&zcfg)?;
-            Some(LocalActors::spawn(n, &bin, &endpoint, &cfg.distributed.run, endpoints.config_file.as_deref())?)
+            Some(LocalActors::spawn(n, &prog, &endpoint, &cfg.distributed.run, endpoints.config_file.as_deref())?)
         }
     };
 
     let out = a.metrics.as_deref().map(JsonlWriter::create).transpose()?;
     let ctx = TrainLoop {
-        trajectories,
+        trajectories: traj_rx,
+        queue,
+        ledger,
         weights: weights_tx,
         acks: acks_tx,
         metrics: metrics_tx,
@@ -393,8 +478,16 @@ fn loopback_endpoint(cfg: &zenoh::Config) -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
+/// How many trajectories wait between the receive callback and the training thread.
+#[derive(Debug, Default)]
+struct Queue {
+    depth: AtomicUsize,
+}
+
 struct TrainLoop {
-    trajectories: Subscriber<FifoChannelHandler<Sample>>,
+    trajectories: Receiver<Sample>,
+    queue: Arc<Queue>,
+    ledger: SharedLedger,
     weights: watch::Sender<Arc<Vec<u8>>>,
     acks: watch::Sender<Arc<Vec<u8>>>,
     metrics: watch::Sender<Arc<Vec<u8>>>,
@@ -407,17 +500,23 @@ struct TrainLoop {
 }
 
 impl TrainLoop {
+    fn publish_acks(&self, run: &str, alive: &std::collections::BTreeSet<String>) {
+        let acks = self.ledger.lock().expect("ledger lock").acks(run, alive);
+        self.acks.send_replace(Arc::new(encode(&acks)));
+    }
+
     fn run(mut self, mut core: Core) -> Result<()> {
         let cfg = core.cfg.clone();
         let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
         let mut ingest = Ingest::new(Expect::new(&cfg, obs_dim, n_actions));
+        let mut last_prune = Instant::now();
+        let mut last_skip_warning: Option<Instant> = None;
         let sync = cfg.distributed.sync_actors;
         // Async: trajectories in arrival order. Sync: one per actor, by id.
         let mut pending: Vec<(String, TrajectoryMsg, u64)> = Vec::new();
         let mut recent = RecentEpisodes::default();
         let (start, start_updates, start_steps) = (Instant::now(), core.version, core.env_steps);
         let mut episodes = 0u64;
-        let mut accepted: BTreeMap<String, u64> = BTreeMap::new();
         let mut reached_target = false;
         loop {
             let done_steps = core.env_steps >= cfg.total_steps;
@@ -425,26 +524,36 @@ impl TrainLoop {
             if self.stop.load(Ordering::SeqCst) || done_steps || done_updates || reached_target {
                 break;
             }
+            let alive = self.members.lock().expect("membership lock").alive.clone();
+            if last_prune.elapsed() > Duration::from_secs(1) {
+                self.ledger.lock().expect("ledger lock").prune(&alive);
+                if sync.is_none() {
+                    core.learner.normaliser.retain_streams(|s| s.split('/').next().is_some_and(|a| alive.contains(a)));
+                }
+                last_prune = Instant::now();
+            }
             let sample = match self.trajectories.recv_timeout(Duration::from_millis(20)) {
-                Ok(Some(s)) => s,
-                Ok(None) => {
-                    // Idle: repeat the acks in case one was dropped and an actor is waiting.
-                    self.acks.send_modify(|_| {});
+                Ok(s) => s,
+                Err(RecvTimeoutError::Timeout) => {
+                    // Idle: repeat the acks in case one was dropped and an actor is
+                    // waiting (they may also carry the drops of a full queue).
+                    self.publish_acks(&cfg.distributed.run, &alive);
                     continue;
                 }
-                Err(e) => bail!("trajectory subscriber closed: {e}"),
+                Err(RecvTimeoutError::Disconnected) => bail!("trajectory subscriber closed"),
             };
+            self.queue.depth.fetch_sub(1, Ordering::SeqCst);
             let key = sample.key_expr().as_str().to_string();
-            let accepted_msg = ingest.accept(&key, &sample.payload().to_bytes(), core.version);
+            let accepted_msg = {
+                let mut ledger = self.ledger.lock().expect("ledger lock");
+                ingest.accept(&mut ledger, &key, &sample.payload().to_bytes(), core.version)
+            };
             // Every decoded message frees a slot of its actor's in-flight window.
-            self.acks.send_replace(Arc::new(encode(&AcksMsg {
-                run: cfg.distributed.run.clone(),
-                acks: ingest.acks.clone(),
-            })));
+            self.publish_acks(&cfg.distributed.run, &alive);
             let Some((msg, lag)) = accepted_msg else { continue };
             if sync.is_some() {
                 if lag != 0 || pending.iter().any(|(a, ..)| *a == msg.actor) {
-                    *ingest.rejected.entry("sync_duplicate").or_default() += 1;
+                    self.ledger.lock().expect("ledger lock").reject("sync_duplicate");
                     continue;
                 }
                 pending.push((msg.actor.clone(), msg, lag));
@@ -457,16 +566,45 @@ impl TrainLoop {
             }
 
             let batch: Vec<_> = std::mem::take(&mut pending);
-            for (actor, ..) in &batch {
-                *accepted.entry(actor.clone()).or_default() += 1;
+            {
+                let mut ledger = self.ledger.lock().expect("ledger lock");
+                batch.iter().for_each(|(actor, ..)| ledger.accepted(actor));
             }
             let parts: Vec<&Rollout> = batch.iter().map(|(_, m, _)| &m.rollout).collect();
             let rollout = Rollout::concat_envs(&parts);
-            let stats = core.learner.update(&rollout);
+            let streams: Vec<String> =
+                batch.iter().flat_map(|(a, m, _)| (0..m.rollout.num_envs).map(move |i| format!("{a}/{i}"))).collect();
+            let stats = core.learner.update_streams(&rollout, &streams);
+            if sync.is_some() {
+                for (actor, m, _) in &batch {
+                    if let Some(s) = &m.resume_state {
+                        core.actor_states.insert(actor.clone(), s.clone());
+                    }
+                }
+            }
+            // A version is one consumed batch, skipped or not, so synchronous
+            // actors never wait for a version that does not come.
             core.version += 1;
             core.env_steps += rollout.steps() as u64;
+            if stats.skipped && last_skip_warning.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+                last_skip_warning = Some(Instant::now());
+                tracing::warn!(
+                    version = core.version,
+                    skipped = core.learner.skipped_updates,
+                    loss = stats.loss.total,
+                    grad_norm = stats.grad_norm,
+                    "update skipped: its loss or gradient is not finite; the weights are unchanged"
+                );
+            }
             if core.version.is_multiple_of(cfg.distributed.broadcast_every) {
-                self.weights.send_replace(Arc::new(encode(&core.weights())));
+                let w = core.weights();
+                // Never reached while Adam's guard holds; a last line of defence.
+                match w.validate() {
+                    Ok(()) => {
+                        self.weights.send_replace(Arc::new(encode(&w)));
+                    }
+                    Err(e) => bail!("refusing to publish weights: {e}"),
+                }
             }
             if core.version.is_multiple_of(cfg.distributed.checkpoint_every) {
                 core.checkpoint(&self.dir)?;
@@ -476,10 +614,8 @@ impl TrainLoop {
             episodes += rollout.episodes.len() as u64;
             let lags: Vec<u64> = batch.iter().map(|(.., l)| *l).collect();
             let secs = start.elapsed().as_secs_f64().max(1e-9);
-            let (alive, per_actor) = {
-                let m = self.members.lock().expect("membership lock");
-                (m.alive.len(), m.env_steps_per_s.clone())
-            };
+            let per_actor = self.members.lock().expect("membership lock").env_steps_per_s.clone();
+            let ledger = self.ledger.lock().expect("ledger lock");
             let rec = UpdateRecord {
                 version: core.version,
                 env_steps: core.env_steps,
@@ -497,17 +633,21 @@ impl TrainLoop {
                 intrinsic_loss: stats.intrinsic_losses.first().map_or(0.0, |l| l.1),
                 episodes,
                 time_s: secs,
-                actors_alive: alive,
+                actors_alive: alive.len(),
                 lag_min: lags.iter().copied().min().unwrap_or(0),
                 lag_avg: lags.iter().sum::<u64>() as f64 / lags.len() as f64,
                 lag_max: lags.iter().copied().max().unwrap_or(0),
-                queue_depth: self.trajectories.len(),
-                rejected: ingest.total_rejected(),
-                rejected_by_reason: ingest.rejected.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-                accepted_by_actor: accepted.clone(),
-                received_by_actor: ingest.received.clone(),
+                queue_depth: self.queue.depth.load(Ordering::SeqCst),
+                skipped_updates: core.learner.skipped_updates,
+                rejected: ledger.total_rejected(),
+                rejected_by_reason: ledger.rejected.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                accepted_by_actor: ledger.live(&alive, |e| e.accepted),
+                received_by_actor: ledger.live(&alive, |e| e.received),
+                dropped_by_actor: ledger.live(&alive, |e| e.dropped),
+                tracked_actors: ledger.tracked(),
                 actor_env_steps_per_s: per_actor,
             };
+            drop(ledger);
             if core.version.is_multiple_of(self.log_every) {
                 let progress = 100.0 * core.env_steps as f64 / cfg.total_steps as f64;
                 let rate = rec.env_steps_per_s.max(1.0);
@@ -540,7 +680,7 @@ impl TrainLoop {
             joins = m.joins,
             leaves = m.leaves,
             lost = m.losses,
-            rejected = ?ingest.rejected,
+            rejected = ?self.ledger.lock().expect("ledger lock").rejected,
             checkpoint = %self.dir.display(),
             "learner stopped"
         );

@@ -13,29 +13,50 @@ pub struct LocalActors {
     children: Vec<(String, Child)>,
 }
 
-/// The `actor` binary: `--actor-bin`, or the one next to this executable.
-pub fn actor_binary(explicit: Option<&Path>) -> Result<PathBuf> {
-    let path = match explicit {
-        Some(p) => p.to_path_buf(),
-        None => std::env::current_exe()?.with_file_name("actor"),
-    };
-    anyhow::ensure!(path.exists(), "actor binary {} not found (build it, or pass --actor-bin)", path.display());
-    Ok(path)
+/// How to start an actor: a program and the arguments before `run`.
+#[derive(Clone, Debug)]
+pub struct ActorProgram {
+    pub program: PathBuf,
+    pub prefix: Vec<String>,
+}
+
+impl ActorProgram {
+    /// `--actor-bin`, or else this very executable in its `actor` mode, so a
+    /// fresh `cargo run -p learner` needs no second binary.
+    pub fn resolve(explicit: Option<&Path>) -> Result<Self> {
+        match explicit {
+            Some(p) => {
+                anyhow::ensure!(p.exists(), "actor binary {} not found (--actor-bin)", p.display());
+                Ok(Self { program: p.to_path_buf(), prefix: vec![] })
+            }
+            None => Ok(Self {
+                program: std::env::current_exe().context("locating this executable")?,
+                prefix: vec!["actor".into()],
+            }),
+        }
+    }
 }
 
 impl LocalActors {
     /// Starts `n` actors `actor-0 … actor-{n-1}` connecting to `endpoint`.
-    pub fn spawn(n: usize, bin: &Path, endpoint: &str, run: &str, zenoh_config: Option<&Path>) -> Result<Self> {
+    pub fn spawn(
+        n: usize,
+        prog: &ActorProgram,
+        endpoint: &str,
+        run: &str,
+        zenoh_config: Option<&Path>,
+    ) -> Result<Self> {
         let mut children = Vec::with_capacity(n);
         for i in 0..n {
             let id = format!("actor-{i}");
-            let mut cmd = Command::new(bin);
+            let mut cmd = Command::new(&prog.program);
+            cmd.args(&prog.prefix);
             // An explicit loopback listen, so a shared config file's listen port is not reused.
             cmd.args(["run", "--run", run, "--id", &id, "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]);
             if let Some(f) = zenoh_config {
                 cmd.arg("--zenoh-config").arg(f);
             }
-            let child = cmd.spawn().with_context(|| format!("starting {}", bin.display()))?;
+            let child = cmd.spawn().with_context(|| format!("starting {}", prog.program.display()))?;
             tracing::info!(actor = id, pid = child.id(), "spawned local actor");
             children.push((id, child));
         }

@@ -71,6 +71,7 @@ fn trajectory(kib: usize) -> Vec<u8> {
         policy_version: 0,
         env: "x".into(),
         rollout,
+        resume_state: None,
     })
 }
 

@@ -213,10 +213,18 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_actors_reconnect() {
 fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
-    let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0).unwrap();
+    let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
     c.collect(&agent, 32, &mut rollout);
-    TrajectoryMsg { run: run.into(), actor: "evil".into(), seq: 0, policy_version, env: "cartpole".into(), rollout }
+    TrajectoryMsg {
+        run: run.into(),
+        actor: "evil".into(),
+        seq: 0,
+        policy_version,
+        env: "cartpole".into(),
+        rollout,
+        resume_state: None,
+    }
 }
 
 #[test]

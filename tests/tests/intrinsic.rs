@@ -57,7 +57,7 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
     assert!(last < 0.5 * first, "ELBO loss {first} -> {last}");
     let ckpt = checkpoint::load(&ck).unwrap();
     assert!(ckpt.blobs.contains_key("imsm/model"), "blobs: {:?}", ckpt.blobs.keys().collect::<Vec<_>>());
-    assert!(ckpt.blobs.contains_key("intrinsic_norm"));
+    assert!(ckpt.states.contains_key("normaliser") && ckpt.states.contains_key("intrinsic"));
     assert_eq!(ckpt.optimisers["intrinsic"].step, 40, "one module step per update");
 
     // Resuming continues the module's optimiser, not a fresh one.

@@ -90,7 +90,7 @@ fn wrong_credentials_deliver_nothing() {
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
-    let mut collector = Collector::new(&EnvConfig::Cartpole, 8, 0).unwrap();
+    let mut collector = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
     collector.collect(&agent, 32, &mut rollout);
     let version = last_update(&m).unwrap()["version"].as_u64().unwrap();
@@ -102,6 +102,7 @@ fn wrong_credentials_deliver_nothing() {
             policy_version: version,
             env: "cartpole".into(),
             rollout: rollout.clone(),
+            resume_state: None,
         };
         evil.put("imsm/auth/traj/evil", encode(&msg)).wait().unwrap();
     }

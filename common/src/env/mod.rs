@@ -3,6 +3,8 @@
 
 mod vec_env;
 
+use crate::{Error, Result};
+
 pub use vec_env::{EpisodeStats, VecEnv, VecStep};
 
 /// A space of observations or actions.
@@ -92,5 +94,37 @@ pub trait Env: Send {
     /// The environment's physical model, if it has one.
     fn physics(&self) -> Option<&dyn Physics> {
         None
+    }
+    /// Everything the environment will do next depends on (its RNG included),
+    /// so synchronous runs resume bit for bit. [`impl_state!`] writes both.
+    fn save_state(&self) -> Vec<u8>;
+    fn load_state(&mut self, bytes: &[u8]) -> Result<()>;
+}
+
+/// `save_state`/`load_state` for an environment that is `serde` data.
+macro_rules! impl_state {
+    () => {
+        fn save_state(&self) -> Vec<u8> {
+            $crate::env::snapshot(self)
+        }
+        fn load_state(&mut self, bytes: &[u8]) -> $crate::Result<()> {
+            *self = $crate::env::restore(bytes)?;
+            Ok(())
+        }
+    };
+}
+pub(crate) use impl_state;
+
+/// `value` as bytes (bincode), for resumable state.
+pub fn snapshot<T: serde::Serialize>(value: &T) -> Vec<u8> {
+    bincode::serde::encode_to_vec(value, bincode::config::standard()).expect("encoding into a Vec")
+}
+
+/// The inverse of [`snapshot`].
+pub fn restore<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T> {
+    match bincode::serde::decode_from_slice(bytes, bincode::config::standard()) {
+        Ok((v, used)) if used == bytes.len() => Ok(v),
+        Ok(_) => Err(Error::State("trailing bytes".into())),
+        Err(e) => Err(Error::State(e.to_string())),
     }
 }

@@ -99,4 +99,28 @@ impl VecEnv {
         }
         &self.step
     }
+
+    /// The state of every environment and of the running episode statistics.
+    pub fn save_state(&self) -> Vec<u8> {
+        let envs: Vec<Vec<u8>> = self.envs.iter().map(|e| e.save_state()).collect();
+        super::snapshot(&(envs, &self.obs, &self.ep_ret, &self.ep_len))
+    }
+
+    pub fn load_state(&mut self, bytes: &[u8]) -> crate::Result<()> {
+        let (envs, obs, ep_ret, ep_len): (Vec<Vec<u8>>, Vec<f32>, Vec<f64>, Vec<u32>) = super::restore(bytes)?;
+        if envs.len() != self.envs.len() || obs.len() != self.obs.len() {
+            return Err(crate::Error::State(format!(
+                "state of {} environments for {} (observations {} for {})",
+                envs.len(),
+                self.envs.len(),
+                obs.len(),
+                self.obs.len()
+            )));
+        }
+        for (env, b) in self.envs.iter_mut().zip(&envs) {
+            env.load_state(b)?;
+        }
+        (self.obs, self.ep_ret, self.ep_len) = (obs, ep_ret, ep_len);
+        Ok(())
+    }
 }

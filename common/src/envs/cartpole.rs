@@ -18,7 +18,7 @@ const THETA_THRESHOLD: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
 const X_THRESHOLD: f64 = 2.4;
 pub const MAX_STEPS: u32 = 500;
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct CartPole {
     /// `[x, ẋ, θ, θ̇]`, kept in f64 as Gymnasium does; observations are f32.
     pub state: [f64; 4],
@@ -53,6 +53,7 @@ impl CartPole {
 }
 
 impl Env for CartPole {
+    crate::env::impl_state!();
     fn observation_space(&self) -> Space {
         let high = [X_THRESHOLD * 2.0, f64::INFINITY, THETA_THRESHOLD * 2.0, f64::INFINITY].map(|v| v as f32);
         Space::Box { low: high.iter().map(|h| -h).collect(), high: high.to_vec() }

@@ -13,7 +13,7 @@ use crate::env::{Env, Physics, Space, Step};
 
 pub const UNSCALED_MOVE_COST: f32 = 0.01;
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct DeepSea {
     size: usize,
     /// `mapping[row * size + col]` is the action that moves right there.
@@ -61,6 +61,7 @@ impl DeepSea {
 }
 
 impl Env for DeepSea {
+    crate::env::impl_state!();
     fn observation_space(&self) -> Space {
         let n = self.size * self.size;
         Space::Box { low: vec![0.0; n], high: vec![1.0; n] }

@@ -13,6 +13,21 @@ pub use cartpole::CartPole;
 pub use deep_sea::DeepSea;
 pub use threat::{ThreatConfig, ThreatEnv};
 
+/// What a finished episode of an environment can look like: reported
+/// episode statistics outside these come from a broken or hostile actor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeLimits {
+    pub max_len: u32,
+    pub min_return: f64,
+    pub max_return: f64,
+}
+
+impl EpisodeLimits {
+    pub fn admits(&self, e: &crate::env::EpisodeStats) -> bool {
+        e.len >= 1 && e.len <= self.max_len && e.ret >= self.min_return && e.ret <= self.max_return
+    }
+}
+
 /// Which environment a run uses, as written in a run's TOML `[env]` table.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "name", rename_all = "snake_case", deny_unknown_fields)]
@@ -85,6 +100,25 @@ impl EnvConfig {
             }
             EnvConfig::Threat(t) => Box::new(ThreatEnv::new(t.clone())?),
         })
+    }
+
+    /// The bounds of a finished episode.
+    pub fn episode_limits(&self) -> EpisodeLimits {
+        match self {
+            // Reward 1 per step, truncated at 500 steps.
+            EnvConfig::Cartpole => EpisodeLimits { max_len: cartpole::MAX_STEPS, min_return: 0.0, max_return: 500.0 },
+            // Exactly N steps; at most N move costs of 0.01/N, and the treasure's 1.
+            EnvConfig::DeepSea { size, .. } => EpisodeLimits {
+                max_len: *size as u32,
+                min_return: -(deep_sea::UNSCALED_MOVE_COST as f64) - 1e-4,
+                max_return: 1.0 + 1e-4,
+            },
+            // Rewards are Rényi gains in nats per cell, never negative. The
+            // bound above is generous: about 1.3 is typical at the end.
+            EnvConfig::Threat(t) => {
+                EpisodeLimits { max_len: t.max_steps() as u32, min_return: 0.0, max_return: threat::MAX_EPISODE_GAIN }
+            }
+        }
     }
 
     /// The environment's physical model, for IMSM's decoder, if it has one.

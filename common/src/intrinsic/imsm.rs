@@ -352,6 +352,16 @@ impl IntrinsicModule for Imsm<f32> {
     fn set_optimiser(&mut self, adam: Adam<f32>) -> Result<()> {
         super::replace_optimiser(&mut self.adam, adam)
     }
+
+    /// The reparameterisation RNG, so a resumed run draws the same noise.
+    fn save_state(&self) -> Vec<u8> {
+        crate::env::snapshot(&self.rng)
+    }
+
+    fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
+        self.rng = crate::env::restore(bytes)?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -51,7 +51,8 @@ pub struct IntrinsicConfig {
     pub adam: AdamConfig,
     /// Gradient steps of the module per batch.
     pub epochs: usize,
-    /// Divide J_i by a running std of its discounted return (RND, LBS).
+    /// Divide J_i by a running std of its discounted return, for every
+    /// method (as RND and LBS do), so c2 means the same across methods.
     pub normalise: bool,
     /// Discount of that return.
     pub gamma: f64,
@@ -159,6 +160,14 @@ pub trait IntrinsicModule: Send {
         None
     }
     fn set_optimiser(&mut self, _adam: Adam<f32>) -> Result<()> {
+        Ok(())
+    }
+    /// Learner-side state outside the blobs, in full precision (RNGs, f64
+    /// statistics), which checkpoints keep so a resume is exact.
+    fn save_state(&self) -> Vec<u8> {
+        Vec::new()
+    }
+    fn load_state(&mut self, _bytes: &[u8]) -> Result<()> {
         Ok(())
     }
 }

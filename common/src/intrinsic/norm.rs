@@ -1,12 +1,14 @@
 //! Running statistics: observation normalisation for RND, and the scale of
 //! intrinsic rewards (RND's and LBS's running std of the discounted return).
 
+use std::collections::BTreeMap;
+
 use crate::nn::Params;
 use crate::wire::Blob;
 use crate::{Error, Result};
 
 /// Mean and variance of a stream of vectors (Chan et al.'s parallel update).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RunningMeanStd {
     pub mean: Vec<f64>,
     pub var: Vec<f64>,
@@ -67,33 +69,44 @@ impl RunningMeanStd {
 }
 
 /// Divides intrinsic rewards by a running std of their discounted return.
-/// The returns are accumulated within each trajectory, per environment,
-/// restarting at episode ends.
-#[derive(Clone, Debug, PartialEq)]
+/// As in RND, the return runs on across batches, per environment stream
+/// (an actor's environment `i`, say), and restarts at episode ends.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardNormaliser {
     pub gamma: f64,
     pub stats: RunningMeanStd,
+    /// The running discounted return of each stream.
+    pub carried: BTreeMap<String, f64>,
 }
 
 impl RewardNormaliser {
     pub fn new(gamma: f64) -> Self {
-        Self { gamma, stats: RunningMeanStd::new(1) }
+        Self { gamma, stats: RunningMeanStd::new(1), carried: BTreeMap::new() }
     }
 
     /// Updates the statistics with the discounted returns of `rewards`
-    /// (time-major, `num_envs` per step; `done` marks episode ends).
-    pub fn observe(&mut self, rewards: &[f32], done: &[bool], num_envs: usize) {
-        let mut ret = vec![0.0; num_envs];
+    /// (time-major, one column per stream of `streams`; `done` marks episode ends).
+    pub fn observe(&mut self, rewards: &[f32], done: &[bool], streams: &[String]) {
+        let m = streams.len();
+        let mut ret: Vec<f64> = streams.iter().map(|s| self.carried.get(s).copied().unwrap_or(0.0)).collect();
         let mut returns = Vec::with_capacity(rewards.len());
         for (k, (&r, &d)) in rewards.iter().zip(done).enumerate() {
-            let i = k % num_envs;
+            let i = k % m;
             ret[i] = self.gamma * ret[i] + r as f64;
             returns.push(ret[i]);
             if d {
                 ret[i] = 0.0;
             }
         }
+        for (s, r) in streams.iter().zip(ret) {
+            self.carried.insert(s.clone(), r);
+        }
         self.stats.update(&returns, returns.len());
+    }
+
+    /// Forgets the streams `keep` rejects (those of actors that left).
+    pub fn retain_streams(&mut self, keep: impl Fn(&str) -> bool) {
+        self.carried.retain(|s, _| keep(s));
     }
 
     /// The factor rewards are multiplied by.
@@ -130,7 +143,25 @@ mod tests {
         let mut n = RewardNormaliser::new(0.0);
         // γ = 0: returns are the rewards, alternating 0 and 2: std 1.
         let r: Vec<f32> = (0..1000).map(|i| if i % 2 == 0 { 0.0 } else { 2.0 }).collect();
-        n.observe(&r, &vec![false; 1000], 1);
+        n.observe(&r, &vec![false; 1000], &["0".into()]);
         assert!((n.scale() - 1.0).abs() < 1e-3, "{}", n.scale());
+    }
+
+    #[test]
+    fn the_discounted_return_runs_on_across_batches_per_stream() {
+        // γ = 1, reward 1 per step: the returns of one stream are 1, 2, 3, …
+        // however the steps are cut into batches, and a second stream does
+        // not disturb the first.
+        let (mut whole, mut cut) = (RewardNormaliser::new(1.0), RewardNormaliser::new(1.0));
+        whole.observe(&[1.0; 6], &[false; 6], &["a".into()]);
+        for _ in 0..3 {
+            cut.observe(&[1.0; 2], &[false; 2], &["a".into()]);
+            cut.observe(&[5.0], &[true], &["b".into()]);
+        }
+        assert_eq!(whole.carried["a"], 6.0);
+        assert_eq!(cut.carried["a"], 6.0, "the return was cut at the batch boundary");
+        assert_eq!(cut.carried["b"], 0.0, "an episode end restarts the return");
+        cut.retain_streams(|s| s != "b");
+        assert!(!cut.carried.contains_key("b"));
     }
 }

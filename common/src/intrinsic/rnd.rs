@@ -138,6 +138,20 @@ impl IntrinsicModule for Rnd<f32> {
     fn set_optimiser(&mut self, adam: Adam<f32>) -> Result<()> {
         super::replace_optimiser(&mut self.adam, adam)
     }
+
+    /// The observation statistics in full precision (the blob holds them in f32).
+    fn save_state(&self) -> Vec<u8> {
+        crate::env::snapshot(&self.obs_norm)
+    }
+
+    fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
+        let s: RunningMeanStd = crate::env::restore(bytes)?;
+        if s.mean.len() != self.obs_norm.mean.len() {
+            return Err(Error::shape("rnd observation statistics", self.obs_norm.mean.len(), s.mean.len()));
+        }
+        self.obs_norm = s;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -41,6 +41,9 @@ pub struct AdamStats {
     pub grad_norm: f64,
     /// Factor the gradient was multiplied by (1 when not clipped).
     pub clip_scale: f64,
+    /// The gradient was not finite, so nothing changed: not the parameters,
+    /// not the moments, not the step count.
+    pub skipped: bool,
 }
 
 /// Adam (Kingma & Ba), in PyTorch's arithmetic. State is plain data so it
@@ -58,6 +61,13 @@ impl<T: Real> Adam<T> {
         Self { config, step: 0, m: vec![T::zero(); len], v: vec![T::zero(); len] }
     }
 
+    /// The same moments and step count under other hyper-parameters (a
+    /// resumed run's `--lr`, say).
+    pub fn with_config(mut self, config: AdamConfig) -> Self {
+        self.config = config;
+        self
+    }
+
     /// Number of parameters the state is for.
     pub fn len(&self) -> usize {
         self.m.len()
@@ -72,6 +82,13 @@ impl<T: Real> Adam<T> {
         assert_eq!(params.len(), self.m.len(), "Adam state length");
         assert_eq!(grads.len(), self.m.len(), "Adam gradient length");
         let grad_norm = grads.iter().map(|g| g.f64() * g.f64()).sum::<f64>().sqrt();
+        // One check guards everything downstream: with a finite norm every
+        // g², hence every moment, is finite, and a step is at most about lr,
+        // so the parameters stay finite. (An infinite norm used to give a
+        // clip scale of 0, and inf·0 = NaN in every parameter.)
+        if !grad_norm.is_finite() {
+            return AdamStats { grad_norm, clip_scale: 0.0, skipped: true };
+        }
         let clip_scale = match self.config.max_grad_norm {
             Some(max) if grad_norm > max => max / (grad_norm + 1e-6),
             _ => 1.0,
@@ -92,7 +109,7 @@ impl<T: Real> Adam<T> {
             *v = b2 * *v + one_b2 * g * g;
             *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
         }
-        AdamStats { grad_norm, clip_scale }
+        AdamStats { grad_norm, clip_scale, skipped: false }
     }
 }
 
@@ -127,6 +144,24 @@ mod tests {
         let s = adam.step(&mut p, &[3.0, 4.0]);
         assert!((s.grad_norm - 5.0).abs() < 1e-12);
         assert!((s.clip_scale - 1.0 / (5.0 + 1e-6)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_non_finite_gradient_changes_nothing() {
+        let cfg = AdamConfig { lr: 0.1, max_grad_norm: Some(1.0), ..AdamConfig::default() };
+        let mut adam = Adam::<f32>::new(cfg, 2);
+        let mut p = vec![0.5f32, -0.5];
+        adam.step(&mut p, &[0.3, 0.1]);
+        let (before, state) = (p.clone(), adam.clone());
+        for bad in [[f32::INFINITY, 0.0], [f32::NAN, 1.0], [f32::NEG_INFINITY, f32::INFINITY]] {
+            let s = adam.step(&mut p, &bad);
+            assert!(s.skipped, "{bad:?}");
+            assert_eq!(p, before);
+            assert_eq!((adam.step, &adam.m, &adam.v), (state.step, &state.m, &state.v));
+        }
+        // The norm is summed in f64, where 1e30² is finite: clipped, not skipped.
+        assert!(!adam.step(&mut p, &[1e30, 1e30]).skipped, "a huge but finite norm is clipped, not skipped");
+        assert!(p.iter().all(|v| v.is_finite()), "{p:?}");
     }
 
     #[test]

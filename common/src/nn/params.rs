@@ -119,6 +119,9 @@ impl<T: Real> Params<T> {
         if values.len() != self.values.len() {
             return Err(Error::shape("parameter blob", self.values.len(), values.len()));
         }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Layout(format!("parameter {i} is not finite")));
+        }
         self.values.copy_from_slice(values);
         Ok(())
     }

@@ -73,10 +73,13 @@ impl Rollout {
                 return Err(format!("{name} has {got} values, expected {want:?}"));
             }
         }
+        // Strictly increasing: a duplicate entry would bootstrap its step twice.
+        let mut last = None;
         for (k, o) in &self.truncated_obs {
-            if *k >= n || !self.truncated[*k] || o.len() != d {
-                return Err(format!("truncated_obs entry {k} does not match a truncated step"));
+            if *k >= n || !self.truncated[*k] || o.len() != d || last.is_some_and(|l| l >= *k) {
+                return Err(format!("truncated_obs entry {k} does not match a truncated step, or repeats"));
             }
+            last = Some(*k);
         }
         let finite = |name: &str, v: &[f32]| match v.iter().position(|x| !x.is_finite()) {
             Some(i) => Err(format!("{name}[{i}] is not finite")),
@@ -95,6 +98,20 @@ impl Rollout {
             return Err("an episode return is not finite".into());
         }
         Ok(())
+    }
+
+    /// The first value whose magnitude exceeds its bound, if any: finite
+    /// values large enough to overflow the learner's f32 arithmetic.
+    pub fn check_magnitudes(&self, max_obs: f32, max_reward: f32, max_intrinsic: f32) -> Result<(), String> {
+        let over = |name: &str, v: &[f32], max: f32| match v.iter().position(|x| x.abs() > max) {
+            Some(i) => Err(format!("|{name}[{i}]| = {:e} exceeds {max:e}", v[i].abs())),
+            None => Ok(()),
+        };
+        over("obs", &self.obs, max_obs)?;
+        over("bootstrap_obs", &self.bootstrap_obs, max_obs)?;
+        self.truncated_obs.iter().try_for_each(|(_, o)| over("truncated_obs", o, max_obs))?;
+        over("rewards", &self.rewards, max_reward)?;
+        over("intrinsic", &self.intrinsic, max_intrinsic)
     }
 
     /// Joins rollouts of the same length side by side (their environments
@@ -186,6 +203,12 @@ mod tests {
         let mut r = good.clone();
         r.truncated_obs[0].0 = 0;
         assert!(r.validate().is_err());
+        let mut r = good.clone();
+        r.truncated_obs.push(r.truncated_obs[0].clone());
+        assert!(r.validate().unwrap_err().contains("repeats"), "a duplicate would bootstrap twice");
+        let mut r = good.clone();
+        r.obs[2] = 1e30;
+        assert!(r.validate().is_ok() && r.check_magnitudes(1e6, 1e6, 1e6).unwrap_err().contains("obs[2]"));
         let mut r = good;
         r.num_envs = usize::MAX;
         assert!(r.validate().is_err());

@@ -42,7 +42,7 @@ pub fn expected_gain(alpha: f64, v: f64, h: f64, noise_var: f64) -> f64 {
 }
 
 /// Per-cell Gaussian beliefs over an N×N grid, row-major.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Belief {
     pub prior_mean: f64,
     pub prior_var: f64,

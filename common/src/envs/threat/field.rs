@@ -7,7 +7,7 @@ use rand::Rng;
 use super::config::{ThreatConfig, ThreatMix};
 
 /// The shape of one threat. Amplitudes are drawn from U[0.5, 1].
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum Shape {
     /// A tight peak on one cell: A·exp(−d²/2w²) with w = 0.7.
     Point { at: [f64; 2] },
@@ -20,7 +20,7 @@ pub enum Shape {
 pub const POINT_WIDTH: f64 = 0.7;
 pub const LINE_WIDTH: f64 = 0.8;
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Threat {
     pub shape: Shape,
     pub amplitude: f64,

@@ -42,10 +42,14 @@ pub use planner::{GreedyInfo, Lawnmower, Planner, RandomWalk};
 use sensor::Tap;
 
 /// Up, down, left, right, and (if configured) stay.
+/// Upper bound on an episode's return (nats per cell) that an actor may
+/// report: a sanity bound, far above the ~1.3 seen at the end of a run.
+pub const MAX_EPISODE_GAIN: f64 = 1e3;
+
 pub const MOVES: [(i32, i32); 5] = [(0, -1), (0, 1), (-1, 0), (1, 0), (0, 0)];
 
 /// Where each part of the observation vector sits.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ObsLayout {
     pub window: usize,
     pub taps: usize,
@@ -88,7 +92,7 @@ impl ObsLayout {
 /// footprint's readings; g(z)ⱼ = hⱼ·zⱼ for cells on the grid and 0 off it.
 /// g depends on the sensor's configuration (where the UAV is), which the
 /// observation carries.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct ThreatPhysics {
     n: usize,
     taps: Vec<Tap>,
@@ -152,7 +156,7 @@ impl Physics for ThreatPhysics {
 }
 
 /// The environment. See the module docs for the rules.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct ThreatEnv {
     cfg: ThreatConfig,
     physics: ThreatPhysics,
@@ -410,6 +414,7 @@ fn bbox(t: &Threat) -> ([f64; 2], [f64; 2]) {
 }
 
 impl Env for ThreatEnv {
+    crate::env::impl_state!();
     fn observation_space(&self) -> Space {
         let l = self.physics.layout.len();
         Space::Box { low: vec![f32::NEG_INFINITY; l], high: vec![f32::INFINITY; l] }

@@ -1,7 +1,7 @@
 //! The UAV's sensor: which cells one reading covers, and with what gain.
 
 /// One cell of the footprint, relative to the UAV.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Tap {
     pub dx: i32,
     pub dy: i32,
