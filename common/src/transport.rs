@@ -18,6 +18,9 @@ pub struct Endpoints {
     pub connect: Vec<String>,
     /// A complete Zenoh config (JSON5); `listen`/`connect` still override its endpoints.
     pub config_file: Option<PathBuf>,
+    /// `peer` (the default), `client` or `router`. Behind a Zenoh router,
+    /// processes must be clients: peers connected to a router exchange nothing.
+    pub mode: Option<String>,
 }
 
 fn transport_err(what: &str, e: impl std::fmt::Display) -> Error {
@@ -46,6 +49,12 @@ pub fn zenoh_config(ep: &Endpoints) -> Result<zenoh::Config> {
             c
         }
     };
+    if let Some(mode) = &ep.mode {
+        if !["peer", "client", "router"].contains(&mode.as_str()) {
+            return Err(Error::config("--mode", format!("`{mode}` is not one of peer, client, router")));
+        }
+        cfg.insert_json5("mode", &format!("\"{mode}\"")).map_err(|e| transport_err("--mode", e))?;
+    }
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     if !ep.listen.is_empty() {
         cfg.insert_json5("listen/endpoints", &list(&ep.listen)).map_err(|e| transport_err("--listen", e))?;
@@ -69,6 +78,10 @@ pub struct ZenohArgs {
     /// A full Zenoh config file (JSON5): router mode, TLS, user/password, ...
     #[arg(long = "zenoh-config")]
     pub zenoh_config: Option<PathBuf>,
+    /// Zenoh mode: `peer` (default) or `client`, which is what a process
+    /// behind a Zenoh router must be.
+    #[arg(long = "mode")]
+    pub mode: Option<String>,
 }
 
 #[cfg(feature = "cli")]
@@ -80,7 +93,12 @@ impl ZenohArgs {
         } else {
             self.listen.clone()
         };
-        Endpoints { listen, connect: self.connect.clone(), config_file: self.zenoh_config.clone() }
+        Endpoints {
+            listen,
+            connect: self.connect.clone(),
+            config_file: self.zenoh_config.clone(),
+            mode: self.mode.clone(),
+        }
     }
 }
 

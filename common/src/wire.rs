@@ -31,16 +31,16 @@ fn encode_config() -> impl bincode::config::Config {
 
 /// Decodes a body with an allocation limit that follows its own size.
 ///
-/// Through serde, bincode claims allocations only for strings (sequences
-/// grow with the elements actually read), so a valid body never claims more
-/// than its length. The limit is that length rounded up to a power of two
-/// (at least 4 KiB): a hostile 20-byte message cannot make us reserve more
-/// than 4 KiB, whatever its length prefixes say. (`with_limit` takes a
-/// constant, hence the table.)
+/// Bincode charges every value its in-memory size against the limit (a
+/// varint `u32` of one byte costs 4, a `usize` 8, a string its length), so a
+/// valid body is charged at most 8× its length. The limit is that, rounded
+/// up to a power of two (at least 4 KiB): a hostile 20-byte message cannot
+/// make us reserve more than 4 KiB, whatever its length prefixes say.
+/// (`with_limit` takes a constant, hence the table.)
 fn decode_body<M: DeserializeOwned>(body: &[u8]) -> Result<(M, usize), bincode::error::DecodeError> {
     macro_rules! limited {
         ($($shift:literal)*) => {
-            match body.len() {
+            match body.len().saturating_mul(8) {
                 $(n if n <= 1usize << $shift => bincode::serde::decode_from_slice(
                     body,
                     bincode::config::standard().with_little_endian().with_limit::<{ 1usize << $shift }>(),
@@ -52,7 +52,7 @@ fn decode_body<M: DeserializeOwned>(body: &[u8]) -> Result<(M, usize), bincode::
             }
         };
     }
-    limited!(12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29)
+    limited!(12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29 30 31 32 33)
 }
 
 /// A run or actor name: non-empty, at most 128 of [A-Za-z0-9._-], so it
@@ -359,6 +359,33 @@ mod tests {
         let msg = traj();
         let bytes = encode(&msg);
         assert_eq!(decode::<TrajectoryMsg>(&bytes, 1 << 20).unwrap(), msg);
+        // Rollouts of many small integers (an index per truncated step, the
+        // actions), whose values cost bincode's limit up to 8× their encoded
+        // size, decode at every size (swept, so that some sizes fall just
+        // under a power of two, where a limit of 1× the length fails).
+        let mut t = 16;
+        while t < 4096 {
+            let m = 8;
+            let n = m * t;
+            let mut big = traj();
+            big.rollout = Rollout {
+                num_envs: m,
+                len: t,
+                obs_dim: 1,
+                obs: vec![0.5; n],
+                actions: vec![1; n],
+                rewards: vec![0.0; n],
+                intrinsic: vec![0.0; n],
+                behaviour_logp: vec![-0.7; n],
+                terminated: vec![false; n],
+                truncated: vec![true; n],
+                truncated_obs: (0..n).map(|k| (k, vec![0.0])).collect(),
+                bootstrap_obs: vec![0.0; m],
+                episodes: vec![],
+            };
+            assert_eq!(decode::<TrajectoryMsg>(&encode(&big), 1 << 26).unwrap(), big, "T = {t}");
+            t = t * 9 / 8;
+        }
     }
 
     #[test]

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
+use serde_json::Value;
 
 /// A binary of the workspace, from the same target directory as this test
 /// executable (scripts/test builds them before running the tests).
@@ -49,16 +50,7 @@ pub struct Proc {
 
 impl Proc {
     pub fn spawn(dir: &Path, name: &str, bin_name: &str, args: &[&str]) -> Proc {
-        let log = dir.join(format!("{name}.log"));
-        let out = File::create(&log).expect("log file");
-        let child = Command::new(bin(bin_name))
-            .args(args)
-            .env("RUST_LOG", "info,zenoh=warn")
-            .stdout(out.try_clone().expect("log file"))
-            .stderr(out)
-            .spawn()
-            .expect("spawn");
-        Proc { name: name.into(), child, log }
+        Self::spawn_path(dir, name, &bin(bin_name), args)
     }
 
     pub fn pid(&self) -> Pid {
@@ -189,4 +181,71 @@ pub fn sync_run_with_one_actor(dir: &Path, run: &str, config: &str, updates: u64
     let status = l.wait_timeout(Duration::from_secs(90)).expect("learner did not finish within 90 s");
     assert!(status.success(), "learner failed");
     (m, ck)
+}
+
+/// Trajectories of `actor` trained on, as of update record `u`.
+pub fn accepted(u: &Value, actor: &str) -> u64 {
+    u["accepted_by_actor"][actor].as_u64().unwrap_or(0)
+}
+
+pub fn version(u: &Value) -> u64 {
+    u["version"].as_u64().unwrap()
+}
+
+pub fn learner(dir: &Path, name: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
+    let (m, d) = (dir.join(format!("{name}.jsonl")), dir.join("ckpt"));
+    let mut args = vec!["run", "--run", run, "--listen"];
+    let ep = endpoint(port);
+    args.push(&ep);
+    let (m, d) = (m.to_str().unwrap().to_string(), d.to_str().unwrap().to_string());
+    args.extend(["--metrics", &m, "--checkpoint-dir", &d, "--log-every", "100"]);
+    args.extend_from_slice(extra);
+    Proc::spawn(dir, name, "learner", &args)
+}
+
+pub fn actor(dir: &Path, id: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
+    let ep = endpoint(port);
+    let mut args = vec!["run", "--run", run, "--id", id, "--connect", &ep];
+    if !extra.contains(&"--learner-timeout") {
+        args.extend(["--learner-timeout", "60"]);
+    }
+    args.extend_from_slice(extra);
+    Proc::spawn(dir, id, "actor", &args)
+}
+
+/// Waits for an update record satisfying `f`; returns it.
+pub fn wait_update(metrics: &Path, timeout: Duration, what: &str, f: impl Fn(&Value) -> bool) -> Value {
+    let mut found = None;
+    let ok = wait_until(timeout, || {
+        found = updates(metrics).into_iter().rev().find(|u| f(u));
+        found.is_some()
+    });
+    assert!(ok, "timed out after {timeout:?} waiting for: {what}; last update: {:?}", last_update(metrics));
+    found.unwrap()
+}
+
+impl Proc {
+    /// Like [`Proc::spawn`], for a program at an explicit path.
+    pub fn spawn_path(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Proc {
+        let log = dir.join(format!("{name}.log"));
+        let out = File::create(&log).expect("log file");
+        let child = Command::new(program)
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(out.try_clone().expect("log file"))
+            .stderr(out)
+            .spawn()
+            .expect("spawn");
+        Proc { name: name.into(), child, log }
+    }
+
+    /// Resident memory in bytes, from /proc.
+    pub fn rss_bytes(&self) -> u64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap_or_default();
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
+            .map_or(0, |kb| kb * 1024)
+    }
 }

@@ -3,7 +3,6 @@
 //! Tests run one at a time (they measure timing-sensitive behaviour such as
 //! update-loop stalls, and share two cores), each on its own port and run name.
 
-use std::path::Path;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -23,46 +22,6 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn accepted(u: &Value, actor: &str) -> u64 {
-    u["accepted_by_actor"][actor].as_u64().unwrap_or(0)
-}
-
-fn version(u: &Value) -> u64 {
-    u["version"].as_u64().unwrap()
-}
-
-fn learner(dir: &Path, name: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
-    let (m, d) = (dir.join(format!("{name}.jsonl")), dir.join("ckpt"));
-    let mut args = vec!["run", "--run", run, "--listen"];
-    let ep = endpoint(port);
-    args.push(&ep);
-    let (m, d) = (m.to_str().unwrap().to_string(), d.to_str().unwrap().to_string());
-    args.extend(["--metrics", &m, "--checkpoint-dir", &d, "--log-every", "100"]);
-    args.extend_from_slice(extra);
-    Proc::spawn(dir, name, "learner", &args)
-}
-
-fn actor(dir: &Path, id: &str, run: &str, port: u16, extra: &[&str]) -> Proc {
-    let ep = endpoint(port);
-    let mut args = vec!["run", "--run", run, "--id", id, "--connect", &ep];
-    if !extra.contains(&"--learner-timeout") {
-        args.extend(["--learner-timeout", "60"]);
-    }
-    args.extend_from_slice(extra);
-    Proc::spawn(dir, id, "actor", &args)
-}
-
-/// Waits for an update record satisfying `f`; returns it.
-fn wait_update(metrics: &Path, timeout: Duration, what: &str, f: impl Fn(&Value) -> bool) -> Value {
-    let mut found = None;
-    let ok = wait_until(timeout, || {
-        found = updates(metrics).into_iter().rev().find(|u| f(u));
-        found.is_some()
-    });
-    assert!(ok, "timed out after {timeout:?} waiting for: {what}; last update: {:?}", last_update(metrics));
-    found.unwrap()
 }
 
 #[test]
@@ -261,8 +220,11 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
         ("invalid", encode(&nan)),
         ("shape", encode(&shape)),
         ("wrong_kind", weights),
-        ("too_large", vec![0u8; 2_000_000]),
+        // Over our cap but within Zenoh's slack for its own framing: counted.
+        ("too_large", vec![0u8; 1_000_500]),
     ]);
+    // Far over the cap: Zenoh itself refuses it (transport/link/rx/max_message_size).
+    payloads.push(("transport", vec![0u8; 3_000_000]));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let session = rt.block_on(loopback_session(&endpoint(port), &[]));
     // Give the new peer's declarations time to reach the learner.
@@ -271,10 +233,14 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
         session.put("imsm/bad/traj/evil", p.clone()).wait().unwrap();
     }
     let u = wait_update(&m, Duration::from_secs(30), "every bad message counted", |u| {
-        payloads.iter().all(|(reason, _)| u["rejected_by_reason"][*reason].as_u64().unwrap_or(0) > 0)
+        payloads
+            .iter()
+            .filter(|(reason, _)| *reason != "transport")
+            .all(|(reason, _)| u["rejected_by_reason"][*reason].as_u64().unwrap_or(0) > 0)
             && u["rejected_by_reason"]["bad_magic"].as_u64().unwrap_or(0) >= 20
     });
     assert_eq!(accepted(&u, "evil"), 0);
+    assert_eq!(u["rejected_by_reason"]["too_large"], 1, "the 3 MB message should never reach the learner: {u}");
     let v = version(&u);
     wait_update(&m, Duration::from_secs(10), "training to go on", |u| version(u) > v + 20);
     session.close().wait().unwrap();
