@@ -31,13 +31,15 @@ pub struct Ledger {
     pub rejected: BTreeMap<&'static str, u64>,
     cap: usize,
     grace: Duration,
+    /// Actors holding a liveliness token: never evicted to make room.
+    alive: BTreeSet<String>,
 }
 
 pub type SharedLedger = Arc<Mutex<Ledger>>;
 
 impl Ledger {
     pub fn new(cap: usize, grace: Duration) -> Self {
-        Self { actors: BTreeMap::new(), rejected: BTreeMap::new(), cap: cap.max(1), grace }
+        Self { actors: BTreeMap::new(), rejected: BTreeMap::new(), cap: cap.max(1), grace, alive: BTreeSet::new() }
     }
 
     pub fn shared(cap: usize, grace: Duration) -> SharedLedger {
@@ -59,10 +61,19 @@ impl Ledger {
     fn entry(&mut self, actor: &str) -> &mut ActorEntry {
         let now = Instant::now();
         if !self.actors.contains_key(actor) && self.actors.len() >= self.cap {
-            // Full: forget the id heard from least recently. Live actors
-            // report every second, so this is an absent or invented one.
-            if let Some(oldest) = self.actors.iter().min_by_key(|(_, e)| e.last_seen).map(|(k, _)| k.clone()) {
-                self.actors.remove(&oldest);
+            // Full: forget the id heard from least recently that is not a live
+            // actor's. (Invented ids can arrive faster than any live actor
+            // writes, so recency alone would evict the live ones.)
+            let alive = &self.alive;
+            let victim = self
+                .actors
+                .iter()
+                .filter(|(id, _)| !alive.contains(*id))
+                .min_by_key(|(_, e)| e.last_seen)
+                .or_else(|| self.actors.iter().min_by_key(|(_, e)| e.last_seen))
+                .map(|(k, _)| k.clone());
+            if let Some(v) = victim {
+                self.actors.remove(&v);
             }
         }
         let e = self.actors.entry(actor.to_string()).or_insert(ActorEntry {
@@ -96,6 +107,13 @@ impl Ledger {
         self.entry(actor).accepted += 1;
     }
 
+    /// The actors that hold a liveliness token now.
+    pub fn set_alive(&mut self, alive: &BTreeSet<String>) {
+        if self.alive != *alive {
+            self.alive = alive.clone();
+        }
+    }
+
     /// Forgets actors that are not alive and were not heard from for the grace period.
     pub fn prune(&mut self, alive: &BTreeSet<String>) {
         let grace = self.grace;
@@ -125,16 +143,18 @@ mod tests {
     #[test]
     fn the_ledger_is_bounded_and_forgets_departed_actors() {
         let mut l = Ledger::new(3, Duration::ZERO);
+        let alive = BTreeSet::from(["a".to_string()]);
+        l.set_alive(&alive);
+        l.received("a", 4);
         for i in 0..1000 {
             l.received(&format!("spoof-{i}"), 0);
         }
         assert_eq!(l.tracked(), 3);
-        l.received("a", 4);
         l.dropped("a", 9);
-        let alive = BTreeSet::from(["a".to_string()]);
         let acks = l.acks("r", &alive);
         assert_eq!(acks.acks, BTreeMap::from([("a".to_string(), 10)]));
         assert_eq!(acks.dropped["a"], 1);
+        assert_eq!(l.live(&alive, |e| e.received)["a"], 1, "a flood of new ids evicted a live actor");
         l.prune(&alive);
         assert_eq!(l.tracked(), 1, "departed ids past the grace period are pruned");
         assert_eq!(l.rejected["queue_full"], 1);

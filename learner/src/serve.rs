@@ -525,6 +525,7 @@ impl TrainLoop {
                 break;
             }
             let alive = self.members.lock().expect("membership lock").alive.clone();
+            self.ledger.lock().expect("ledger lock").set_alive(&alive);
             if last_prune.elapsed() > Duration::from_secs(1) {
                 self.ledger.lock().expect("ledger lock").prune(&alive);
                 if sync.is_none() {

@@ -155,8 +155,13 @@ fn extreme_values_are_rejected_or_skipped_and_the_weights_stay_finite() {
         let port = free_port();
         let m = dir.join("learner.jsonl");
         let cfg = dir.join("run.toml");
-        std::fs::write(&cfg, format!("total_steps = 100000000\n[distributed]\ncheckpoint_every = 10\n{bounds}"))
-            .unwrap();
+        // A large max_lag: this learner updates so fast that the peer's
+        // trajectories would otherwise arrive stale and never reach the update.
+        std::fs::write(
+            &cfg,
+            format!("total_steps = 100000000\n[distributed]\ncheckpoint_every = 10\nmax_lag = 1000000000\n{bounds}"),
+        )
+        .unwrap();
         let mut l = learner(&dir, "learner", name, port, &["--config", cfg.to_str().unwrap()]);
         let _a0 = actor(&dir, "a0", name, port, &[]);
         wait_update(&m, Duration::from_secs(30), "training", |u| accepted(u, "a0") > 0);
@@ -325,7 +330,7 @@ fn with_the_queue_full_eight_actors_never_block_a_joining_one() {
         "total_steps = 1000000000\nnum_envs = 32\nrollout_len = 64\n[policy]\nhidden = [512, 512]\n[distributed]\nqueue_capacity = 2\nmax_in_flight = 4\n",
     )
     .unwrap();
-    let l = learner(&dir, "learner", "eight", port, &["--config", cfg.to_str().unwrap(), "--log-every", "1"]);
+    let l = learner(&dir, "learner", "eight", port, &["--config", cfg.to_str().unwrap()]);
     let _actors: Vec<Proc> = (0..8).map(|i| actor(&dir, &format!("a{i}"), "eight", port, &[])).collect();
     wait_update(&m, Duration::from_secs(60), "the queue overflowing", |u| {
         u["rejected_by_reason"]["queue_full"].as_u64().unwrap_or(0) > 20 && u["actors_alive"] == 8
