@@ -193,7 +193,9 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
     let port = free_port();
     let m = dir.join("learner.jsonl");
     let cfg = dir.join("run.toml");
-    std::fs::write(&cfg, "total_steps = 100000000\n[distributed]\nmax_message_bytes = 1000000\n").unwrap();
+    // A queue with room for the whole burst: a full one drops (and counts) what it cannot hold.
+    std::fs::write(&cfg, "total_steps = 100000000\n[distributed]\nmax_message_bytes = 1000000\nqueue_capacity = 64\n")
+        .unwrap();
     let _l = learner(&dir, "learner", "bad", port, &["--config", cfg.to_str().unwrap()]);
     let _a0 = actor(&dir, "a0", "bad", port, &[]);
     let start = wait_update(&m, Duration::from_secs(30), "training", |u| accepted(u, "a0") > 0);
