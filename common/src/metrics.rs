@@ -15,7 +15,9 @@ use crate::{Error, Result};
 /// The binaries' default `RUST_LOG` filter. Gossip scouting is off on
 /// purpose (actors must not advertise their loopback locators to each other),
 /// and Zenoh's peer router warns about that at every start; we silence it.
-pub const DEFAULT_LOG_FILTER: &str = "info,zenoh::net::routing::hat::peer=error";
+/// Zenoh's own info lines (its id, its locators) are left out too: the
+/// learner and actors log their endpoints themselves.
+pub const DEFAULT_LOG_FILTER: &str = "info,zenoh=warn,zenoh::net::routing::hat::peer=error";
 
 /// One learner update.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]

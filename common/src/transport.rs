@@ -41,6 +41,13 @@ pub fn zenoh_config(ep: &Endpoints) -> Result<zenoh::Config> {
                 ("scouting/gossip/enabled", "false"),
                 // A hung peer is declared dead after 3 s instead of 10.
                 ("transport/link/tx/lease", "3000"),
+                // Measured: a Block put parked on one hung peer's full link
+                // delays the whole session (acks, query replies, and in a
+                // router everything it forwards from that sender) until Zenoh
+                // closes that link, 5 s by default. Closing it after 250 ms
+                // keeps delivery lossless for everyone else; the hung peer
+                // reconnects and pulls the newest weights when it wakes.
+                ("transport/link/tx/queue/congestion_control/block/wait_before_close", "250000"),
                 // Reconnect quickly after the other side restarts.
                 ("connect/retry", "{ period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2 }"),
             ] {
@@ -54,6 +61,12 @@ pub fn zenoh_config(ep: &Endpoints) -> Result<zenoh::Config> {
             return Err(Error::config("--mode", format!("`{mode}` is not one of peer, client, router")));
         }
         cfg.insert_json5("mode", &format!("\"{mode}\"")).map_err(|e| transport_err("--mode", e))?;
+        if mode == "client" && ep.config_file.is_none() {
+            // A client gives up at once if its router is not up yet; in a
+            // cluster the start order should not matter, so it keeps trying
+            // (and warns on each attempt).
+            cfg.insert_json5("connect/timeout_ms", "-1").map_err(|e| transport_err("connect/timeout_ms", e))?;
+        }
     }
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     if !ep.listen.is_empty() {
@@ -88,7 +101,9 @@ pub struct ZenohArgs {
 impl ZenohArgs {
     /// These flags as [`Endpoints`], with `default_listen` when none was given.
     pub fn endpoints(&self, default_listen: &[&str]) -> Endpoints {
-        let listen = if self.listen.is_empty() && self.zenoh_config.is_none() {
+        // A client only connects: the default listen endpoint is for peers.
+        let client = self.mode.as_deref() == Some("client");
+        let listen = if self.listen.is_empty() && self.zenoh_config.is_none() && !client {
             default_listen.iter().map(|s| s.to_string()).collect()
         } else {
             self.listen.clone()

@@ -1,12 +1,14 @@
 //! `learner`: trains a policy, in one process (`train`) or as the
 //! distributed learner over Zenoh (`run`), both on `imsm_common::train`;
-//! and evaluates or draws policies on the threat field (`eval`, `render`).
+//! evaluates or draws policies on the threat field (`eval`, `render`); and
+//! routes a cluster's traffic (`router`).
 
 mod config_args;
 mod ingest;
 mod ledger;
 mod membership;
 mod render;
+mod router_cmd;
 mod serve;
 mod spawn;
 mod threat_cmd;
@@ -34,6 +36,8 @@ enum Command {
     Eval(threat_cmd::EvalArgs),
     /// Threat field: draw one episode (true field, belief, path) as a PNG.
     Render(threat_cmd::RenderArgs),
+    /// A Zenoh router for a cluster: learner and actors connect to it with `--mode client`.
+    Router(router_cmd::RouterArgs),
     /// The actor's commands (`learner actor run …`), so one binary can run
     /// both sides; `--spawn-actors` starts its local actors this way.
     #[command(subcommand, hide = true)]
@@ -51,6 +55,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run(args) => serve::run(*args),
         Command::Eval(args) => threat_cmd::eval(args),
         Command::Render(args) => threat_cmd::render(args),
+        Command::Router(args) => router_cmd::run(args),
         Command::Actor(command) => actor::run(command),
     }
 }

@@ -19,6 +19,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use imsm_common::checkpoint::{self, Checkpoint};
+use imsm_common::cli::ProgressBar;
+use imsm_common::envs::EnvConfig;
 use imsm_common::intrinsic::RewardNormaliser;
 use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
 use imsm_common::rl::Rollout;
@@ -72,6 +74,11 @@ pub struct RunArgs {
     /// The actor binary for --spawn-actors (default: this executable, in its actor mode).
     #[arg(long)]
     actor_bin: Option<PathBuf>,
+    /// Threat field: when training ends, evaluate the trained policy, Baseline 1 and the
+    /// random walk on these many episodes (the same seeds), print one summary line, and
+    /// draw the trained policy's first episode to <checkpoint dir>/episode.png.
+    #[arg(long, default_value_t = 0)]
+    eval_episodes: usize,
 }
 
 /// The trained state: what a checkpoint holds.
@@ -221,6 +228,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         cfg.distributed.broadcast_every = 1;
     }
     a.cfg.validate(&cfg)?;
+    if a.eval_episodes > 0 && !matches!(cfg.env, EnvConfig::Threat(_)) {
+        bail!("--eval-episodes evaluates on the threat field, and this run's env is `{}`", cfg.env.id());
+    }
     if let (Some(stored), Some(ck)) = (&stored, &ck) {
         check_resumable(stored, &cfg, ck.states.keys().any(|k| k.starts_with("actor/")))?;
     }
@@ -245,7 +255,13 @@ pub fn run(a: RunArgs) -> Result<()> {
     checkpoint::write_atomic(&dir, "config.toml", toml::to_string(&core.cfg)?.as_bytes())?;
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    rt.block_on(serve(core, a, dir))
+    let episodes = a.eval_episodes;
+    rt.block_on(serve(core, a, dir.clone()))?;
+    drop(rt);
+    if episodes > 0 {
+        crate::threat_cmd::report(&dir, episodes)?;
+    }
+    Ok(())
 }
 
 async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
@@ -253,15 +269,6 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     let keys = Keys::new(&cfg.distributed.run)?;
     let endpoints = a.zenoh.endpoints(&[DEFAULT_LEARNER_ENDPOINT]);
     let mut zcfg = transport::zenoh_config(&endpoints)?;
-    if endpoints.config_file.is_none() {
-        // Measured: a Block put parked on one hung peer's full link delays the
-        // whole session (other actors' acks and query replies too) until Zenoh
-        // closes that link, 5 s by default. Closing it after 250 ms keeps
-        // delivery lossless for everyone else; the hung actor reconnects and
-        // pulls the newest weights when it wakes.
-        zcfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close", "250000")
-            .map_err(|e| anyhow::anyhow!("wait_before_close: {e}"))?;
-    }
     transport::limit_message_size(&mut zcfg, cfg.distributed.max_message_bytes)?;
     let session = zenoh::open(zcfg.clone()).await.map_err(|e| anyhow::anyhow!("opening zenoh session: {e}"))?;
     let z = |what: &'static str| move |e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
@@ -357,6 +364,7 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
         stop,
         out,
         dir,
+        bar: imsm_common::cli::progress_bar(cfg.total_steps, core.env_steps),
         log_every: a.log_every.max(1),
         max_updates: a.max_updates,
     };
@@ -495,6 +503,8 @@ struct TrainLoop {
     stop: Arc<AtomicBool>,
     out: Option<JsonlWriter>,
     dir: PathBuf,
+    /// Drawn only on a terminal.
+    bar: Option<ProgressBar>,
     log_every: u64,
     max_updates: Option<u64>,
 }
@@ -649,6 +659,12 @@ impl TrainLoop {
                 actor_env_steps_per_s: per_actor,
             };
             drop(ledger);
+            if let Some(bar) = &self.bar {
+                bar.set_position(core.env_steps);
+                let fmt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.2}"));
+                // Over the last 20 episodes.
+                bar.set_message(format!("return {}, success {}", fmt(rec.mean_return_20), fmt(rec.success_rate_20)));
+            }
             if core.version.is_multiple_of(self.log_every) {
                 let progress = 100.0 * core.env_steps as f64 / cfg.total_steps as f64;
                 let rate = rec.env_steps_per_s.max(1.0);
@@ -672,6 +688,9 @@ impl TrainLoop {
                     tracing::info!(version = core.version, env_steps = core.env_steps, mean, "target return reached");
                 }
             }
+        }
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
         }
         core.checkpoint(&self.dir)?;
         let m = self.members.lock().expect("membership lock");

@@ -1,7 +1,8 @@
 //! `--spawn-actors N`: local actor processes that live and die with the learner.
 
+use std::io::{BufRead, BufReader, IsTerminal};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -56,7 +57,20 @@ impl LocalActors {
             if let Some(f) = zenoh_config {
                 cmd.arg("--zenoh-config").arg(f);
             }
-            let child = cmd.spawn().with_context(|| format!("starting {}", prog.program.display()))?;
+            // On a terminal the learner draws a progress bar; the actors' log
+            // lines then go through the learner, above the bar, not across it.
+            let forward = std::io::stderr().is_terminal();
+            if forward {
+                cmd.stderr(Stdio::piped());
+            }
+            let mut child = cmd.spawn().with_context(|| format!("starting {}", prog.program.display()))?;
+            if let Some(err) = child.stderr.take() {
+                std::thread::spawn(move || {
+                    for line in BufReader::new(err).split(b'\n').map_while(Result::ok) {
+                        imsm_common::cli::write_stderr_line(&line);
+                    }
+                });
+            }
             tracing::info!(actor = id, pid = child.id(), "spawned local actor");
             children.push((id, child));
         }

@@ -71,6 +71,23 @@ impl Planner for PolicyPlanner {
     }
 }
 
+impl PolicyPlanner {
+    /// The policy in `blob`, shaped by the config it was trained with, run on `cfg`'s env.
+    fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
+        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let mut agent = ActorCritic::new(obs_dim, n_actions, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0));
+        agent.load_blob(blob).context("the checkpoint's policy does not fit this environment")?;
+        Ok(Self {
+            agent,
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cache: AcCache::default(),
+            obs: Vec::new(),
+            actions: Vec::new(),
+            logp: Vec::new(),
+        })
+    }
+}
+
 /// The threat config and the policy that `a` names.
 fn setup(a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
     let ck = a.checkpoint.as_deref().map(load_checkpoint).transpose()?;
@@ -85,19 +102,7 @@ fn setup(a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
         bail!("`eval` and `render` run the threat environment; got `{}`", cfg.env.id())
     };
     let policy: Box<dyn Planner> = match ck {
-        Some((ck_cfg, blob)) => {
-            let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
-            let mut agent = ActorCritic::new(obs_dim, n_actions, &ck_cfg.policy, &mut ChaCha8Rng::seed_from_u64(0));
-            agent.load_blob(&blob).context("the checkpoint's policy does not fit this environment")?;
-            Box::new(PolicyPlanner {
-                agent,
-                rng: ChaCha8Rng::seed_from_u64(cfg.seed),
-                cache: AcCache::default(),
-                obs: Vec::new(),
-                actions: Vec::new(),
-                logp: Vec::new(),
-            })
-        }
+        Some((ck_cfg, blob)) => Box::new(PolicyPlanner::new(&cfg, &ck_cfg, &blob)?),
         None => planner::by_name(&a.policy, cfg.seed)?,
     };
     Ok((threat.clone(), cfg.seed, policy))
@@ -138,21 +143,27 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// Plays one episode, seeded `seed`, to its end; returns the return.
+fn play(env: &mut ThreatEnv, policy: &mut dyn Planner, seed: u64) -> f64 {
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(seed), &mut obs);
+    policy.reset(env);
+    let mut ret = 0.0;
+    loop {
+        let s = env.step(policy.act(env), &mut obs);
+        ret += s.reward as f64;
+        if s.terminated || s.truncated {
+            return ret;
+        }
+    }
+}
+
 pub fn render(a: RenderArgs) -> Result<()> {
     let (cfg, seed, mut policy) = setup(&a.policy)?;
     let mut env = ThreatEnv::new(cfg)?;
-    let mut obs = vec![0.0; env.layout().len()];
-    env.reset(Some(seed), &mut obs);
-    policy.reset(&env);
-    let mut ret = 0.0;
-    loop {
-        let s = env.step(policy.act(&env), &mut obs);
-        ret += s.reward as f64;
-        if s.terminated || s.truncated {
-            break;
-        }
-    }
-    render::threat_episode(&env, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    let ret = play(&mut env, policy.as_mut(), seed);
+    let title = format!("{}, seed {seed}", policy_title(policy.name()));
+    render::threat_episode(&env, &title, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
     tracing::info!(out = %a.out.display(), policy = policy.name(), success = env.success(), "rendered");
     println!(
         "{}",
@@ -162,5 +173,60 @@ pub fn render(a: RenderArgs) -> Result<()> {
             "return": ret, "steps": env.path().len() - 1,
         })
     );
+    Ok(())
+}
+
+fn policy_title(name: &str) -> String {
+    match name {
+        "baseline1" => "Baseline 1".into(),
+        "random_walk" => "random walk".into(),
+        "checkpoint" => "trained policy".into(),
+        other => other.into(),
+    }
+}
+
+/// 95% Wilson score interval for `k` successes in `n` trials.
+fn wilson(k: usize, n: usize) -> (f64, f64) {
+    let (n, z) = (n as f64, 1.96_f64);
+    let p = k as f64 / n;
+    let d = 1.0 + z * z / n;
+    let c = (p + z * z / (2.0 * n)) / d;
+    let h = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
+/// After `learner run --eval-episodes N` on the threat field: the trained
+/// policy, Baseline 1 and the random walk on the same N episodes (seeded
+/// `seed`, `seed + 1`, …), as one summary line on stdout, and the trained
+/// policy's first episode drawn to `<dir>/episode.png`.
+pub fn report(dir: &Path, episodes: usize) -> Result<()> {
+    let (cfg, blob) = load_checkpoint(dir)?;
+    let EnvConfig::Threat(threat) = &cfg.env else { bail!("--eval-episodes needs the threat field") };
+    let method = format!("{:?}", cfg.intrinsic.method).to_lowercase();
+    let mut parts = Vec::new();
+    let mut json = serde_json::Map::new();
+    let mut policies: Vec<(String, Box<dyn Planner>)> = vec![
+        (format!("trained ({method})"), Box::new(PolicyPlanner::new(&cfg, &cfg, &blob)?)),
+        ("Baseline 1".into(), planner::by_name("baseline1", cfg.seed)?),
+        ("random walk".into(), planner::by_name("random_walk", cfg.seed)?),
+    ];
+    tracing::info!(episodes, "evaluating the trained policy, Baseline 1 and the random walk");
+    for (name, policy) in &mut policies {
+        let e = planner::evaluate(threat, policy.as_mut(), episodes, cfg.seed)?;
+        let wins = (e.success_rate * episodes as f64).round() as usize;
+        let (lo, hi) = wilson(wins, episodes);
+        parts.push(format!("{name} {:.2} [{lo:.2}, {hi:.2}]", e.success_rate));
+        json.insert(name.clone(), serde_json::json!({ "success_rate": e.success_rate, "ci95": [lo, hi] }));
+    }
+    let (last, n) = (cfg.seed + episodes as u64 - 1, threat.size);
+    println!("threat N={n}, success rate on episodes seeded {}..={last} (95% CI): {}", cfg.seed, parts.join("  |  "));
+
+    let out = dir.join("episode.png");
+    let mut env = ThreatEnv::new(threat.clone())?;
+    let mut trained = PolicyPlanner::new(&cfg, &cfg, &blob)?;
+    play(&mut env, &mut trained, cfg.seed);
+    let title = format!("trained policy ({method}), N = {n}, seed {}", cfg.seed);
+    render::threat_episode(&env, &title, &out).with_context(|| format!("writing {}", out.display()))?;
+    tracing::info!(picture = %out.display(), success = env.success(), summary = %serde_json::Value::Object(json), "report written");
     Ok(())
 }

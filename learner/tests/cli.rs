@@ -129,8 +129,9 @@ fn render_writes_a_png_of_three_panels() {
     assert_eq!(&bytes[1..4], b"PNG");
     let (w, h) =
         (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()));
-    // Three 40-cell panels of 12 px per cell with 12 px padding.
-    assert_eq!((w, h), (3 * 480 + 4 * 12, 480 + 2 * 12));
+    // Three 40-cell panels of 10 px per cell, 16 px apart, under a 64 px
+    // band of titles and above 112 px of colour scales and legend.
+    assert_eq!((w, h), (3 * 400 + 4 * 16, 64 + 400 + 112));
 }
 
 #[test]

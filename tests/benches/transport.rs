@@ -2,8 +2,9 @@
 //! in the same run:
 //!
 //! 1. Ingest: a synthetic actor publishes ~64 KiB trajectories as fast as it
-//!    can; they are received through the learner's path (bounded FIFO, a
-//!    plain consumer thread, decode, validate). Baseline: raw pub→sub of the
+//!    can, one put at a time; they are received through the learner's path
+//!    (a non-blocking callback into a bounded queue, a consumer thread,
+//!    decode, validate). Baseline: raw pub→sub of the
 //!    same bytes into a callback that only counts them.
 //! 2. Weights: latency from the learner's put to the actor having decoded,
 //!    validated and loaded the weights, at 100 kB and 1 MB (p50/p99), one
@@ -22,7 +23,6 @@ use imsm_common::rl::Rollout;
 use imsm_common::transport::{Endpoints, zenoh_config};
 use imsm_common::wire::{Blob, TrajectoryMsg, WeightsMsg, decode, encode};
 use zenoh::Wait;
-use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 
 fn sessions(port: u16) -> (zenoh::Session, zenoh::Session) {
@@ -75,26 +75,39 @@ fn trajectory(kib: usize) -> Vec<u8> {
     })
 }
 
-/// MB/s of `n` messages of `payload` from pub to sub; `learner_path` chooses the receiver.
-fn throughput(payload: &[u8], n: u64, learner_path: bool) -> f64 {
+/// MB/s of `n` messages of `payload` consumed from pub to sub, and how many
+/// the full queue dropped; `learner_path` chooses the receiver.
+fn throughput(payload: &[u8], n: u64, learner_path: bool) -> (f64, u64) {
     let (tx_side, rx_side) = sessions(port());
     let key = "imsm/bench/traj/a";
     let received = Arc::new(AtomicU64::new(0));
+    let dropped = Arc::new(AtomicU64::new(0));
     let (done_tx, done_rx) = mpsc::channel();
-    // The callback subscriber must outlive the measurement; the FIFO one lives in its thread.
+    // The learner's path: a callback that never blocks hands samples to a
+    // bounded queue (it would drop, counted, when full); a consumer decodes.
     let _keep = if learner_path {
-        let sub = rx_side.declare_subscriber(key).with(FifoChannel::new(8)).wait().unwrap();
-        let r = received.clone();
+        let (q_tx, q_rx) = mpsc::sync_channel::<zenoh::sample::Sample>(8);
+        let (r, d, done) = (received.clone(), dropped.clone(), done_tx.clone());
+        let sub = rx_side
+            .declare_subscriber(key)
+            .callback(move |s| {
+                if q_tx.try_send(s).is_err() && d.fetch_add(1, Ordering::SeqCst) + 1 + r.load(Ordering::SeqCst) == n {
+                    let _ = done.send(Instant::now());
+                }
+            })
+            .wait()
+            .unwrap();
+        let (r, d) = (received.clone(), dropped.clone());
         std::thread::spawn(move || {
-            while let Ok(s) = sub.recv() {
+            while let Ok(s) = q_rx.recv() {
                 let msg: TrajectoryMsg = decode(&s.payload().to_bytes(), 64 << 20).expect("valid");
                 std::hint::black_box(&msg);
-                if r.fetch_add(1, Ordering::SeqCst) + 1 == n {
+                if r.fetch_add(1, Ordering::SeqCst) + 1 + d.load(Ordering::SeqCst) == n {
                     let _ = done_tx.send(Instant::now());
                 }
             }
         });
-        None
+        Some(sub)
     } else {
         let r = received.clone();
         let sub = rx_side
@@ -118,7 +131,8 @@ fn throughput(payload: &[u8], n: u64, learner_path: bool) -> f64 {
     let end = done_rx.recv_timeout(Duration::from_secs(120)).expect("all messages received");
     let secs = (end - start).as_secs_f64();
     let _ = (tx_side.close().wait(), rx_side.close().wait());
-    (payload.len() as f64 * n as f64) / secs / 1e6
+    let consumed = received.load(Ordering::SeqCst);
+    (payload.len() as f64 * consumed as f64 / secs / 1e6, dropped.load(Ordering::SeqCst))
 }
 
 /// (p50, p99) in µs from put to weights loaded.
@@ -168,10 +182,20 @@ fn weights_latency(bytes: usize, rounds: usize) -> (f64, f64) {
 fn main() {
     let payload = trajectory(64);
     let n = 4000;
-    let raw = throughput(&payload, n, false);
-    let ingest = throughput(&payload, n, true);
     println!("ingest payload_bytes={} messages={n}", payload.len());
-    println!("ingest raw_mb_per_s={raw:.0} learner_path_mb_per_s={ingest:.0} ratio={:.2}", ingest / raw);
+    // Five interleaved pairs: one run here varies by tens of percent.
+    let mut ratios = Vec::new();
+    for round in 1..=5 {
+        let (raw, _) = throughput(&payload, n, false);
+        let (ingest, dropped) = throughput(&payload, n, true);
+        ratios.push(ingest / raw);
+        println!(
+            "ingest round={round} raw_mb_per_s={raw:.0} learner_path_mb_per_s={ingest:.0} dropped={dropped} ratio={:.2}",
+            ingest / raw
+        );
+    }
+    ratios.sort_by(f64::total_cmp);
+    println!("ingest ratio median={:.2} min={:.2} max={:.2}", ratios[2], ratios[0], ratios[4]);
     for bytes in [100_000, 1_000_000] {
         let (p50, p99) = weights_latency(bytes, 1000);
         println!("weights bytes={bytes} p50_us={p50:.0} p99_us={p99:.0}");

@@ -241,7 +241,8 @@ fn imsm_solves_deep_sea_20_through_the_learner_and_two_actors() {
         .collect();
     assert!(episodes.len() >= 9_900, "{} episodes", episodes.len());
     let good = episodes.iter().filter(|s| **s).count() as f64 / episodes.len() as f64;
-    // bsuite's criterion; the single-process run of this seed reaches 0.79.
+    // bsuite's criterion. In one process this seed reaches 0.75; IMSM solves
+    // N = 20 on 4 of seeds 1-12 there (README), so the seed is one that does.
     assert!(good >= 0.1, "IMSM through two actors: {good} good episodes");
 }
 

@@ -62,3 +62,39 @@ fn the_actor_and_learner_train_on_the_threat_field_and_render_draws_the_result()
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
     assert!(r.log().contains("\"policy\":\"checkpoint\""), "{}", r.log());
 }
+
+#[test]
+fn a_run_with_eval_episodes_reports_the_policy_beside_the_planners_on_the_same_seeds() {
+    let dir = scratch("threat-report");
+    let cfg = dir.join("run.toml");
+    std::fs::write(&cfg, "seed = 5\n[env]\nname = \"threat\"\nsize = 12\nthreats = 2\n").unwrap();
+    let ck = dir.join("ckpt");
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["run", "--run", "report", "--listen", &imsm_tests::endpoint(imsm_tests::free_port())])
+        .args(["--config", cfg.to_str().unwrap(), "--spawn-actors", "1", "--max-updates", "10"])
+        .args(["--eval-episodes", "20", "--checkpoint-dir", ck.to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8(out.stdout).unwrap();
+    assert!(line.starts_with("threat N=12, success rate on episodes seeded 5..=24"), "{line}");
+    // Baseline 1's figure is what `learner eval` gives on those episodes.
+    let eval = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["eval", "--config", cfg.to_str().unwrap(), "--policy", "baseline1", "--episodes", "20"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let b1 = format!("Baseline 1 {:.2} [", v["success_rate"].as_f64().unwrap());
+    assert!(line.contains("trained (none) ") && line.contains(&b1) && line.contains("random walk "), "{line}");
+    assert_eq!(&std::fs::read(ck.join("episode.png")).unwrap()[1..4], b"PNG");
+
+    // Only the threat field has planners to compare with.
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["run", "--env", "cartpole", "--eval-episodes", "5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--eval-episodes evaluates on the threat field"));
+}
