@@ -19,11 +19,16 @@ pub struct RouterArgs {
     max_message_bytes: usize,
 }
 
+fn router_config(ep: &Endpoints, max_message_bytes: usize) -> Result<zenoh::Config> {
+    let mut cfg = transport::zenoh_config(ep)?;
+    transport::limit_message_size(&mut cfg, max_message_bytes)?;
+    Ok(cfg)
+}
+
 pub fn run(a: RouterArgs) -> Result<()> {
     ensure!(a.max_message_bytes > 0, "--max-message-bytes must be positive");
     let ep = Endpoints { listen: a.listen, connect: a.connect, config_file: None, mode: Some("router".into()) };
-    let mut cfg = transport::zenoh_config(&ep)?;
-    transport::limit_message_size(&mut cfg, a.max_message_bytes)?;
+    let cfg = router_config(&ep, a.max_message_bytes)?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
         let session = zenoh::open(cfg).await.map_err(|e| anyhow::anyhow!("opening the router session: {e}"))?;
@@ -34,4 +39,30 @@ pub fn run(a: RouterArgs) -> Result<()> {
         }
         session.close().await.map_err(|e| anyhow::anyhow!("closing the router session: {e}"))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// zenohd users get what `learner router` sets: the two must not drift.
+    #[test]
+    fn the_zenohd_config_file_sets_what_learner_router_sets() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/zenoh/router.json5");
+        let file = zenoh::Config::from_file(path).expect("router.json5 parses");
+        let ep =
+            Endpoints { listen: vec!["tcp/0.0.0.0:7447".into()], mode: Some("router".into()), ..Default::default() };
+        let ours = router_config(&ep, DEFAULT_MAX_MESSAGE_BYTES).unwrap();
+        for key in [
+            "mode",
+            "listen/endpoints",
+            "scouting/multicast/enabled",
+            "scouting/gossip/enabled",
+            "transport/link/tx/lease",
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            "transport/link/rx/max_message_size",
+        ] {
+            assert_eq!(file.get_json(key).unwrap(), ours.get_json(key).unwrap(), "{key}");
+        }
+    }
 }
