@@ -29,6 +29,9 @@ pub enum Error {
     /// A checkpoint could not be read.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: String, reason: String },
+    /// A data file (a network case) is malformed; names the file and line.
+    #[error("{file}:{line}: {reason}")]
+    Parse { file: String, line: usize, reason: String },
     #[error("I/O error on {path}: {source}")]
     Io {
         path: String,

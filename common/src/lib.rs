@@ -12,6 +12,7 @@ pub mod dist;
 pub mod env;
 pub mod envs;
 pub mod error;
+pub mod grid;
 pub mod intrinsic;
 pub mod metrics;
 pub mod nn;

@@ -4,6 +4,7 @@
 //! routes a cluster's traffic (`router`).
 
 mod config_args;
+mod grid_cmd;
 mod ingest;
 mod ledger;
 mod membership;
@@ -36,6 +37,9 @@ enum Command {
     Eval(threat_cmd::EvalArgs),
     /// Threat field: draw one episode (true field, belief, path) as a PNG.
     Render(threat_cmd::RenderArgs),
+    /// Power networks (MATPOWER cases): size, PMU placement, observability.
+    #[command(subcommand)]
+    Grid(grid_cmd::GridCommand),
     /// A Zenoh router for a cluster: learner and actors connect to it with `--mode client`.
     Router(router_cmd::RouterArgs),
     /// The actor's commands (`learner actor run …`), so one binary can run
@@ -55,6 +59,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Run(args) => serve::run(*args),
         Command::Eval(args) => threat_cmd::eval(args),
         Command::Render(args) => threat_cmd::render(args),
+        Command::Grid(command) => grid_cmd::run(command),
         Command::Router(args) => router_cmd::run(args),
         Command::Actor(command) => actor::run(command),
     }

@@ -154,3 +154,30 @@ fn malformed_threat_configs_fail_with_the_file_and_field() {
         }
     }
 }
+
+#[test]
+fn grid_place_finds_the_published_minimum_pmu_counts_and_observe_checks_them() {
+    let case = concat!(env!("CARGO_MANIFEST_DIR"), "/../data/matpower/case_ieee30.m");
+    let line = |out: &std::process::Output, label: &str| -> String {
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        text.lines()
+            .find_map(|l| l.strip_prefix(label))
+            .unwrap_or_else(|| panic!("no `{label}` in {text}"))
+            .trim()
+            .to_string()
+    };
+    let out = learner(&["grid", "place", case, "--zero-injection"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(line(&out, "count:"), "7");
+    let pmus = line(&out, "buses:").replace(' ', ",");
+    // The placement it prints is observable with the rule and not without it.
+    let ok = learner(&["grid", "observe", case, "--pmus", &pmus, "--zero-injection"]);
+    assert!(ok.status.success() && line(&ok, "observable:") == "yes");
+    let not = learner(&["grid", "observe", case, "--pmus", &pmus]);
+    assert!(!not.status.success() && line(&not, "observable:") == "no");
+    let info = learner(&["grid", "info", case]);
+    assert_eq!(line(&info, "buses:"), "30");
+    assert_eq!(line(&info, "topology:"), "meshed");
+    let bad = learner(&["grid", "observe", case, "--pmus", "99"]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("bus 99 is not in"));
+}

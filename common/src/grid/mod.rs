@@ -1,0 +1,68 @@
+//! Power networks: cases read from the files power engineers use, their
+//! topology, and PMU observability and placement.
+//!
+//! - [`matpower`]: MATPOWER case format v2.
+//! - [`Network`]: buses by index, in-service branches as adjacency, and which
+//!   buses are zero-injection.
+//! - [`observe`]: topological observability under PMU and zero-injection rules.
+//! - [`place`]: the minimum PMU placement, exact.
+
+pub mod matpower;
+pub mod observe;
+pub mod place;
+
+use std::collections::BTreeMap;
+
+/// A network's topology, buses numbered 0..n in file order.
+#[derive(Clone, Debug)]
+pub struct Network {
+    /// The file's bus numbers, by index.
+    pub bus_ids: Vec<u32>,
+    /// Neighbours of each bus over in-service branches, sorted, without repeats.
+    pub adjacency: Vec<Vec<usize>>,
+    /// Buses with neither load, shunt nor in-service generation: by
+    /// Kirchhoff's current law their injections are known to be zero.
+    pub zero_injection: Vec<bool>,
+}
+
+impl Network {
+    pub fn from_matpower(case: &matpower::Case) -> Self {
+        let index: BTreeMap<u32, usize> = case.buses.iter().enumerate().map(|(i, b)| (b.id, i)).collect();
+        let n = case.buses.len();
+        let mut adjacency = vec![Vec::new(); n];
+        for br in case.branches.iter().filter(|b| b.in_service) {
+            let (f, t) = (index[&br.from], index[&br.to]);
+            adjacency[f].push(t);
+            adjacency[t].push(f);
+        }
+        for a in &mut adjacency {
+            a.sort_unstable();
+            a.dedup();
+        }
+        let generating: Vec<bool> = {
+            let mut g = vec![false; n];
+            case.gens.iter().filter(|g| g.in_service).for_each(|unit| g[index[&unit.bus]] = true);
+            g
+        };
+        let zero_injection = case
+            .buses
+            .iter()
+            .zip(&generating)
+            .map(|(b, &generates)| !generates && b.pd == 0.0 && b.qd == 0.0 && b.gs == 0.0 && b.bs == 0.0)
+            .collect();
+        Self { bus_ids: case.buses.iter().map(|b| b.id).collect(), adjacency, zero_injection }
+    }
+
+    pub fn len(&self) -> usize {
+        self.bus_ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bus_ids.is_empty()
+    }
+
+    /// Index of the bus numbered `id` in the file.
+    pub fn index_of(&self, id: u32) -> Option<usize> {
+        self.bus_ids.iter().position(|&b| b == id)
+    }
+}
