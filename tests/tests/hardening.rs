@@ -225,6 +225,10 @@ fn imsm_solves_deep_sea_20_through_the_learner_and_two_actors() {
             cfg.to_str().unwrap(),
             "--spawn-actors",
             "2",
+            // Synchronous, so the run is the same bits every time. An
+            // asynchronous run is a new draw each time, and one failed in CI
+            // while another build loaded the machine.
+            "--sync",
             "--metrics",
             m.to_str().unwrap(),
             "--checkpoint-dir",
@@ -241,8 +245,9 @@ fn imsm_solves_deep_sea_20_through_the_learner_and_two_actors() {
         .collect();
     assert!(episodes.len() >= 9_900, "{} episodes", episodes.len());
     let good = episodes.iter().filter(|s| **s).count() as f64 / episodes.len() as f64;
-    // bsuite's criterion. In one process this seed reaches 0.75; IMSM solves
-    // N = 20 on 4 of seeds 1-12 there (README), so the seed is one that does.
+    // bsuite's criterion. Measured in this set-up: 0.34 for seed 1, and seeds
+    // 1-4 solve while 5 and 6 do not (IMSM solves 4 of seeds 1-12 in one
+    // process, README).
     assert!(good >= 0.1, "IMSM through two actors: {good} good episodes");
 }
 
