@@ -32,6 +32,9 @@ pub enum Error {
     /// A data file (a network case) is malformed; names the file and line.
     #[error("{file}:{line}: {reason}")]
     Parse { file: String, line: usize, reason: String },
+    /// An iterative solver stopped without meeting its tolerance.
+    #[error("{method} did not converge in {iterations} iterations (largest mismatch {mismatch:.3e} pu)")]
+    NoConvergence { method: &'static str, iterations: usize, mismatch: f64 },
     #[error("I/O error on {path}: {source}")]
     Io {
         path: String,

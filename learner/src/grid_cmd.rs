@@ -1,18 +1,29 @@
-//! `learner grid info|place|observe <case.m>`: a MATPOWER case's size and
-//! topology, its minimum PMU placement, and whether given PMUs observe it.
-//! (OpenDSS feeders and power flow are not built yet.)
+//! `learner grid info|pf|place|observe <case.m>`: a MATPOWER case's size and
+//! topology, its power flow, its minimum PMU placement, and whether given
+//! PMUs observe it. (OpenDSS feeders are not built yet.)
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use imsm_common::grid::matpower::Case;
-use imsm_common::grid::{Network, observe, place};
+use imsm_common::grid::ybus::Ybus;
+use imsm_common::grid::{Network, observe, pf, place};
 
 #[derive(Debug, Subcommand)]
 pub enum GridCommand {
     /// Buses, generators, branches, zero-injection buses, radial or meshed.
     Info(CaseArg),
+    /// AC power flow (Newton-Raphson from a flat start): convergence,
+    /// iterations, voltage extremes and the time it took.
+    Pf {
+        #[command(flatten)]
+        case: CaseArg,
+        /// Write every node's voltage as CSV (`node,vmag_pu,vang_deg`; a
+        /// MATPOWER bus is node `<bus number>.1`).
+        #[arg(long, value_name = "FILE.csv")]
+        voltages: Option<PathBuf>,
+    },
     /// The minimum number of PMUs for full observability, and where (exact).
     Place {
         #[command(flatten)]
@@ -64,6 +75,37 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let shape = if connected && edges + 1 == net.len() { "radial" } else { "meshed" };
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
+        }
+        GridCommand::Pf { case, voltages } => {
+            let (c, _) = load(&case)?;
+            let start = std::time::Instant::now();
+            let ybus = Ybus::from_case(&c);
+            let sol = pf::newton_raphson(&c, &ybus, pf::Options::default());
+            let took = start.elapsed();
+            let sol = match sol {
+                Ok(s) => s,
+                Err(e) => {
+                    println!("converged: no");
+                    bail!("{}: {e}", case.case.display());
+                }
+            };
+            let extreme = |better: fn(f64, f64) -> bool| {
+                (0..sol.vm.len()).reduce(|a, b| if better(sol.vm[b], sol.vm[a]) { b } else { a }).unwrap_or(0)
+            };
+            let (lo, hi) = (extreme(|a, b| a < b), extreme(|a, b| a > b));
+            println!("converged: yes");
+            println!("iterations: {}", sol.iterations);
+            println!("largest mismatch: {:.2e} pu", sol.mismatch);
+            println!("min voltage: {:.6} pu at bus {}", sol.vm[lo], c.buses[lo].id);
+            println!("max voltage: {:.6} pu at bus {}", sol.vm[hi], c.buses[hi].id);
+            println!("time: {:.3} ms (admittance matrix and solve)", took.as_secs_f64() * 1e3);
+            if let Some(path) = voltages {
+                let mut out = String::from("node,vmag_pu,vang_deg\n");
+                for (i, b) in c.buses.iter().enumerate() {
+                    out += &format!("{}.1,{:.12},{:.12}\n", b.id, sol.vm[i], sol.va[i]);
+                }
+                std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
+            }
         }
         GridCommand::Place { case, zero_injection } => {
             let (_, net) = load(&case)?;

@@ -181,3 +181,25 @@ fn grid_place_finds_the_published_minimum_pmu_counts_and_observe_checks_them() {
     let bad = learner(&["grid", "observe", case, "--pmus", "99"]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("bus 99 is not in"));
 }
+
+#[test]
+fn grid_pf_writes_one_csv_row_per_node() {
+    let case = concat!(env!("CARGO_MANIFEST_DIR"), "/../data/matpower/case14.m");
+    let dir = scratch("grid-pf");
+    let csv = dir.join("v.csv");
+    let out = learner(&["grid", "pf", case, "--voltages", csv.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains("converged: yes"), "{text}");
+    let body = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = body.lines();
+    assert_eq!(lines.next(), Some("node,vmag_pu,vang_deg"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 14);
+    assert_eq!(rows[0][0], "1.1");
+    // Bus 1 is the reference: its set point and angle are kept.
+    assert_eq!(rows[0][1].parse::<f64>().unwrap(), 1.06);
+    assert_eq!(rows[0][2].parse::<f64>().unwrap(), 0.0);
+    // Bus 14 in the file: Vm 1.036, Va -16.04 (rounded published values).
+    let (vm, va): (f64, f64) = (rows[13][1].parse().unwrap(), rows[13][2].parse().unwrap());
+    assert!((vm - 1.036).abs() < 0.003 && (va + 16.04).abs() < 0.5, "{vm} {va}");
+}

@@ -9,7 +9,9 @@
 
 pub mod matpower;
 pub mod observe;
+pub mod pf;
 pub mod place;
+pub mod ybus;
 
 use std::collections::BTreeMap;
 
