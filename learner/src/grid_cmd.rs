@@ -24,7 +24,8 @@ pub enum GridCommand {
         #[arg(long, value_name = "FILE.csv")]
         voltages: Option<PathBuf>,
     },
-    /// The minimum number of PMUs for full observability, and where (exact).
+    /// The minimum number of PMUs for full observability, where, and the
+    /// proof of minimality (integer program at zero gap, or the tree algorithm).
     Place {
         #[command(flatten)]
         case: CaseArg,
@@ -32,13 +33,18 @@ pub enum GridCommand {
         #[arg(long)]
         zero_injection: bool,
     },
-    /// Whether PMUs at the given buses make the network observable.
+    /// Whether PMUs at the given buses make the network observable: the
+    /// numerical rank test (the definition) beside the topological rules.
     Observe {
         #[command(flatten)]
         case: CaseArg,
         /// Comma-separated bus numbers, as in the case file.
-        #[arg(long, value_delimiter = ',', required = true)]
+        #[arg(long, value_delimiter = ',', required_unless_present = "placement", conflicts_with = "placement")]
         pmus: Vec<u32>,
+        /// A file of bus numbers separated by blanks, commas or newlines;
+        /// `#` starts a comment.
+        #[arg(long, value_name = "FILE")]
+        placement: Option<PathBuf>,
         #[arg(long)]
         zero_injection: bool,
     },
@@ -113,29 +119,64 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let buses: Vec<String> = p.pmus.iter().map(|&i| net.bus_ids[i].to_string()).collect();
             println!("count: {}", p.pmus.len());
             println!("buses: {}", buses.join(" "));
-            println!(
-                "proof: exhaustive; all {} placements of {} PMUs leave the network unobservable",
-                p.smaller_tried,
-                p.pmus.len() - 1
-            );
+            println!("proof: {}", p.proof);
         }
-        GridCommand::Observe { case, pmus, zero_injection } => {
+        GridCommand::Observe { case, pmus, placement, zero_injection } => {
             let (_, net) = load(&case)?;
+            let pmus = match placement {
+                Some(file) => read_placement(&file)?,
+                None => pmus,
+            };
             let idx = pmus
                 .iter()
-                .map(|&b| net.index_of(b).with_context(|| format!("--pmus: bus {b} is not in {}", case.case.display())))
+                .map(|&b| net.index_of(b).with_context(|| format!("PMU bus {b} is not in {}", case.case.display())))
                 .collect::<Result<Vec<_>>>()?;
-            let seen = observe::observed(&net, &idx, zero_injection);
-            let missing: Vec<String> =
-                (0..net.len()).filter(|&i| !seen[i]).map(|i| net.bus_ids[i].to_string()).collect();
+            let names = |seen: &[bool]| -> String {
+                (0..net.len()).filter(|&i| !seen[i]).map(|i| net.bus_ids[i].to_string()).collect::<Vec<_>>().join(" ")
+            };
+            let topo = observe::observed(&net, &idx, zero_injection);
+            let seen = if net.len() <= observe::MAX_NUMERICAL_BUSES {
+                let (num, rank) = observe::numerical_with_rank(&net, &idx, zero_injection);
+                println!("rank of H: {rank} of {} states", net.len());
+                num
+            } else {
+                println!(
+                    "rank of H: not computed (more than {} buses); topological rules only",
+                    observe::MAX_NUMERICAL_BUSES
+                );
+                topo.clone()
+            };
+            let islands = observe::islands(&net, &seen);
+            let missing = names(&seen);
             println!("observable: {}", if missing.is_empty() { "yes" } else { "no" });
-            println!("unobserved buses: {}", missing.join(" "));
+            println!(
+                "islands: {} (sizes {})",
+                islands.len(),
+                islands.iter().map(|i| i.len().to_string()).collect::<Vec<_>>().join(" ")
+            );
+            println!("unobserved buses: {missing}");
+            println!("unobserved by the topological rules: {}", names(&topo));
             if !missing.is_empty() {
-                bail!("{} of {} buses are not observed", missing.len(), net.len());
+                bail!("{} of {} buses are not observed", seen.iter().filter(|&&s| !s).count(), net.len());
             }
         }
     }
     Ok(())
+}
+
+/// Bus numbers from a placement file, with the line of anything that is not one.
+fn read_placement(file: &std::path::Path) -> Result<Vec<u32>> {
+    let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("");
+        for word in line.split(|c: char| c == ',' || c.is_whitespace()).filter(|w| !w.is_empty()) {
+            let bus =
+                word.parse().with_context(|| format!("{}:{}: `{word}` is not a bus number", file.display(), n + 1))?;
+            out.push(bus);
+        }
+    }
+    Ok(out)
 }
 
 /// Buses reachable from bus 0.

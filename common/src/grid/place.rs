@@ -1,27 +1,188 @@
-//! The minimum number of PMUs that make a network observable, found by
-//! exhaustive search in order of size: every placement of k − 1 PMUs is
-//! tried and fails before one of k is returned, which proves k minimal.
+//! The minimum number of PMUs that make a network observable, with a proof
+//! of minimality:
 //!
-//! The search is exponential, so it is limited to networks of at most
-//! [`MAX_EXHAUSTIVE_BUSES`] buses. Larger cases need integer programming (or
-//! the linear-time tree algorithm for radial feeders), which is not built yet.
+//! - [`minimum`] solves an integer program, exactly (microlp's branch and
+//!   bound, zero gap). Without zero injection it is the set cover "every bus
+//!   has a PMU in its closed neighbourhood". With zero injection the
+//!   observability rules are not linear, so constraints are added lazily:
+//!   if a placement P leaves the buses U unobserved, every observable
+//!   placement has a PMU in N[U] (U and its neighbours). Otherwise all its
+//!   PMUs see only buses outside U, which P already observes, and the
+//!   zero-injection closure of a set P observes is P's own observed set, so
+//!   U stays dark. Each cut is valid, so the program's optimum bounds the
+//!   true minimum from below; the loop stops when that optimum is
+//!   observable, which makes the gap zero.
+//! - [`tree_minimum`]: for radial networks without zero injection, the
+//!   classic linear-time greedy for a minimum dominating set of a tree.
+//! - [`exhaustive`]: every placement of k − 1 PMUs fails before one of k is
+//!   returned. Exponential; a second method for small cases.
+
+use good_lp::{Expression, ProblemVariables, Solution, SolverModel, Variable, microlp, variable};
 
 use super::Network;
-use super::observe::is_observable;
+use super::observe::{is_observable, observed};
 use crate::{Error, Result};
 
 pub const MAX_EXHAUSTIVE_BUSES: usize = 40;
 
-/// A minimum placement and how it was proved.
+/// How a placement was proved minimal.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Placement {
-    /// Bus indices, ascending; the first minimal placement in lexicographic order.
-    pub pmus: Vec<usize>,
-    /// Placements of one PMU fewer that were tried, all unobservable.
-    pub smaller_tried: u64,
+pub enum Proof {
+    /// An integer program solved to zero gap: its optimum, a lower bound,
+    /// equals the placement's size. `cuts` constraints, `solves` programs.
+    IntegerProgram { cuts: usize, solves: usize, lower_bound: usize },
+    /// The tree algorithm, exact on radial networks.
+    Tree,
+    /// Every placement of one PMU fewer was tried and failed.
+    Exhaustive { smaller_tried: u64 },
 }
 
+impl std::fmt::Display for Proof {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Proof::IntegerProgram { cuts, solves, lower_bound } => write!(
+                f,
+                "integer program, gap 0: lower bound {lower_bound} equals the count ({cuts} constraints, {solves} solves)"
+            ),
+            Proof::Tree => write!(f, "tree algorithm (exact on a radial network)"),
+            Proof::Exhaustive { smaller_tried } => {
+                write!(f, "exhaustive: all {smaller_tried} placements of one PMU fewer are unobservable")
+            }
+        }
+    }
+}
+
+/// A minimum placement and its proof.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Placement {
+    /// Bus indices, ascending.
+    pub pmus: Vec<usize>,
+    pub proof: Proof,
+}
+
+/// The minimum placement: the tree algorithm when it applies, otherwise the
+/// integer program.
 pub fn minimum(net: &Network, zero_injection: bool) -> Result<Placement> {
+    if !zero_injection && let Some(pmus) = tree_minimum(net) {
+        return Ok(Placement { pmus, proof: Proof::Tree });
+    }
+    integer_program(net, zero_injection)
+}
+
+/// The integer program with lazily added cuts (see the module's notes).
+pub fn integer_program(net: &Network, zero_injection: bool) -> Result<Placement> {
+    let n = net.len();
+    let everywhere = vec![true; n];
+    let mut cuts: Vec<Vec<usize>> = (0..n).filter_map(|v| dark_set(net, v, &everywhere, zero_injection)).collect();
+    for solves in 1.. {
+        let pmus = solve_cover(n, &cuts)?;
+        let seen = observed(net, &pmus, zero_injection);
+        if seen.iter().all(|&s| s) {
+            let lower_bound = pmus.len();
+            return Ok(Placement { pmus, proof: Proof::IntegerProgram { cuts: cuts.len(), solves, lower_bound } });
+        }
+        let dark: Vec<bool> = seen.iter().map(|s| !s).collect();
+        let before = cuts.len();
+        cuts.extend((0..n).filter(|&v| dark[v]).filter_map(|v| dark_set(net, v, &dark, zero_injection)));
+        cuts.sort_unstable();
+        cuts.dedup();
+        if cuts.len() == before {
+            return Err(Error::config("placement", "no new constraint cuts off an unobservable placement"));
+        }
+    }
+    unreachable!("the loop returns or fails")
+}
+
+/// A set W ∋ `seed`, within `allowed`, that no zero-injection group (a
+/// zero-injection bus and its neighbours) meets in exactly one bus. Nothing
+/// outside W can then reveal W, so every observable placement has a PMU in
+/// N[W]: the returned cut, sorted. Grown greedily from the seed; `None` if
+/// a group cannot be completed inside `allowed` (a bus that is its own
+/// zero-injection group, say). Inside a placement's unobserved set the
+/// growth always succeeds, because that set's complement is closed.
+fn dark_set(net: &Network, seed: usize, allowed: &[bool], zero_injection: bool) -> Option<Vec<usize>> {
+    let group = |z: usize| std::iter::once(z).chain(net.adjacency[z].iter().copied());
+    let mut inside = vec![false; net.len()];
+    let mut members = vec![seed];
+    inside[seed] = true;
+    if zero_injection {
+        'grow: loop {
+            for z in (0..net.len()).filter(|&z| net.zero_injection[z]) {
+                if group(z).filter(|&b| inside[b]).count() == 1 {
+                    let add = group(z).find(|&b| allowed[b] && !inside[b])?;
+                    inside[add] = true;
+                    members.push(add);
+                    continue 'grow;
+                }
+            }
+            break;
+        }
+    }
+    let mut cut: Vec<usize> = members.iter().flat_map(|&b| group(b)).collect();
+    cut.sort_unstable();
+    cut.dedup();
+    Some(cut)
+}
+
+/// min Σx subject to Σ_{i∈C} x_i ≥ 1 for every C in `cuts`, x binary.
+fn solve_cover(n: usize, cuts: &[Vec<usize>]) -> Result<Vec<usize>> {
+    let mut vars = ProblemVariables::new();
+    let x: Vec<Variable> = (0..n).map(|_| vars.add(variable().binary())).collect();
+    let objective: Expression = x.iter().sum();
+    let mut model = vars.minimise(objective).using(microlp);
+    for cut in cuts {
+        let covered: Expression = cut.iter().map(|&i| x[i]).sum();
+        model = model.with(covered.geq(1.0));
+    }
+    let solution = model.solve().map_err(|e| Error::config("placement", format!("integer program: {e}")))?;
+    Ok((0..n).filter(|&i| solution.value(x[i]) > 0.5).collect())
+}
+
+/// A minimum dominating set of a tree, or `None` when the network is not a
+/// tree (connected, n − 1 links). Buses are taken leaves first (reverse
+/// breadth-first order); a bus that no PMU sees yet gets one at its parent,
+/// which covers the most still-unseen buses of any choice (the root takes
+/// its own).
+pub fn tree_minimum(net: &Network) -> Option<Vec<usize>> {
+    let n = net.len();
+    let links: usize = net.adjacency.iter().map(Vec::len).sum::<usize>() / 2;
+    if n == 0 || links + 1 != n {
+        return None;
+    }
+    let mut parent = vec![usize::MAX; n];
+    let mut order = vec![0];
+    let mut visited = vec![false; n];
+    visited[0] = true;
+    let mut head = 0;
+    while head < order.len() {
+        let b = order[head];
+        head += 1;
+        for &j in &net.adjacency[b] {
+            if !visited[j] {
+                visited[j] = true;
+                parent[j] = b;
+                order.push(j);
+            }
+        }
+    }
+    if order.len() != n {
+        return None;
+    }
+    let (mut seen, mut pmu) = (vec![false; n], vec![false; n]);
+    for &b in order.iter().rev() {
+        if seen[b] {
+            continue;
+        }
+        let at = if parent[b] == usize::MAX { b } else { parent[b] };
+        pmu[at] = true;
+        seen[at] = true;
+        net.adjacency[at].iter().for_each(|&j| seen[j] = true);
+    }
+    Some((0..n).filter(|&b| pmu[b]).collect())
+}
+
+/// Exhaustive search in order of size; limited to [`MAX_EXHAUSTIVE_BUSES`].
+pub fn exhaustive(net: &Network, zero_injection: bool) -> Result<Placement> {
     let n = net.len();
     if n > MAX_EXHAUSTIVE_BUSES {
         return Err(Error::config(
@@ -36,7 +197,7 @@ pub fn minimum(net: &Network, zero_injection: bool) -> Result<Placement> {
         loop {
             tried += 1;
             if is_observable(net, &pick, zero_injection) {
-                return Ok(Placement { pmus: pick, smaller_tried });
+                return Ok(Placement { pmus: pick, proof: Proof::Exhaustive { smaller_tried } });
             }
             // Next k-combination of 0..n in lexicographic order.
             let Some(i) = (0..k).rev().find(|&i| pick[i] < n - k + i) else { break };
@@ -69,11 +230,57 @@ mod tests {
     fn minimum_pmu_counts_match_the_literature() {
         for (file, plain, with_zi) in [("case14.m", 4, 3), ("case_ieee30.m", 10, 7)] {
             let n = net(file);
-            let a = minimum(&n, false).unwrap();
-            let b = minimum(&n, true).unwrap();
-            assert_eq!((a.pmus.len(), b.pmus.len()), (plain, with_zi), "{file}");
-            assert!(is_observable(&n, &a.pmus, false) && is_observable(&n, &b.pmus, true));
-            assert!(a.smaller_tried > 0 && b.smaller_tried > 0, "minimality rests on the smaller sizes tried");
+            for method in [minimum, exhaustive] {
+                let a = method(&n, false).unwrap();
+                let b = method(&n, true).unwrap();
+                assert_eq!((a.pmus.len(), b.pmus.len()), (plain, with_zi), "{file} {:?}", a.proof);
+                assert!(is_observable(&n, &a.pmus, false) && is_observable(&n, &b.pmus, true));
+            }
+        }
+    }
+
+    /// IEEE 300 needs 87 PMUs without zero injection (Gou 2008, Table 1).
+    /// With the file's 69 zero-injection buses the program needs lazy cuts;
+    /// the result must be observable and no larger than without.
+    #[test]
+    fn ieee_300_placement_matches_the_literature() {
+        let n = net("case300.m");
+        let plain = minimum(&n, false).unwrap();
+        assert_eq!(plain.pmus.len(), 87, "{}", plain.proof);
+        let zi = minimum(&n, true).unwrap();
+        assert!(is_observable(&n, &zi.pmus, true));
+        assert!(zi.pmus.len() < 87, "{}", zi.proof);
+        let Proof::IntegerProgram { lower_bound, solves, .. } = zi.proof else { panic!("{:?}", zi.proof) };
+        assert_eq!(lower_bound, zi.pmus.len());
+        assert!(solves > 1, "zero injection should need lazy cuts");
+    }
+
+    /// On radial feeders the tree algorithm and the integer program agree on
+    /// the count (placements may differ, minima are not unique).
+    #[test]
+    fn tree_algorithm_agrees_with_the_integer_program_on_radial_feeders() {
+        for file in ["case33bw.m", "case69.m"] {
+            let n = net(file);
+            let tree = tree_minimum(&n).unwrap_or_else(|| panic!("{file} should be radial"));
+            assert!(is_observable(&n, &tree, false), "{file}");
+            let ip = integer_program(&n, false).unwrap();
+            assert_eq!(tree.len(), ip.pmus.len(), "{file}");
+        }
+        assert!(tree_minimum(&net("case14.m")).is_none(), "case14 is meshed");
+    }
+
+    /// Random trees of 2 to 12 buses: the tree algorithm equals exhaustive search.
+    #[test]
+    fn tree_algorithm_is_minimal_on_random_trees() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..200 {
+            let size = rng.random_range(2..=12);
+            let links: Vec<(usize, usize, f64)> = (1..size).map(|b| (rng.random_range(0..b), b, 1.0)).collect();
+            let n = Network::from_links((1..=size as u32).collect(), &links, vec![false; size]);
+            let tree = tree_minimum(&n).unwrap();
+            assert!(is_observable(&n, &tree, false));
+            assert_eq!(tree.len(), exhaustive(&n, false).unwrap().pmus.len(), "{links:?}");
         }
     }
 
@@ -91,19 +298,15 @@ mod tests {
     fn the_zero_injection_rule_observes_the_last_unseen_bus_of_a_group() {
         // Path 0 - 1 - 2 with bus 1 zero-injection: a PMU at 0 sees 0 and 1;
         // at bus 1 only 2 is unseen, so KCL gives it.
-        let n = Network {
-            bus_ids: vec![1, 2, 3],
-            adjacency: vec![vec![1], vec![0, 2], vec![1]],
-            zero_injection: vec![false, true, false],
-        };
+        let n = Network::from_links(vec![1, 2, 3], &[(0, 1, 1.0), (1, 2, 1.0)], vec![false, true, false]);
         assert!(!is_observable(&n, &[0], false));
         assert!(is_observable(&n, &[0], true));
         // A zero-injection hub with two unseen leaves: the rule must not fire.
-        let star = Network {
-            bus_ids: vec![1, 2, 3, 4],
-            adjacency: vec![vec![1], vec![0, 2, 3], vec![1], vec![1]],
-            zero_injection: vec![false, true, false, false],
-        };
+        let star = Network::from_links(
+            vec![1, 2, 3, 4],
+            &[(0, 1, 1.0), (1, 2, 1.0), (1, 3, 1.0)],
+            vec![false, true, false, false],
+        );
         assert_eq!(crate::grid::observe::observed(&star, &[0], true), vec![true, true, false, false]);
     }
 }
