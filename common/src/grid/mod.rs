@@ -8,6 +8,7 @@
 //! - [`place`]: the minimum PMU placement, exact.
 
 pub mod matpower;
+pub mod measure;
 pub mod observe;
 pub mod pf;
 pub mod place;
