@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use imsm_common::grid::feeder::Feeder;
 use imsm_common::grid::matpower::Case;
 use imsm_common::grid::ybus::Ybus;
 use imsm_common::grid::{Network, observe, pf, place};
@@ -52,11 +53,23 @@ pub enum GridCommand {
 
 #[derive(Debug, Args)]
 pub struct CaseArg {
-    /// A MATPOWER case file (format version 2).
+    /// A MATPOWER case (`.m`, format version 2) or an OpenDSS master script
+    /// (`.dss`; `info` and `pf` so far).
     case: PathBuf,
 }
 
+fn is_dss(a: &CaseArg) -> bool {
+    a.case.extension().is_some_and(|e| e.eq_ignore_ascii_case("dss"))
+}
+
+fn feeder(a: &CaseArg) -> Result<Feeder> {
+    Ok(Feeder::load(&a.case)?)
+}
+
 fn load(a: &CaseArg) -> Result<(Case, Network)> {
+    if is_dss(a) {
+        bail!("{}: this command reads MATPOWER cases only so far", a.case.display());
+    }
     let case = Case::load(&a.case)?;
     let net = Network::from_matpower(&case);
     if net.is_empty() {
@@ -67,6 +80,19 @@ fn load(a: &CaseArg) -> Result<(Case, Network)> {
 
 pub fn run(cmd: GridCommand) -> Result<()> {
     match cmd {
+        GridCommand::Info(a) if is_dss(&a) => {
+            let f = feeder(&a)?;
+            println!("circuit: {}", f.name);
+            println!("buses: {}", f.buses.len());
+            println!("nodes: {}", f.nodes.len());
+            println!("branches: {}", f.elements.iter().filter(|e| e.buses.len() == 2).count());
+            println!("loads: {}", f.loads.iter().map(|l| &l.name).collect::<std::collections::BTreeSet<_>>().len());
+            println!("regulators: {}", f.regulators.len());
+            println!("topology: {}", if f.is_radial() { "radial" } else { "meshed" });
+            for n in &f.notes {
+                eprintln!("note: {n}");
+            }
+        }
         GridCommand::Info(a) => {
             let (case, net) = load(&a)?;
             let edges: usize = net.adjacency.iter().map(Vec::len).sum::<usize>() / 2;
@@ -81,6 +107,48 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let shape = if connected && edges + 1 == net.len() { "radial" } else { "meshed" };
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
+        }
+        GridCommand::Pf { case, voltages } if is_dss(&case) => {
+            let start = std::time::Instant::now();
+            let mut f = feeder(&case)?;
+            let parsed = start.elapsed();
+            let solved = std::time::Instant::now();
+            let sol = match f.solve() {
+                Ok(s) => s,
+                Err(e) => {
+                    println!("converged: no");
+                    bail!("{}: {e}", case.case.display());
+                }
+            };
+            let took = solved.elapsed();
+            let resolve = std::time::Instant::now();
+            let _ = f.flow(true, Some(&sol.v))?;
+            let again = resolve.elapsed();
+            let pick = |better: fn(f64, f64) -> bool| {
+                (0..sol.vm_pu.len()).reduce(|a, b| if better(sol.vm_pu[b], sol.vm_pu[a]) { b } else { a }).unwrap_or(0)
+            };
+            let (lo, hi) = (pick(|a, b| a < b), pick(|a, b| a > b));
+            println!("converged: yes");
+            println!("iterations: {}", sol.iterations);
+            println!("control iterations: {}", sol.control_iterations);
+            let taps: Vec<String> =
+                f.regulators.iter().zip(&sol.taps).map(|(r, t)| format!("{}={t}", r.name)).collect();
+            println!("regulator taps: {}", taps.join(" "));
+            println!("min voltage: {:.6} pu at node {}", sol.vm_pu[lo], f.node_name(lo));
+            println!("max voltage: {:.6} pu at node {}", sol.vm_pu[hi], f.node_name(hi));
+            println!(
+                "time: {:.3} ms parse, {:.3} ms solve with controls, {:.3} ms re-solve (controls settled)",
+                parsed.as_secs_f64() * 1e3,
+                took.as_secs_f64() * 1e3,
+                again.as_secs_f64() * 1e3
+            );
+            if let Some(path) = voltages {
+                let mut out = String::from("node,vmag_pu,vang_deg\n");
+                for n in 0..f.nodes.len() {
+                    out += &format!("{},{:.12},{:.9}\n", f.node_name(n), sol.vm_pu[n], sol.v[n].arg().to_degrees());
+                }
+                std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
+            }
         }
         GridCommand::Pf { case, voltages } => {
             let (c, _) = load(&case)?;

@@ -7,6 +7,8 @@
 //! - [`observe`]: topological observability under PMU and zero-injection rules.
 //! - [`place`]: the minimum PMU placement, exact.
 
+pub mod dss;
+pub mod feeder;
 pub mod matpower;
 pub mod measure;
 pub mod observe;

@@ -1,0 +1,1032 @@
+//! A three-phase distribution feeder built from an OpenDSS script, and its
+//! unbalanced power flow.
+//!
+//! The model is OpenDSS's: every element is a primitive admittance matrix
+//! between its conductors, in siemens, and conductors map to the nodes
+//! `bus.phase` (node 0 is ground). The solver is a current-injection fixed
+//! point on the node admittance matrix Y, which holds the network, the
+//! source's Thévenin admittance and every load's admittance at rated
+//! voltage; each iteration solves `Y·V = I_source + Y_load·V − I_load(V)`
+//! with one sparse LU (faer) per control step. Regulator taps are then
+//! moved as OpenDSS's static control mode moves them (`RegControl`, below)
+//! and the flow re-solved until no control acts.
+//!
+//! Modelled: `Vsource`/`Circuit`, `Line` (line codes with matrix or
+//! sequence data, `units`, `switch=yes`), `Transformer` (wye/delta, taps,
+//! `wdg=`, `buses=[…]`-style arrays), `Load` (models 1, 2 and 5; others as
+//! constant power, with a note), `Capacitor`, `RegControl`. Elements it does
+//! not model are listed in [`Feeder::notes`] with file:line, once per class.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use faer::c64;
+use faer::linalg::solvers::Solve;
+use faer::sparse::{SparseColMat, Triplet};
+
+use super::dss::{self, Object, Prop, Script, Span};
+use crate::{Error, Result};
+
+const SQRT3: f64 = 1.732_050_807_568_877_2;
+
+fn czero() -> c64 {
+    c64::new(0.0, 0.0)
+}
+
+fn err(at: &Span, reason: String) -> Error {
+    Error::Parse { file: at.file.clone(), line: at.line, reason }
+}
+
+/// A conductor's node: `None` is ground.
+type Node = Option<usize>;
+
+/// An element as the solver sees it: a primitive admittance between nodes.
+#[derive(Clone, Debug)]
+pub struct Element {
+    /// `class.name`.
+    pub name: String,
+    pub nodes: Vec<Node>,
+    /// Row-major, `nodes.len()` square, siemens.
+    pub y: Vec<c64>,
+    /// The bus of each terminal, for topology (lines and transformers have two).
+    pub buses: Vec<usize>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LoadModel {
+    ConstantPower,
+    ConstantImpedance,
+    ConstantCurrent,
+}
+
+/// One load branch: between two nodes (wye: node and neutral/ground; delta: two phases).
+#[derive(Clone, Debug)]
+pub struct LoadBranch {
+    pub name: String,
+    pub from: Node,
+    pub to: Node,
+    /// Rated complex power, VA, and rated voltage across the branch, V.
+    pub s: c64,
+    pub v_base: f64,
+    pub model: LoadModel,
+    pub vmin: f64,
+    pub vmax: f64,
+}
+
+impl LoadBranch {
+    fn y_rated(&self) -> c64 {
+        self.s.conj() / (self.v_base * self.v_base)
+    }
+
+    /// The current drawn from `from` to `to` at branch voltage `v`.
+    fn current(&self, v: c64) -> c64 {
+        let vm = v.norm() / self.v_base;
+        let y = self.y_rated();
+        match self.model {
+            LoadModel::ConstantImpedance => y * v,
+            // OpenDSS turns constant power into constant impedance outside [vmin, vmax].
+            LoadModel::ConstantPower if vm < self.vmin => y / (self.vmin * self.vmin) * v,
+            LoadModel::ConstantPower if vm > self.vmax => y / (self.vmax * self.vmax) * v,
+            LoadModel::ConstantPower => (self.s / v).conj(),
+            LoadModel::ConstantCurrent if vm < self.vmin => y / self.vmin * v,
+            LoadModel::ConstantCurrent => (self.s / v).conj() * vm,
+        }
+    }
+}
+
+/// A two-winding transformer, kept so its admittance can be rebuilt when a tap moves.
+#[derive(Clone, Debug)]
+pub struct Transformer {
+    pub name: String,
+    pub phases: usize,
+    pub windings: Vec<Winding>,
+    /// Leakage reactance, percent on winding 1's rating.
+    pub xhl: f64,
+    pub ppm: f64,
+    pub element: usize,
+}
+
+#[derive(Clone, Debug)]
+pub struct Winding {
+    pub bus: usize,
+    /// Phase nodes, then the neutral (wye) — one per conductor.
+    pub nodes: Vec<Node>,
+    pub delta: bool,
+    pub kv: f64,
+    pub kva: f64,
+    pub r_percent: f64,
+    pub tap: f64,
+    pub min_tap: f64,
+    pub max_tap: f64,
+    pub taps: u32,
+}
+
+impl Winding {
+    /// Voltage across one coil at rated tap, volts.
+    fn coil_volts(&self, phases: usize) -> f64 {
+        if phases == 1 || self.delta { self.kv * 1e3 } else { self.kv * 1e3 / SQRT3 }
+    }
+
+    /// The coil of phase `p`: (positive node, negative node).
+    fn coil(&self, p: usize, phases: usize) -> (Node, Node) {
+        if self.delta {
+            (self.nodes[p], self.nodes[(p + 1) % phases])
+        } else {
+            (self.nodes[p], self.nodes.get(phases).copied().flatten())
+        }
+    }
+
+    pub fn tap_increment(&self) -> f64 {
+        (self.max_tap - self.min_tap) / f64::from(self.taps)
+    }
+}
+
+/// A `RegControl` (OpenDSS's static-mode algorithm, without reverse power
+/// or a remote bus).
+#[derive(Clone, Debug)]
+pub struct Regulator {
+    pub name: String,
+    pub transformer: usize,
+    /// Monitored (and tapped) winding, 0-based.
+    pub winding: usize,
+    pub vreg: f64,
+    pub band: f64,
+    pub pt_ratio: f64,
+    pub ct_primary: f64,
+    pub r: f64,
+    pub x: f64,
+    pub delay: f64,
+    pub max_tap_change: u32,
+    /// Phase monitored, 0-based.
+    pub pt_phase: usize,
+}
+
+#[derive(Clone, Debug)]
+pub struct Source {
+    pub nodes: Vec<Node>,
+    /// Thévenin admittance (phases square) and open-circuit voltages.
+    pub y: Vec<c64>,
+    pub e: Vec<c64>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Feeder {
+    pub name: String,
+    /// Bus names, lower case, in order of first mention.
+    pub buses: Vec<String>,
+    /// Every non-ground node: (bus, phase number).
+    pub nodes: Vec<(usize, u8)>,
+    pub elements: Vec<Element>,
+    pub loads: Vec<LoadBranch>,
+    pub transformers: Vec<Transformer>,
+    pub regulators: Vec<Regulator>,
+    pub source: Source,
+    /// `Set VoltageBases`, kV line to line.
+    pub voltage_bases: Vec<f64>,
+    pub frequency: f64,
+    /// What was read and not modelled, with file:line, once per kind.
+    pub notes: Vec<String>,
+    pub max_control_iterations: usize,
+}
+
+/// A converged power flow.
+#[derive(Clone, Debug)]
+pub struct FlowSolution {
+    /// Node voltages, volts, by node index.
+    pub v: Vec<c64>,
+    /// Per-unit magnitude of each node on its bus's voltage base.
+    pub vm_pu: Vec<f64>,
+    pub iterations: usize,
+    pub control_iterations: usize,
+    /// Tap position of each regulator, in steps from neutral.
+    pub taps: Vec<i32>,
+}
+
+struct Builder {
+    buses: Vec<String>,
+    bus_index: BTreeMap<String, usize>,
+    nodes: Vec<(usize, u8)>,
+    node_index: BTreeMap<(usize, u8), usize>,
+    notes: Vec<String>,
+    noted: std::collections::BTreeSet<String>,
+}
+
+impl Builder {
+    fn bus(&mut self, name: &str) -> usize {
+        let name = name.to_ascii_lowercase();
+        if let Some(&b) = self.bus_index.get(&name) {
+            return b;
+        }
+        self.buses.push(name.clone());
+        self.bus_index.insert(name, self.buses.len() - 1);
+        self.buses.len() - 1
+    }
+
+    fn node(&mut self, bus: usize, phase: u8) -> Node {
+        if phase == 0 {
+            return None;
+        }
+        if let Some(&n) = self.node_index.get(&(bus, phase)) {
+            return Some(n);
+        }
+        self.nodes.push((bus, phase));
+        self.node_index.insert((bus, phase), self.nodes.len() - 1);
+        Some(self.nodes.len() - 1)
+    }
+
+    /// `name.1.2.3`: the bus and its conductors' nodes; with no nodes given,
+    /// phases 1..=n and then zeros (ground) for any extra conductors.
+    fn terminal(&mut self, spec: &Prop, conductors: usize, phases: usize) -> Result<(usize, Vec<Node>)> {
+        let mut parts = spec.value.split('.');
+        let name = parts.next().unwrap_or_default();
+        if name.is_empty() {
+            return Err(err(&spec.at, format!("`{}={}`: empty bus name", spec.key, spec.value)));
+        }
+        let given: Vec<u8> = parts
+            .map(|p| {
+                p.parse::<u8>()
+                    .map_err(|_| err(&spec.at, format!("`{}={}`: node `{p}` is not a number", spec.key, spec.value)))
+            })
+            .collect::<Result<_>>()?;
+        let bus = self.bus(name);
+        let phases: Vec<u8> = (0..conductors)
+            .map(|k| match given.get(k) {
+                Some(&p) => p,
+                None if given.is_empty() && k < phases => k as u8 + 1,
+                None => 0,
+            })
+            .collect();
+        let nodes = phases.iter().map(|&p| self.node(bus, p)).collect();
+        Ok((bus, nodes))
+    }
+
+    fn note(&mut self, kind: &str, text: String) {
+        if self.noted.insert(kind.to_string()) {
+            self.notes.push(text);
+        }
+    }
+}
+
+fn num(o: &Object, key: &str, default: f64) -> Result<f64> {
+    o.get(key).map_or(Ok(default), dss::number)
+}
+
+fn yes(p: &Prop) -> bool {
+    matches!(p.value.to_ascii_lowercase().chars().next(), Some('y' | 't'))
+}
+
+/// Inverse of a small dense complex matrix (Gauss–Jordan, partial pivoting).
+fn invert(n: usize, m: &[c64], at: &Span, what: &str) -> Result<Vec<c64>> {
+    let mut a = m.to_vec();
+    let mut inv: Vec<c64> = (0..n * n).map(|k| if k / n == k % n { c64::new(1.0, 0.0) } else { czero() }).collect();
+    for col in 0..n {
+        let piv = (col..n).max_by(|&i, &j| a[i * n + col].norm().total_cmp(&a[j * n + col].norm())).unwrap_or(col);
+        if a[piv * n + col].norm() < 1e-300 {
+            return Err(err(at, format!("{what}: singular impedance matrix")));
+        }
+        for k in 0..n {
+            a.swap(col * n + k, piv * n + k);
+            inv.swap(col * n + k, piv * n + k);
+        }
+        let d = a[col * n + col];
+        for k in 0..n {
+            a[col * n + k] /= d;
+            inv[col * n + k] /= d;
+        }
+        for r in (0..n).filter(|&r| r != col) {
+            let f = a[r * n + col];
+            if f != czero() {
+                for k in 0..n {
+                    let (pa, pi) = (a[col * n + k], inv[col * n + k]);
+                    a[r * n + k] -= f * pa;
+                    inv[r * n + k] -= f * pi;
+                }
+            }
+        }
+    }
+    Ok(inv)
+}
+
+/// Metres per length unit.
+fn unit_length(unit: &str, at: &Span) -> Result<Option<f64>> {
+    Ok(Some(match unit.to_ascii_lowercase().as_str() {
+        "none" | "" => return Ok(None),
+        "mi" => 1609.344,
+        "kft" => 304.8,
+        "km" => 1000.0,
+        "m" => 1.0,
+        "ft" => 0.3048,
+        "in" => 0.0254,
+        "cm" => 0.01,
+        "mm" => 0.001,
+        other => return Err(err(at, format!("units={other}: expected none, mi, kft, km, m, ft, in, cm or mm"))),
+    }))
+}
+
+/// Series impedance and shunt capacitance per unit length (ohm, nF), with the length unit.
+struct PerLength {
+    phases: usize,
+    z: Vec<c64>,
+    c: Vec<f64>,
+    unit: Option<f64>,
+}
+
+/// Reads impedance data from a linecode or a line's own properties, in order,
+/// as OpenDSS does (a later `r1` overrides an earlier matrix and vice versa).
+fn per_length(obj: &Object, phases: usize, base: Option<&PerLength>) -> Result<PerLength> {
+    let mut n = base.map_or(phases, |b| b.phases);
+    let (mut seq, mut r, mut x, mut c) = ([0.058, 0.1206, 0.1784, 0.4047, 3.4, 1.6], None, None, None);
+    let mut seq_given = base.is_none();
+    let mut unit = base.and_then(|b| b.unit);
+    for p in &obj.props {
+        match p.key.as_str() {
+            "nphases" => n = dss::number(p)? as usize,
+            "r1" => (seq[0], seq_given) = (dss::number(p)?, true),
+            "x1" => (seq[1], seq_given) = (dss::number(p)?, true),
+            "r0" => (seq[2], seq_given) = (dss::number(p)?, true),
+            "x0" => (seq[3], seq_given) = (dss::number(p)?, true),
+            "c1" => (seq[4], seq_given) = (dss::number(p)?, true),
+            "c0" => (seq[5], seq_given) = (dss::number(p)?, true),
+            "rmatrix" => r = Some((dss::matrix(p)?, p.at.clone())),
+            "xmatrix" => x = Some((dss::matrix(p)?, p.at.clone())),
+            "cmatrix" => c = Some((dss::matrix(p)?, p.at.clone())),
+            "units" if obj.class == "linecode" => unit = unit_length(&p.value, &p.at)?,
+            "switch" if yes(p) => {
+                (seq, seq_given) = ([1.0, 1.0, 1.0, 1.0, 1.1, 1.0], true);
+            }
+            _ => {}
+        }
+    }
+    let matrices = r.is_some() || x.is_some();
+    if matrices {
+        let mut z = vec![czero(); n * n];
+        let mut cap = vec![0.0; n * n];
+        for (m, part) in [(&r, 0), (&x, 1), (&c, 2)] {
+            if let Some(((order, vals), at)) = m {
+                if *order != n {
+                    return Err(err(at, format!("matrix of order {order} for {n} phases")));
+                }
+                for k in 0..n * n {
+                    match part {
+                        0 => z[k].re = vals[k],
+                        1 => z[k].im = vals[k],
+                        _ => cap[k] = vals[k],
+                    }
+                }
+            }
+        }
+        return Ok(PerLength { phases: n, z, c: cap, unit });
+    }
+    if let Some(b) = base.filter(|_| !seq_given) {
+        return Ok(PerLength { phases: b.phases, z: b.z.clone(), c: b.c.clone(), unit: b.unit });
+    }
+    let (z1, z0) = (c64::new(seq[0], seq[1]), c64::new(seq[2], seq[3]));
+    let (zs, zm) = ((z1 * 2.0 + z0) / 3.0, (z0 - z1) / 3.0);
+    let (cs, cm) = ((2.0 * seq[4] + seq[5]) / 3.0, (seq[5] - seq[4]) / 3.0);
+    let z = (0..n * n).map(|k| if k / n == k % n { zs } else { zm }).collect();
+    let cap = (0..n * n).map(|k| if k / n == k % n { cs } else { cm }).collect();
+    Ok(PerLength { phases: n, z, c: cap, unit })
+}
+
+impl Feeder {
+    pub fn load(path: &Path) -> Result<Self> {
+        Self::from_script(&Script::load(path)?)
+    }
+
+    pub fn from_script(script: &Script) -> Result<Self> {
+        let objects = dss::resolve_like(script)?;
+        let mut b = Builder {
+            buses: Vec::new(),
+            bus_index: BTreeMap::new(),
+            nodes: Vec::new(),
+            node_index: BTreeMap::new(),
+            notes: script.notes.clone(),
+            noted: Default::default(),
+        };
+        let frequency = script.option("defaultbasefrequency").map_or(Ok(60.0), dss::number)?;
+        let omega = 2.0 * std::f64::consts::PI * frequency;
+        let mut codes: BTreeMap<String, PerLength> = BTreeMap::new();
+        for o in objects.iter().filter(|o| o.class == "linecode") {
+            codes.insert(o.name.clone(), per_length(o, 3, None)?);
+        }
+        let (mut elements, mut loads, mut transformers, mut regulators) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut source = None;
+        let mut name = String::from("circuit");
+        for o in &objects {
+            if o.get("enabled").is_some_and(|p| !yes(p)) {
+                continue;
+            }
+            match o.class.as_str() {
+                "circuit" | "vsource" => {
+                    if o.class == "circuit" {
+                        name.clone_from(&o.name);
+                    } else if source.is_some() {
+                        b.note("vsource", format!("{}: a second Vsource is not modelled", o.at));
+                        continue;
+                    }
+                    source = Some(build_source(o, &mut b)?);
+                }
+                "linecode" => {}
+                "line" => {
+                    let code = match o.get("linecode") {
+                        Some(p) => Some(
+                            codes
+                                .get(&p.value.to_ascii_lowercase())
+                                .ok_or_else(|| err(&p.at, format!("linecode={}: no such LineCode", p.value)))?,
+                        ),
+                        None => None,
+                    };
+                    if code.is_none() && o.get("geometry").is_some() {
+                        let at = &o.get("geometry").map(|p| p.at.clone()).unwrap_or(o.at.clone());
+                        return Err(err(at, "Line geometry (WireData/LineGeometry) is not supported yet".into()));
+                    }
+                    let phases = o
+                        .get("phases")
+                        .map_or(Ok(code.map_or(3, |c| c.phases)), |p| dss::number(p).map(|v| v as usize))?;
+                    let data = per_length(o, phases, code)?;
+                    if data.phases != phases {
+                        return Err(err(
+                            &o.at,
+                            format!("line.{} has {phases} phases, its line code {}", o.name, data.phases),
+                        ));
+                    }
+                    let mut length = 1.0;
+                    let mut unit = None;
+                    for p in &o.props {
+                        match p.key.as_str() {
+                            "length" => length = dss::number(p)?,
+                            "units" => unit = unit_length(&p.value, &p.at)?,
+                            "switch" if yes(p) => (length, unit) = (0.001, None),
+                            _ => {}
+                        }
+                    }
+                    // Bring the length into the data's unit when both are given.
+                    let scale = match (unit, data.unit) {
+                        (Some(l), Some(d)) => length * l / d,
+                        _ => length,
+                    };
+                    let bus1 = o.get("bus1").ok_or_else(|| err(&o.at, format!("line.{}: no bus1", o.name)))?;
+                    let bus2 = o.get("bus2").ok_or_else(|| err(&o.at, format!("line.{}: no bus2", o.name)))?;
+                    let (ba, na) = b.terminal(bus1, phases, phases)?;
+                    let (bb, nb) = b.terminal(bus2, phases, phases)?;
+                    let z: Vec<c64> = data.z.iter().map(|&z| z * scale).collect();
+                    let ys = invert(phases, &z, &o.at, &format!("line.{}", o.name))?;
+                    let n = phases;
+                    let mut y = vec![czero(); 4 * n * n];
+                    for i in 0..n {
+                        for j in 0..n {
+                            let sh = c64::new(0.0, omega * data.c[i * n + j] * 1e-9 * scale / 2.0);
+                            y[i * 2 * n + j] = ys[i * n + j] + sh;
+                            y[(i + n) * 2 * n + j + n] = ys[i * n + j] + sh;
+                            y[i * 2 * n + j + n] = -ys[i * n + j];
+                            y[(i + n) * 2 * n + j] = -ys[i * n + j];
+                        }
+                    }
+                    elements.push(Element {
+                        name: format!("line.{}", o.name),
+                        nodes: na.into_iter().chain(nb).collect(),
+                        y,
+                        buses: vec![ba, bb],
+                    });
+                }
+                "transformer" => {
+                    let t = build_transformer(o, &mut b, elements.len())?;
+                    elements.push(Element {
+                        name: format!("transformer.{}", o.name),
+                        nodes: Vec::new(),
+                        y: Vec::new(),
+                        buses: Vec::new(),
+                    });
+                    transformers.push(t);
+                }
+                "load" => loads.extend(build_load(o, &mut b)?),
+                "capacitor" => elements.push(build_capacitor(o, &mut b, omega)?),
+                "regcontrol" => regulators.push(o.clone()),
+                other => {
+                    let text = format!("{}: {other}.{} is not modelled (class `{other}` is skipped)", o.at, o.name);
+                    b.note(other, text);
+                }
+            }
+        }
+        let source = source.ok_or_else(|| Error::config("circuit", "the script defines no circuit (New Circuit.…)"))?;
+        let regulators = regulators.iter().map(|o| build_regulator(o, &transformers)).collect::<Result<Vec<_>>>()?;
+        let voltage_bases = script.option("voltagebases").map_or(Ok(Vec::new()), dss::numbers)?;
+        let max_control_iterations = script.option("maxcontroliter").map_or(Ok(15.0), dss::number)? as usize;
+        let mut feeder = Feeder {
+            name,
+            buses: b.buses,
+            nodes: b.nodes,
+            elements,
+            loads,
+            transformers,
+            regulators,
+            source,
+            voltage_bases,
+            frequency,
+            notes: b.notes,
+            max_control_iterations,
+        };
+        for k in 0..feeder.transformers.len() {
+            feeder.rebuild_transformer(k);
+        }
+        Ok(feeder)
+    }
+
+    /// Recomputes transformer `k`'s admittance from its windings and taps.
+    fn rebuild_transformer(&mut self, k: usize) {
+        let t = &self.transformers[k];
+        let (w1, w2) = (&t.windings[0], &t.windings[1]);
+        let phases = t.phases;
+        let z = c64::new((w1.r_percent + w2.r_percent) / 100.0, t.xhl / 100.0);
+        let s_phase = w1.kva * 1e3 / phases as f64;
+        let n1 = w1.coil_volts(phases) * w1.tap;
+        let n2 = w2.coil_volts(phases) * w2.tap;
+        let y = c64::new(1.0, 0.0) / z * s_phase;
+        let yc = [[y / (n1 * n1), -y / (n1 * n2)], [-y / (n1 * n2), y / (n2 * n2)]];
+        // Conductors: winding 1's, then winding 2's.
+        let nodes: Vec<Node> = w1.nodes.iter().chain(&w2.nodes).copied().collect();
+        let offset = [0, w1.nodes.len()];
+        let local = |w: &Winding, base: usize, p: usize| -> (Option<usize>, Option<usize>) {
+            let (a, bneg) =
+                if w.delta { (p, Some((p + 1) % phases)) } else { (p, (w.nodes.len() > phases).then_some(phases)) };
+            (Some(base + a), bneg.map(|j| base + j))
+        };
+        let m = nodes.len();
+        let mut yp = vec![czero(); m * m];
+        for p in 0..phases {
+            let coils = [local(w1, offset[0], p), local(w2, offset[1], p)];
+            for (i, &(ai, bi)) in coils.iter().enumerate() {
+                for (j, &(aj, bj)) in coils.iter().enumerate() {
+                    for (x, sx) in [(ai, 1.0), (bi, -1.0)] {
+                        for (yv, sy) in [(aj, 1.0), (bj, -1.0)] {
+                            if let (Some(x), Some(yv)) = (x, yv) {
+                                yp[x * m + yv] += yc[i][j] * (sx * sy);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // OpenDSS's anti-float: a small admittance from each conductor to ground.
+        for i in 0..m {
+            let d = yp[i * m + i];
+            yp[i * m + i] += d * (t.ppm * 1e-6);
+        }
+        let e = t.element;
+        self.elements[e].nodes = nodes;
+        self.elements[e].y = yp;
+        self.elements[e].buses = vec![w1.bus, w2.bus];
+    }
+
+    /// Whether the buses and their links form a tree (connected, no loops).
+    pub fn is_radial(&self) -> bool {
+        let mut links: Vec<(usize, usize)> = self
+            .elements
+            .iter()
+            .filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1])
+            .map(|e| (e.buses[0].min(e.buses[1]), e.buses[0].max(e.buses[1])))
+            .collect();
+        links.sort_unstable();
+        links.dedup();
+        let mut parent: Vec<usize> = (0..self.buses.len()).collect();
+        fn root(p: &mut [usize], mut x: usize) -> usize {
+            while p[x] != x {
+                p[x] = p[p[x]];
+                x = p[x];
+            }
+            x
+        }
+        for &(a, c) in &links {
+            let (ra, rc) = (root(&mut parent, a), root(&mut parent, c));
+            if ra == rc {
+                return false;
+            }
+            parent[ra] = rc;
+        }
+        links.len() + 1 == self.buses.len()
+    }
+
+    /// `bus.phase`, as OpenDSS names nodes.
+    pub fn node_name(&self, n: usize) -> String {
+        let (bus, phase) = self.nodes[n];
+        format!("{}.{phase}", self.buses[bus])
+    }
+
+    /// Solves with regulator control, as OpenDSS's `Solve` in snapshot mode.
+    pub fn solve(&mut self) -> Result<FlowSolution> {
+        let mut pending: Vec<Option<f64>> = vec![None; self.regulators.len()];
+        let mut total = 0;
+        for control in 1..=self.max_control_iterations.max(1) {
+            let (v, iterations) = self.flow(true, None)?;
+            total += iterations;
+            // Sample: every regulator recomputes its wanted change; armed ones keep their place in the queue.
+            for (k, reg) in self.regulators.iter().enumerate() {
+                let change = self.wanted_change(reg, &v);
+                pending[k] = match (pending[k], change) {
+                    (_, None) => None,
+                    (_, Some(c)) => Some(c),
+                };
+            }
+            let Some(next) =
+                pending.iter().zip(&self.regulators).filter_map(|(p, r)| p.map(|_| r.delay)).reduce(f64::min)
+            else {
+                let vm_pu = self.per_unit(&v)?;
+                let taps = self.regulators.iter().map(|r| self.tap_step(r)).collect();
+                return Ok(FlowSolution { v, vm_pu, iterations: total, control_iterations: control, taps });
+            };
+            // Do the nearest actions: every armed regulator whose delay is the smallest.
+            for k in 0..self.regulators.len() {
+                let Some(change) = pending[k].filter(|_| self.regulators[k].delay == next) else { continue };
+                let reg = self.regulators[k].clone();
+                let w = &mut self.transformers[reg.transformer].windings[reg.winding];
+                let inc = w.tap_increment();
+                // Static mode moves 70% of the way, at least one step, at most max_tap_change.
+                let steps = ((0.7 * change.abs() / inc).trunc() as u32).max(1).min(reg.max_tap_change);
+                let moved = f64::from(steps) * inc * change.signum();
+                w.tap = (w.tap + moved).clamp(w.min_tap, w.max_tap);
+                pending[k] = None;
+                self.rebuild_transformer(reg.transformer);
+            }
+        }
+        Err(Error::NoConvergence {
+            method: "regulator control",
+            iterations: self.max_control_iterations,
+            mismatch: f64::NAN,
+        })
+    }
+
+    fn tap_step(&self, r: &Regulator) -> i32 {
+        let w = &self.transformers[r.transformer].windings[r.winding];
+        ((w.tap - (w.max_tap + w.min_tap) / 2.0) / w.tap_increment()).round() as i32
+    }
+
+    /// The tap change (per unit) a regulator wants, or `None` inside its band.
+    fn wanted_change(&self, reg: &Regulator, v: &[c64]) -> Option<f64> {
+        let t = &self.transformers[reg.transformer];
+        let w = &t.windings[reg.winding];
+        let volt = |n: Node| n.map_or(czero(), |i| v[i]);
+        let (a, bneg) = w.coil(reg.pt_phase, t.phases);
+        let mut vcontrol = (volt(a) - volt(bneg)) / reg.pt_ratio;
+        if reg.ct_primary > 0.0 && (reg.r != 0.0 || reg.x != 0.0) {
+            // Current into the winding's terminal at the monitored phase.
+            let e = &self.elements[t.element];
+            let m = e.nodes.len();
+            let row = t.windings[..reg.winding].iter().map(|w| w.nodes.len()).sum::<usize>() + reg.pt_phase;
+            let i_in: c64 = (0..m).map(|j| e.y[row * m + j] * volt(e.nodes[j])).sum();
+            vcontrol += c64::new(reg.r, reg.x) * (i_in / reg.ct_primary);
+        }
+        let actual = vcontrol.norm();
+        if (reg.vreg - actual).abs() <= reg.band / 2.0 {
+            return None;
+        }
+        let boost = (reg.vreg - actual) * reg.pt_ratio / w.coil_volts(t.phases);
+        let inc = w.tap_increment();
+        let change = (boost / inc).round() * inc;
+        let room = if change > 0.0 { w.tap < w.max_tap } else { w.tap > w.min_tap };
+        (change != 0.0 && room).then_some(change)
+    }
+
+    /// Per-unit magnitudes on each bus's base: the entry of `Set VoltageBases`
+    /// nearest to the bus's no-load voltage, as `CalcVoltageBases` assigns
+    /// them. Without voltage bases, per unit of the source's.
+    fn per_unit(&self, v: &[c64]) -> Result<Vec<f64>> {
+        let (idle, _) = self.flow(false, None)?;
+        let mut bus_kv = vec![f64::NAN; self.buses.len()];
+        for (n, &(bus, _)) in self.nodes.iter().enumerate() {
+            if bus_kv[bus].is_nan() {
+                let kv_ll = idle[n].norm() * SQRT3 / 1e3;
+                bus_kv[bus] = self
+                    .voltage_bases
+                    .iter()
+                    .copied()
+                    .min_by(|a, b| (a - kv_ll).abs().total_cmp(&(b - kv_ll).abs()))
+                    .unwrap_or(self.source.e[0].norm() * SQRT3 / 1e3);
+            }
+        }
+        Ok(self.nodes.iter().enumerate().map(|(n, &(bus, _))| v[n].norm() / (bus_kv[bus] * 1e3 / SQRT3)).collect())
+    }
+
+    /// The fixed-point power flow at the present taps; `with_loads = false`
+    /// solves the feeder unloaded. Returns node voltages and iterations.
+    pub fn flow(&self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
+        let n = self.nodes.len();
+        let mut triplets: Vec<Triplet<usize, usize, c64>> = Vec::new();
+        let mut stamp = |nodes: &[Node], y: &[c64]| {
+            let m = nodes.len();
+            for (i, ni) in nodes.iter().enumerate() {
+                for (j, nj) in nodes.iter().enumerate() {
+                    if let (Some(a), Some(c)) = (ni, nj) {
+                        triplets.push(Triplet::new(*a, *c, y[i * m + j]));
+                    }
+                }
+            }
+        };
+        for e in &self.elements {
+            stamp(&e.nodes, &e.y);
+        }
+        stamp(&self.source.nodes, &self.source.y);
+        let loads: &[LoadBranch] = if with_loads { &self.loads } else { &[] };
+        for l in loads {
+            let y = l.y_rated();
+            stamp(&[l.from, l.to], &[y, -y, -y, y]);
+        }
+        // Every node needs a path to ground or it floats; a tiny admittance keeps Y regular.
+        for i in 0..n {
+            triplets.push(Triplet::new(i, i, c64::new(1e-12, 0.0)));
+        }
+        let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
+            .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
+        let lu = y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))?;
+        let m = self.source.nodes.len();
+        let mut i_src = vec![czero(); n];
+        for (a, na) in self.source.nodes.iter().enumerate() {
+            if let Some(na) = na {
+                i_src[*na] += (0..m).map(|b| self.source.y[a * m + b] * self.source.e[b]).sum::<c64>();
+            }
+        }
+        let volt = |v: &[c64], node: Node| node.map_or(czero(), |k| v[k]);
+        let mut v: Vec<c64> = match start {
+            Some(s) => s.to_vec(),
+            None => {
+                let x = lu.solve(faer::col::ColRef::from_slice(&i_src));
+                (0..n).map(|k| x[k]).collect()
+            }
+        };
+        if loads.is_empty() {
+            return Ok((v, 1));
+        }
+        for iteration in 1..=100 {
+            let mut rhs = i_src.clone();
+            for l in loads {
+                let vb = volt(&v, l.from) - volt(&v, l.to);
+                // Compensation: the load's admittance is in Y, so inject Y_rated·V − I(V).
+                let comp = l.y_rated() * vb - l.current(vb);
+                if let Some(a) = l.from {
+                    rhs[a] += comp;
+                }
+                if let Some(c) = l.to {
+                    rhs[c] -= comp;
+                }
+            }
+            let x = lu.solve(faer::col::ColRef::from_slice(&rhs));
+            let mut worst = 0.0f64;
+            for k in 0..n {
+                let scale = v[k].norm().max(1.0);
+                worst = worst.max((x[k] - v[k]).norm() / scale);
+                v[k] = x[k];
+            }
+            if !worst.is_finite() {
+                break;
+            }
+            if worst < 1e-10 {
+                return Ok((v, iteration));
+            }
+        }
+        Err(Error::NoConvergence { method: "current injection", iterations: 100, mismatch: f64::NAN })
+    }
+}
+
+fn build_source(o: &Object, b: &mut Builder) -> Result<Source> {
+    let kv = num(o, "basekv", 115.0)?;
+    let pu = num(o, "pu", 1.0)?;
+    let angle = num(o, "angle", 0.0)?;
+    let phases = num(o, "phases", 3.0)? as usize;
+    let bus =
+        o.get("bus1").cloned().unwrap_or(Prop { key: "bus1".into(), value: "sourcebus".into(), at: o.at.clone() });
+    let (_, nodes) = b.terminal(&bus, phases, phases)?;
+    let (z1, z0) = if o.get("r1").is_some() || o.get("x1").is_some() {
+        (c64::new(num(o, "r1", 1.65)?, num(o, "x1", 6.6)?), c64::new(num(o, "r0", 1.9)?, num(o, "x0", 5.7)?))
+    } else {
+        // From short-circuit MVA and X/R, OpenDSS's defaults 2000/2100 MVA, 4 and 3.
+        let (mva3, mva1) = (num(o, "mvasc3", 2000.0)?, num(o, "mvasc1", 2100.0)?);
+        let (x1r1, x0r0) = (num(o, "x1r1", 4.0)?, num(o, "x0r0", 3.0)?);
+        let z1m = kv * kv / mva3;
+        let z1 = c64::from_polar(z1m, x1r1.atan());
+        let zs_sum = 3.0 * kv * kv / mva1; // |2·Z1 + Z0|
+        let z0m = (zs_sum - 2.0 * z1m).max(1e-9);
+        (z1, c64::from_polar(z0m, x0r0.atan()))
+    };
+    let (zs, zm) = ((z1 * 2.0 + z0) / 3.0, (z0 - z1) / 3.0);
+    let z: Vec<c64> = (0..phases * phases).map(|k| if k / phases == k % phases { zs } else { zm }).collect();
+    let y = invert(phases, &z, &o.at, "vsource")?;
+    let vln = kv * 1e3 / SQRT3 * pu;
+    let e = (0..phases).map(|p| c64::from_polar(vln, (angle - 120.0 * p as f64).to_radians())).collect();
+    Ok(Source { nodes, y, e })
+}
+
+fn build_transformer(o: &Object, b: &mut Builder, element: usize) -> Result<Transformer> {
+    let phases = num(o, "phases", 3.0)? as usize;
+    let count = num(o, "windings", 2.0)? as usize;
+    if count != 2 {
+        return Err(err(&o.at, format!("transformer.{}: {count} windings (only 2 are modelled)", o.name)));
+    }
+    let mut w: Vec<(Option<Prop>, bool, f64, f64, f64, f64)> = vec![(None, false, 12.47, 1000.0, 0.2, 1.0); 2];
+    let (mut xhl, mut ppm, mut active) = (7.0, 1.0, 0usize);
+    let (mut min_tap, mut max_tap, mut taps) = ([0.9; 2], [1.1; 2], [32u32; 2]);
+    let list = |p: &Prop| -> Vec<Prop> {
+        dss::words(p).into_iter().map(|v| Prop { key: p.key.clone(), value: v, at: p.at.clone() }).collect()
+    };
+    for p in &o.props {
+        match p.key.as_str() {
+            "wdg" => {
+                let k = dss::number(p)? as usize;
+                if !(1..=2).contains(&k) {
+                    return Err(err(&p.at, format!("wdg={k}: this transformer has 2 windings")));
+                }
+                active = k - 1;
+            }
+            "bus" => w[active].0 = Some(p.clone()),
+            "conn" => w[active].1 = p.value.to_ascii_lowercase().starts_with('d'),
+            "kv" => w[active].2 = dss::number(p)?,
+            "kva" => w[active].3 = dss::number(p)?,
+            "%r" => w[active].4 = dss::number(p)?,
+            "tap" => w[active].5 = dss::number(p)?,
+            "mintap" => min_tap[active] = dss::number(p)?,
+            "maxtap" => max_tap[active] = dss::number(p)?,
+            "numtaps" => taps[active] = dss::number(p)? as u32,
+            "buses" => list(p).into_iter().take(2).enumerate().for_each(|(k, v)| w[k].0 = Some(v)),
+            "conns" => list(p)
+                .iter()
+                .take(2)
+                .enumerate()
+                .for_each(|(k, v)| w[k].1 = v.value.to_ascii_lowercase().starts_with('d')),
+            "kvs" | "kvas" | "%rs" | "taps" => {
+                for (k, v) in list(p).iter().take(2).enumerate() {
+                    let x = dss::number(v)?;
+                    match p.key.as_str() {
+                        "kvs" => w[k].2 = x,
+                        "kvas" => w[k].3 = x,
+                        "%rs" => w[k].4 = x,
+                        _ => w[k].5 = x,
+                    }
+                }
+            }
+            "xhl" | "x12" => xhl = dss::number(p)?,
+            "%loadloss" => {
+                let r = dss::number(p)? / 2.0;
+                w[0].4 = r;
+                w[1].4 = r;
+            }
+            "ppm" | "ppm_antifloat" => ppm = dss::number(p)?,
+            _ => {}
+        }
+    }
+    let mut windings = Vec::new();
+    for (k, (bus, delta, kv, kva, r, tap)) in w.into_iter().enumerate() {
+        let bus = bus.ok_or_else(|| err(&o.at, format!("transformer.{}: winding {} has no bus", o.name, k + 1)))?;
+        let conductors = if delta { phases } else { phases + 1 };
+        let (bus_index, nodes) = b.terminal(&bus, conductors, phases)?;
+        windings.push(Winding {
+            bus: bus_index,
+            nodes,
+            delta,
+            kv,
+            kva,
+            r_percent: r,
+            tap,
+            min_tap: min_tap[k],
+            max_tap: max_tap[k],
+            taps: taps[k],
+        });
+    }
+    Ok(Transformer { name: o.name.clone(), phases, windings, xhl, ppm, element })
+}
+
+fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
+    let phases = num(o, "phases", 3.0)? as usize;
+    let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
+    let kv = num(o, "kv", 12.47)?;
+    let kw = num(o, "kw", 10.0)?;
+    let kvar = match (o.get("kvar"), o.get("pf")) {
+        (Some(p), _) => dss::number(p)?,
+        (None, Some(p)) => {
+            let pf = dss::number(p)?;
+            kw * (1.0 / (pf * pf) - 1.0).max(0.0).sqrt() * pf.signum()
+        }
+        (None, None) => kw * (1.0 / (0.88f64 * 0.88) - 1.0).sqrt(),
+    };
+    let model = match num(o, "model", 1.0)? as i64 {
+        1 => LoadModel::ConstantPower,
+        2 => LoadModel::ConstantImpedance,
+        5 => LoadModel::ConstantCurrent,
+        m => {
+            b.note(
+                &format!("load model {m}"),
+                format!("{}: load model {m} is solved as constant power (model 1)", o.at),
+            );
+            LoadModel::ConstantPower
+        }
+    };
+    let (vmin, vmax) = (num(o, "vminpu", 0.95)?, num(o, "vmaxpu", 1.05)?);
+    let bus = o.get("bus1").ok_or_else(|| err(&o.at, format!("load.{}: no bus1", o.name)))?;
+    // One-phase delta loads sit between two phases; wye loads between phase and neutral.
+    let conductors = if delta && phases == 1 {
+        2
+    } else if delta {
+        phases
+    } else {
+        phases + 1
+    };
+    let (_, nodes) = b.terminal(bus, conductors, phases)?;
+    let v_base = if phases == 1 || delta { kv * 1e3 } else { kv * 1e3 / SQRT3 };
+    let s = c64::new(kw, kvar) * 1e3 / phases as f64;
+    let branches = (0..phases)
+        .map(|p| {
+            let (from, to) = if delta && phases == 1 {
+                (nodes[0], nodes[1])
+            } else if delta {
+                (nodes[p], nodes[(p + 1) % phases])
+            } else {
+                (nodes[p], nodes[phases])
+            };
+            LoadBranch { name: format!("load.{}", o.name), from, to, s, v_base, model, vmin, vmax }
+        })
+        .collect();
+    Ok(branches)
+}
+
+fn build_capacitor(o: &Object, b: &mut Builder, omega: f64) -> Result<Element> {
+    let _ = omega;
+    let phases = num(o, "phases", 3.0)? as usize;
+    let kv = num(o, "kv", 12.47)?;
+    let kvar = num(o, "kvar", 1200.0)?;
+    let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
+    let bus = o.get("bus1").ok_or_else(|| err(&o.at, format!("capacitor.{}: no bus1", o.name)))?;
+    let (bus_index, nodes) = b.terminal(bus, phases, phases)?;
+    let v = if phases == 1 || delta { kv * 1e3 } else { kv * 1e3 / SQRT3 };
+    let y = c64::new(0.0, kvar * 1e3 / phases as f64 / (v * v));
+    let m = phases;
+    let mut yp = vec![czero(); m * m];
+    for p in 0..phases {
+        if delta {
+            let q = (p + 1) % phases;
+            yp[p * m + p] += y;
+            yp[q * m + q] += y;
+            yp[p * m + q] -= y;
+            yp[q * m + p] -= y;
+        } else {
+            yp[p * m + p] += y;
+        }
+    }
+    Ok(Element { name: format!("capacitor.{}", o.name), nodes, y: yp, buses: vec![bus_index] })
+}
+
+fn build_regulator(o: &Object, transformers: &[Transformer]) -> Result<Regulator> {
+    let t = o.get("transformer").ok_or_else(|| err(&o.at, format!("regcontrol.{}: no transformer=", o.name)))?;
+    let name = t.value.to_ascii_lowercase();
+    let transformer = transformers
+        .iter()
+        .position(|x| x.name == name)
+        .ok_or_else(|| err(&t.at, format!("transformer={}: no such transformer", t.value)))?;
+    let winding = num(o, "winding", 1.0)? as usize;
+    if !(1..=2).contains(&winding) {
+        return Err(err(&o.at, format!("regcontrol.{}: winding={winding}", o.name)));
+    }
+    Ok(Regulator {
+        name: o.name.clone(),
+        transformer,
+        winding: winding - 1,
+        vreg: num(o, "vreg", 120.0)?,
+        band: num(o, "band", 3.0)?,
+        pt_ratio: num(o, "ptratio", 60.0)?,
+        ct_primary: num(o, "ctprim", 300.0)?,
+        r: num(o, "r", 0.0)?,
+        x: num(o, "x", 0.0)?,
+        delay: num(o, "delay", 15.0)?,
+        max_tap_change: num(o, "maxtapchange", 16.0)? as u32,
+        pt_phase: (num(o, "ptphase", 1.0)? as usize).saturating_sub(1),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ieee123() -> Feeder {
+        Feeder::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss")).unwrap()
+    }
+
+    /// OpenDSS itself reports 132 buses and 278 nodes for this feeder.
+    #[test]
+    fn ieee123_parses_to_the_published_size_and_is_radial() {
+        let f = ieee123();
+        assert_eq!((f.buses.len(), f.nodes.len()), (132, 278));
+        assert!(f.is_radial());
+        assert_eq!(f.regulators.len(), 7);
+        assert_eq!(f.loads.iter().map(|l| l.name.as_str()).collect::<std::collections::BTreeSet<_>>().len(), 91);
+    }
+
+    #[test]
+    fn ieee123_converges_with_taps_in_band() {
+        let mut f = ieee123();
+        let sol = f.solve().unwrap();
+        let (lo, hi) = sol.vm_pu.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        println!("taps {:?}, control iterations {}, vm {lo:.4}..{hi:.4}", sol.taps, sol.control_iterations);
+        assert!(lo > 0.95 && hi < 1.06, "{lo} {hi}");
+        // Every regulator ended inside its band: none wants a change.
+        for r in &f.regulators {
+            assert!(f.wanted_change(r, &sol.v).is_none(), "{} still out of band", r.name);
+        }
+    }
+}

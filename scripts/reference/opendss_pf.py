@@ -1,0 +1,81 @@
+"""Reference three-phase power flow: OpenDSS (through dss-python) on an
+OpenDSS master file, compared node by node with the voltages our
+`learner grid pf --voltages` wrote.
+
+Usage:
+  opendss_pf.py MASTER.dss OURS.csv [--tol 0.005] [--set "maxiterations=20" ...]
+  opendss_pf.py MASTER.dss --dump OUT.csv       (write OpenDSS's voltages)
+Exits non-zero, naming the worst node, when a relative magnitude difference
+exceeds --tol.
+"""
+
+import argparse
+import csv
+import math
+import sys
+import time
+
+from dss import DSS
+
+
+def solve(master, settings):
+    text = DSS.Text
+    text.Command = "clear"
+    start = time.perf_counter()
+    text.Command = f'compile "{master}"'
+    for s in settings:
+        text.Command = f"set {s}"
+    text.Command = "solve"
+    cold = time.perf_counter() - start
+    sol = DSS.ActiveCircuit.Solution
+    if not sol.Converged:
+        sys.exit(f"{master}: OpenDSS did not converge")
+    ckt = DSS.ActiveCircuit
+    names = [n.lower() for n in ckt.AllNodeNames]
+    pu = ckt.AllBusVmagPu
+    volts = ckt.AllBusVolts
+    angles = [math.degrees(math.atan2(volts[2 * i + 1], volts[2 * i])) for i in range(len(names))]
+    taps = {}
+    rc = ckt.RegControls
+    i = rc.First
+    while i > 0:
+        taps[rc.Name] = rc.TapNumber
+        i = rc.Next
+    return names, pu, angles, taps, cold, sol.Iterations, sol.ControlIterations
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("master")
+    p.add_argument("ours", nargs="?")
+    p.add_argument("--dump")
+    p.add_argument("--tol", type=float, default=0.005)
+    p.add_argument("--set", action="append", default=[])
+    a = p.parse_args()
+    names, pu, angles, taps, cold, iters, ctrl = solve(a.master, a.set)
+    print(f"{a.master}: OpenDSS {len(set(n.split('.')[0] for n in names))} buses, {len(names)} nodes, "
+          f"{iters} iterations, {ctrl} control iterations, compile+solve {cold*1e3:.1f} ms, taps {taps}")
+    if a.dump:
+        with open(a.dump, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["node", "vmag_pu", "vang_deg"])
+            for n, v, ang in zip(names, pu, angles):
+                w.writerow([n, f"{v:.9f}", f"{ang:.6f}"])
+    if not a.ours:
+        return
+    ref = dict(zip(names, pu))
+    with open(a.ours, newline="") as f:
+        ours = {r["node"]: float(r["vmag_pu"]) for r in csv.DictReader(f)}
+    missing = sorted(set(ref) - set(ours))
+    extra = sorted(set(ours) - set(ref))
+    if missing or extra:
+        sys.exit(f"node sets differ: missing {missing[:10]}, extra {extra[:10]}")
+    worst = max(ref, key=lambda n: abs(ours[n] - ref[n]) / ref[n])
+    dev = abs(ours[worst] - ref[worst]) / ref[worst]
+    print(f"max |dV|/V {dev:.2e} at node {worst} (ours {ours[worst]:.6f}, OpenDSS {ref[worst]:.6f})")
+    if dev > a.tol:
+        sys.exit(f"{a.master}: differs from OpenDSS beyond {a.tol}")
+
+
+if __name__ == "__main__":
+    main()
