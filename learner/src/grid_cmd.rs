@@ -39,10 +39,10 @@ pub enum GridCommand {
     Observe {
         #[command(flatten)]
         case: CaseArg,
-        /// Comma-separated bus numbers, as in the case file.
+        /// Comma-separated bus numbers (MATPOWER) or names (OpenDSS).
         #[arg(long, value_delimiter = ',', required_unless_present = "placement", conflicts_with = "placement")]
-        pmus: Vec<u32>,
-        /// A file of bus numbers separated by blanks, commas or newlines;
+        pmus: Vec<String>,
+        /// A file of buses separated by blanks, commas or newlines;
         /// `#` starts a comment.
         #[arg(long, value_name = "FILE")]
         placement: Option<PathBuf>,
@@ -54,7 +54,7 @@ pub enum GridCommand {
 #[derive(Debug, Args)]
 pub struct CaseArg {
     /// A MATPOWER case (`.m`, format version 2) or an OpenDSS master script
-    /// (`.dss`; `info` and `pf` so far).
+    /// (`.dss`).
     case: PathBuf,
 }
 
@@ -64,6 +64,11 @@ fn is_dss(a: &CaseArg) -> bool {
 
 fn feeder(a: &CaseArg) -> Result<Feeder> {
     Ok(Feeder::load(&a.case)?)
+}
+
+/// The case's topology; for a feeder, a `Case` is not available.
+fn network(a: &CaseArg) -> Result<Network> {
+    if is_dss(a) { Ok(Network::from_feeder(&feeder(a)?)) } else { Ok(load(a)?.1) }
 }
 
 fn load(a: &CaseArg) -> Result<(Case, Network)> {
@@ -97,7 +102,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let (case, net) = load(&a)?;
             let edges: usize = net.adjacency.iter().map(Vec::len).sum::<usize>() / 2;
             let zi: Vec<String> =
-                (0..net.len()).filter(|&i| net.zero_injection[i]).map(|i| net.bus_ids[i].to_string()).collect();
+                (0..net.len()).filter(|&i| net.zero_injection[i]).map(|i| net.names[i].clone()).collect();
             println!("case: {}", case.name);
             println!("buses: {}", case.buses.len());
             println!("generators: {}", case.gens.len());
@@ -182,38 +187,29 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             }
         }
         GridCommand::Place { case, zero_injection } => {
-            let (_, net) = load(&case)?;
+            let net = network(&case)?;
             let p = place::minimum(&net, zero_injection)?;
-            let buses: Vec<String> = p.pmus.iter().map(|&i| net.bus_ids[i].to_string()).collect();
+            let buses: Vec<String> = p.pmus.iter().map(|&i| net.names[i].clone()).collect();
             println!("count: {}", p.pmus.len());
             println!("buses: {}", buses.join(" "));
             println!("proof: {}", p.proof);
         }
         GridCommand::Observe { case, pmus, placement, zero_injection } => {
-            let (_, net) = load(&case)?;
+            let net = network(&case)?;
             let pmus = match placement {
                 Some(file) => read_placement(&file)?,
                 None => pmus,
             };
             let idx = pmus
                 .iter()
-                .map(|&b| net.index_of(b).with_context(|| format!("PMU bus {b} is not in {}", case.case.display())))
+                .map(|b| net.index_of(b).with_context(|| format!("PMU bus {b} is not in {}", case.case.display())))
                 .collect::<Result<Vec<_>>>()?;
             let names = |seen: &[bool]| -> String {
-                (0..net.len()).filter(|&i| !seen[i]).map(|i| net.bus_ids[i].to_string()).collect::<Vec<_>>().join(" ")
+                (0..net.len()).filter(|&i| !seen[i]).map(|i| net.names[i].clone()).collect::<Vec<_>>().join(" ")
             };
             let topo = observe::observed(&net, &idx, zero_injection);
-            let seen = if net.len() <= observe::MAX_NUMERICAL_BUSES {
-                let (num, rank) = observe::numerical_with_rank(&net, &idx, zero_injection);
-                println!("rank of H: {rank} of {} states", net.len());
-                num
-            } else {
-                println!(
-                    "rank of H: not computed (more than {} buses); topological rules only",
-                    observe::MAX_NUMERICAL_BUSES
-                );
-                topo.clone()
-            };
+            let (seen, rank) = observe::numerical_with_rank(&net, &idx, zero_injection);
+            println!("rank of H: {rank} of {} states", net.len());
             let islands = observe::islands(&net, &seen);
             let missing = names(&seen);
             println!("observable: {}", if missing.is_empty() { "yes" } else { "no" });
@@ -233,7 +229,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
 }
 
 /// Bus numbers from a placement file, with the line of anything that is not one.
-fn read_placement(file: &std::path::Path) -> Result<Vec<u32>> {
+fn read_placement(file: &std::path::Path) -> Result<Vec<String>> {
     let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {

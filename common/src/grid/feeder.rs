@@ -1017,6 +1017,44 @@ mod tests {
         assert_eq!(f.loads.iter().map(|l| l.name.as_str()).collect::<std::collections::BTreeSet<_>>().len(), 91);
     }
 
+    /// Malformed scripts fail with file:line and what was expected, never a panic.
+    #[test]
+    fn malformed_scripts_name_file_and_line() {
+        let dir = std::env::temp_dir().join(format!("imsm-dss-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let head = "Clear\nNew Circuit.c basekv=4.16 bus1=a\nNew Linecode.lc nphases=1 rmatrix=[0.1] xmatrix=[0.2] units=kft\n";
+        for (body, line, expect) in [
+            ("New Linecode.m nphases=3 rmatrix=[1 | 2 3 | 4 5]\n", 4, "neither lower-triangular nor square"),
+            ("New Line.l phases=1 bus1=a.1 bus2=b.1 linecode=nope length=1\n", 4, "linecode=nope: no such LineCode"),
+            ("New Line.l phases=1 bus1=a.1 bus2=b.1 linecode=lc length=1x\n", 4, "`1x` is not a finite number"),
+            ("New Line.l phases=1 bus1=a.x bus2=b.1 linecode=lc\n", 4, "node `x` is not a number"),
+            ("Redirect missing.dss\n", 4, "missing.dss"),
+            ("New RegControl.r transformer=t9\n", 4, "transformer=t9: no such transformer"),
+            ("New Line.l phases=1 bus1=a.1 bus2=b.1 linecode=lc units=furlong\n", 4, "units=furlong"),
+        ] {
+            let file = dir.join("bad.dss");
+            std::fs::write(&file, format!("{head}{body}")).unwrap();
+            let e = Feeder::load(&file).unwrap_err().to_string();
+            let at = format!("{}:{line}:", file.display());
+            assert!(e.starts_with(&at) && e.contains(expect), "{body:?}: {e}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn unsupported_elements_are_reported_once_with_file_and_line() {
+        let s = Script::parse(
+            "New Circuit.c basekv=4.16\nNew EnergyMeter.m1 element=line.x\nNew EnergyMeter.m2\nNew Monitor.mon\n",
+            "t.dss",
+            Path::new("."),
+        )
+        .unwrap();
+        let f = Feeder::from_script(&s).unwrap();
+        let notes: Vec<&String> = f.notes.iter().filter(|n| n.contains("not modelled")).collect();
+        assert_eq!(notes.len(), 2, "{notes:?}");
+        assert!(notes[0].starts_with("t.dss:2:") && notes[1].starts_with("t.dss:4:"), "{notes:?}");
+    }
+
     #[test]
     fn ieee123_converges_with_taps_in_band() {
         let mut f = ieee123();

@@ -21,8 +21,8 @@ use std::collections::BTreeMap;
 /// A network's topology, buses numbered 0..n in file order.
 #[derive(Clone, Debug)]
 pub struct Network {
-    /// The file's bus numbers, by index.
-    pub bus_ids: Vec<u32>,
+    /// Bus names by index: a MATPOWER bus number, or an OpenDSS bus name.
+    pub names: Vec<String>,
     /// Neighbours of each bus over in-service branches, sorted, without repeats.
     pub adjacency: Vec<Vec<usize>>,
     /// Series admittance magnitude of each link in `adjacency` (parallel
@@ -54,32 +54,65 @@ impl Network {
             .zip(&generating)
             .map(|(b, &generates)| !generates && b.pd == 0.0 && b.qd == 0.0 && b.gs == 0.0 && b.bs == 0.0)
             .collect();
-        Self::from_links(case.buses.iter().map(|b| b.id).collect(), &links, zero_injection)
+        Self::from_links(case.buses.iter().map(|b| b.id.to_string()).collect(), &links, zero_injection)
     }
 
     /// A network from its links `(bus, bus, admittance magnitude)`, by bus
     /// index; parallel links are merged and their admittances summed.
-    pub fn from_links(bus_ids: Vec<u32>, links: &[(usize, usize, f64)], zero_injection: Vec<bool>) -> Self {
-        let mut merged: Vec<BTreeMap<usize, f64>> = vec![BTreeMap::new(); bus_ids.len()];
+    pub fn from_links(names: Vec<String>, links: &[(usize, usize, f64)], zero_injection: Vec<bool>) -> Self {
+        let mut merged: Vec<BTreeMap<usize, f64>> = vec![BTreeMap::new(); names.len()];
         for &(f, t, y) in links {
             *merged[f].entry(t).or_default() += y;
             *merged[t].entry(f).or_default() += y;
         }
         let adjacency = merged.iter().map(|l| l.keys().copied().collect()).collect();
         let admittance = merged.iter().map(|l| l.values().copied().collect()).collect();
-        Self { bus_ids, adjacency, admittance, zero_injection }
+        Self { names, adjacency, admittance, zero_injection }
     }
 
     pub fn len(&self) -> usize {
-        self.bus_ids.len()
+        self.names.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.bus_ids.is_empty()
+        self.names.is_empty()
     }
 
-    /// Index of the bus numbered `id` in the file.
-    pub fn index_of(&self, id: u32) -> Option<usize> {
-        self.bus_ids.iter().position(|&b| b == id)
+    /// Index of the bus named `name` (case-insensitive, as OpenDSS names are).
+    pub fn index_of(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|b| b.eq_ignore_ascii_case(name))
+    }
+
+    /// A feeder's buses and links. Links get deterministic weights spread
+    /// over [1, 2), not their admittances: a feeder's switches are 1e-6 Ω
+    /// beside lines of 0.1 Ω, and that spread would make the rank test a test
+    /// of floating point. The rank of H is the same for almost every choice
+    /// of weights, and spread values avoid exact cancellations. A bus is
+    /// zero-injection when nothing but lines and transformers touch it (no
+    /// load, capacitor or source). A PMU at a bus reads all its phases.
+    pub fn from_feeder(f: &feeder::Feeder) -> Self {
+        let mut links = Vec::new();
+        for e in f.elements.iter().filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1]) {
+            let m = e.nodes.len();
+            let half = m / 2;
+            let y = (0..half)
+                .flat_map(|i| (half..m).map(move |j| (i, j)))
+                .map(|(i, j)| e.y[i * m + j].norm())
+                .fold(0.0, f64::max);
+            links.push((e.buses[0], e.buses[1], y.max(1e-12)));
+        }
+        let mut injects = vec![false; f.buses.len()];
+        for l in &f.loads {
+            for n in [l.from, l.to].into_iter().flatten() {
+                injects[f.nodes[n].0] = true;
+            }
+        }
+        for e in f.elements.iter().filter(|e| e.buses.len() == 1) {
+            injects[e.buses[0]] = true;
+        }
+        for n in f.source.nodes.iter().flatten() {
+            injects[f.nodes[*n].0] = true;
+        }
+        Self::from_links(f.buses.clone(), &links, injects.iter().map(|&i| !i).collect())
     }
 }

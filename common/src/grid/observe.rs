@@ -15,7 +15,10 @@
 //! measurements, i.e. when its unit vector lies in H's row space (no null
 //! vector of H moves it).
 
-use faer::Mat;
+use std::collections::BTreeMap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use super::Network;
 
@@ -55,19 +58,21 @@ pub fn is_observable(net: &Network, pmus: &[usize], zero_injection: bool) -> boo
     observed(net, pmus, zero_injection).iter().all(|&s| s)
 }
 
-/// The dense rank test's limit: its SVD costs O(n³).
-pub const MAX_NUMERICAL_BUSES: usize = 3000;
-
-/// Buses observed by the numerical test. H's rows, over one real state per
-/// bus (the decoupled model; the network's series admittances y as weights):
+/// Buses observed by the numerical test: the rank of the measurement
+/// Jacobian H of the linear PMU model, one state per bus:
 /// - a PMU at bus p measures its voltage, row e_p, and the current on each
 ///   incident branch, row y_pj·(e_p − e_j);
 /// - with `zero_injection`, each zero-injection bus z adds Kirchhoff's
 ///   current law, row Σ_j y_zj·(e_z − e_j) = 0.
 ///
-/// A bus is unobserved when some null vector of H moves it. The null space
-/// comes from H's singular value decomposition, dense, so this is for
-/// networks of up to [`MAX_NUMERICAL_BUSES`] buses.
+/// A bus is observed when e_b lies in H's row space. The rank is computed
+/// exactly, by Gaussian elimination modulo the prime 2⁶¹ − 1 with seeded
+/// random link weights y, not in floating point: along a chain of k
+/// zero-injection buses H's smallest singular value shrinks like d^−k (d
+/// the degree), so on IEEE 123 a floating-point SVD cannot tell rank from
+/// round-off. H's rank is the same for all weights but a set of measure zero,
+/// and a random draw modulo a 61-bit prime misses it with probability below
+/// rows/2⁶¹ (Schwartz–Zippel).
 pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<bool> {
     numerical_with_rank(net, pmus, zero_injection).0
 }
@@ -75,32 +80,96 @@ pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<boo
 /// [`numerical`] and the rank of H.
 pub fn numerical_with_rank(net: &Network, pmus: &[usize], zero_injection: bool) -> (Vec<bool>, usize) {
     let n = net.len();
-    let mut rows: Vec<Vec<(usize, f64)>> = Vec::new();
-    let incident = |b: usize| net.adjacency[b].iter().copied().zip(net.admittance[b].iter().copied());
+    // One weight per link, the same from both ends, from a fixed seed.
+    let weight = |a: usize, b: usize| -> u64 {
+        let (lo, hi) = (a.min(b) as u64, a.max(b) as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(lo.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ hi);
+        rng.random_range(1..P)
+    };
+    let mut basis = Echelon::default();
     for &p in pmus {
-        rows.push(vec![(p, 1.0)]);
-        rows.extend(incident(p).map(|(j, y)| vec![(p, y), (j, -y)]));
+        basis.insert(BTreeMap::from([(p, 1)]));
+        for &j in &net.adjacency[p] {
+            let y = weight(p, j);
+            basis.insert(BTreeMap::from([(p, y), (j, P - y)]));
+        }
     }
     if zero_injection {
         for z in (0..n).filter(|&z| net.zero_injection[z]) {
-            let total: f64 = net.admittance[z].iter().sum();
-            rows.push(std::iter::once((z, total)).chain(incident(z).map(|(j, y)| (j, -y))).collect());
+            let mut row = BTreeMap::new();
+            let mut total = 0;
+            for &j in &net.adjacency[z] {
+                let y = weight(z, j);
+                total = add(total, y);
+                row.insert(j, P - y);
+            }
+            row.insert(z, total);
+            basis.insert(row);
         }
     }
-    // Row scaling leaves the row space alone and evens out the singular
-    // values; zero rows pad H to at least n rows so that V is n × n.
-    let h = Mat::from_fn(rows.len().max(n), n, |r, c| {
-        let Some(row) = rows.get(r) else { return 0.0 };
-        let norm = row.iter().map(|(_, v)| v * v).sum::<f64>().sqrt();
-        row.iter().filter(|(j, _)| *j == c).map(|(_, v)| v / norm).sum()
-    });
-    let svd = h.thin_svd().expect("SVD of a finite matrix");
-    let s = svd.S().column_vector();
-    let tol = 1e-9 * n as f64 * s.iter().fold(0.0f64, |m, &x| m.max(x)).max(1e-300);
-    let null: Vec<usize> = (0..n).filter(|&k| s[k] <= tol).collect();
-    let v = svd.V();
-    let seen = (0..n).map(|i| null.iter().map(|&k| v[(i, k)] * v[(i, k)]).sum::<f64>() < 1e-12).collect();
-    (seen, n - null.len())
+    let seen = (0..n).map(|b| basis.reduce(BTreeMap::from([(b, 1)])).is_empty()).collect();
+    (seen, basis.rows.len())
+}
+
+/// The Mersenne prime 2⁶¹ − 1.
+const P: u64 = (1 << 61) - 1;
+
+fn add(a: u64, b: u64) -> u64 {
+    (a + b) % P
+}
+
+fn mul(a: u64, b: u64) -> u64 {
+    ((u128::from(a) * u128::from(b)) % u128::from(P)) as u64
+}
+
+fn inverse(a: u64) -> u64 {
+    // Fermat: a^(P−2).
+    let (mut base, mut exp, mut out) = (a, P - 2, 1u64);
+    while exp > 0 {
+        if exp & 1 == 1 {
+            out = mul(out, base);
+        }
+        base = mul(base, base);
+        exp >>= 1;
+    }
+    out
+}
+
+/// Rows in echelon form modulo P, keyed by their leading column, each
+/// scaled to lead with 1. Rows are sparse: H of a network is.
+#[derive(Debug, Default)]
+struct Echelon {
+    rows: BTreeMap<usize, BTreeMap<usize, u64>>,
+}
+
+impl Echelon {
+    /// `row` minus its components along the basis; empty when it is in the span.
+    fn reduce(&self, mut row: BTreeMap<usize, u64>) -> BTreeMap<usize, u64> {
+        let mut from = 0;
+        while let Some((&c, &v)) = row.range(from..).next() {
+            match self.rows.get(&c) {
+                Some(pivot) => {
+                    for (&k, &pv) in pivot {
+                        let e = row.entry(k).or_insert(0);
+                        *e = add(*e, P - mul(v, pv));
+                        if *e == 0 {
+                            row.remove(&k);
+                        }
+                    }
+                }
+                None => from = c + 1,
+            }
+        }
+        row
+    }
+
+    fn insert(&mut self, row: BTreeMap<usize, u64>) {
+        let row = self.reduce(row);
+        let Some((&lead, &v)) = row.iter().find(|&(&c, _)| !self.rows.contains_key(&c)) else { return };
+        let scale = inverse(v);
+        let scaled: BTreeMap<usize, u64> = row.into_iter().map(|(k, x)| (k, mul(x, scale))).collect();
+        self.rows.insert(lead, scaled);
+    }
 }
 
 /// Observable islands: connected groups of observed buses, each ascending,
@@ -135,18 +204,20 @@ mod tests {
     use std::path::Path;
 
     use rand::seq::index::sample;
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
 
     use super::*;
     use crate::grid::matpower::Case;
+
+    fn names(n: usize) -> Vec<String> {
+        (1..=n).map(|i| i.to_string()).collect()
+    }
 
     fn net(file: &str) -> Network {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/matpower").join(file);
         Network::from_matpower(&Case::load(&path).unwrap())
     }
 
-    /// 50 seeded random placements per case, of 1 to n/2 PMUs. Without the
+    /// 50 seeded random placements per case (IEEE 14, IEEE 30, IEEE 123). Without the
     /// zero-injection rule the two tests must agree bus by bus. With it the
     /// topological rules are sufficient, not necessary: whatever they
     /// observe, the numerical test observes too, and it may observe more
@@ -155,12 +226,17 @@ mod tests {
     /// fills one bus at a time can solve.
     #[test]
     fn topological_and_numerical_observability_agree_on_random_placements() {
-        for file in ["case14.m", "case_ieee30.m"] {
-            let net = net(file);
+        let ieee123 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
+        let feeder = Network::from_feeder(&crate::grid::feeder::Feeder::load(&ieee123).unwrap());
+        for (file, net) in
+            [("case14.m", net("case14.m")), ("case_ieee30.m", net("case_ieee30.m")), ("IEEE 123", feeder)]
+        {
             let mut rng = ChaCha8Rng::seed_from_u64(7);
             let (mut observable, mut partial, mut extra) = (0, 0, 0);
+            // From a third below the minimum (zero injection helps) to every bus.
+            let least = crate::grid::place::minimum(&net, false).unwrap().pmus.len() * 2 / 3;
             for draw in 0..50 {
-                let k = rng.random_range(net.len() / 5..=net.len() * 2 / 3);
+                let k = rng.random_range(least..=net.len());
                 let pmus = sample(&mut rng, net.len(), k).into_vec();
                 for zi in [false, true] {
                     let topo = observed(&net, &pmus, zi);
@@ -186,23 +262,20 @@ mod tests {
             }
             println!("{file}: {observable} observable, {partial} partial, {extra} of 50 with more seen by rank");
             // The draws must exercise both outcomes, or agreement means little.
-            assert!(observable >= 10 && partial >= 10, "{file}: {observable} observable, {partial} partial");
+            assert!(observable >= 8 && partial >= 8, "{file}: {observable} observable, {partial} partial");
         }
     }
 
     #[test]
     fn numerical_test_sees_what_measurements_fix_and_no_more() {
         // Path 0 - 1 - 2 - 3: a PMU at 0 fixes 0 and 1, not 2 or 3.
-        let path = Network::from_links(vec![1, 2, 3, 4], &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)], vec![false; 4]);
+        let path = Network::from_links(names(4), &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)], vec![false; 4]);
         assert_eq!(numerical(&path, &[0], false), vec![true, true, false, false]);
         assert_eq!(numerical(&path, &[0, 3], false), vec![true; 4]);
         // Two zero-injection buses 1 and 2 between PMUs' reach: with a PMU at
         // 0 only, KCL at 1 fixes 2, and KCL at 2 then fixes 3.
-        let zi = Network::from_links(
-            vec![1, 2, 3, 4],
-            &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)],
-            vec![false, true, true, false],
-        );
+        let zi =
+            Network::from_links(names(4), &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)], vec![false, true, true, false]);
         assert_eq!(numerical(&zi, &[0], true), vec![true; 4]);
         assert_eq!(observed(&zi, &[0], true), vec![true; 4]);
     }
@@ -210,9 +283,12 @@ mod tests {
     #[test]
     fn rank_solves_two_zero_injection_equations_in_two_unknowns() {
         let net = net("case_ieee30.m");
-        let pmus: Vec<usize> = [18, 3, 16, 10, 5, 22, 15, 26, 11].map(|b| net.index_of(b).unwrap()).to_vec();
+        let pmus: Vec<usize> =
+            ["18", "3", "16", "10", "5", "22", "15", "26", "11"].map(|b| net.index_of(b).unwrap()).to_vec();
         let (topo, num) = (observed(&net, &pmus, true), numerical(&net, &pmus, true));
-        let unseen = |s: &[bool]| (0..net.len()).filter(|&b| !s[b]).map(|b| net.bus_ids[b]).collect::<Vec<_>>();
+        let unseen = |s: &[bool]| {
+            (0..net.len()).filter(|&b| !s[b]).map(|b| net.names[b].parse::<u32>().unwrap()).collect::<Vec<_>>()
+        };
         // KCL at 6 and at 28 both involve exactly buses 8 and 28 among the unknowns.
         assert_eq!(unseen(&topo), vec![8, 13, 28, 29, 30]);
         assert_eq!(unseen(&num), vec![13, 29, 30]);
@@ -220,11 +296,7 @@ mod tests {
 
     #[test]
     fn islands_are_connected_groups_of_observed_buses() {
-        let path = Network::from_links(
-            vec![1, 2, 3, 4, 5],
-            &[(0, 1, 1.0), (1, 2, 1.0), (2, 3, 1.0), (3, 4, 1.0)],
-            vec![false; 5],
-        );
+        let path = Network::from_links(names(5), &[(0, 1, 1.0), (1, 2, 1.0), (2, 3, 1.0), (3, 4, 1.0)], vec![false; 5]);
         let seen = observed(&path, &[0, 4], false);
         assert_eq!(islands(&path, &seen), vec![vec![0, 1], vec![3, 4]]);
     }

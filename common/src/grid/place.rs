@@ -218,6 +218,10 @@ mod tests {
     use super::*;
     use crate::grid::matpower::Case;
 
+    fn names(n: usize) -> Vec<String> {
+        (1..=n).map(|i| i.to_string()).collect()
+    }
+
     fn net(file: &str) -> Network {
         Network::from_matpower(
             &Case::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/matpower").join(file)).unwrap(),
@@ -277,7 +281,7 @@ mod tests {
         for _ in 0..200 {
             let size = rng.random_range(2..=12);
             let links: Vec<(usize, usize, f64)> = (1..size).map(|b| (rng.random_range(0..b), b, 1.0)).collect();
-            let n = Network::from_links((1..=size as u32).collect(), &links, vec![false; size]);
+            let n = Network::from_links(names(size), &links, vec![false; size]);
             let tree = tree_minimum(&n).unwrap();
             assert!(is_observable(&n, &tree, false));
             assert_eq!(tree.len(), exhaustive(&n, false).unwrap().pmus.len(), "{links:?}");
@@ -289,7 +293,8 @@ mod tests {
         // IEEE 14: bus 7. IEEE 30: buses 6, 9, 22, 25, 27 and 28.
         for (file, expected) in [("case14.m", vec![7]), ("case_ieee30.m", vec![6, 9, 22, 25, 27, 28])] {
             let n = net(file);
-            let zi: Vec<u32> = (0..n.len()).filter(|&i| n.zero_injection[i]).map(|i| n.bus_ids[i]).collect();
+            let zi: Vec<u32> =
+                (0..n.len()).filter(|&i| n.zero_injection[i]).map(|i| n.names[i].parse().unwrap()).collect();
             assert_eq!(zi, expected, "{file}");
         }
     }
@@ -298,15 +303,12 @@ mod tests {
     fn the_zero_injection_rule_observes_the_last_unseen_bus_of_a_group() {
         // Path 0 - 1 - 2 with bus 1 zero-injection: a PMU at 0 sees 0 and 1;
         // at bus 1 only 2 is unseen, so KCL gives it.
-        let n = Network::from_links(vec![1, 2, 3], &[(0, 1, 1.0), (1, 2, 1.0)], vec![false, true, false]);
+        let n = Network::from_links(names(3), &[(0, 1, 1.0), (1, 2, 1.0)], vec![false, true, false]);
         assert!(!is_observable(&n, &[0], false));
         assert!(is_observable(&n, &[0], true));
         // A zero-injection hub with two unseen leaves: the rule must not fire.
-        let star = Network::from_links(
-            vec![1, 2, 3, 4],
-            &[(0, 1, 1.0), (1, 2, 1.0), (1, 3, 1.0)],
-            vec![false, true, false, false],
-        );
+        let star =
+            Network::from_links(names(4), &[(0, 1, 1.0), (1, 2, 1.0), (1, 3, 1.0)], vec![false, true, false, false]);
         assert_eq!(crate::grid::observe::observed(&star, &[0], true), vec![true, true, false, false]);
     }
 }
