@@ -127,7 +127,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             };
             let took = solved.elapsed();
             let resolve = std::time::Instant::now();
-            let _ = f.flow(true, Some(&sol.v))?;
+            f.solve()?;
             let again = resolve.elapsed();
             let pick = |better: fn(f64, f64) -> bool| {
                 (0..sol.vm_pu.len()).reduce(|a, b| if better(sol.vm_pu[b], sol.vm_pu[a]) { b } else { a }).unwrap_or(0)

@@ -22,6 +22,7 @@ use std::path::Path;
 
 use faer::c64;
 use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::solvers::Lu;
 use faer::sparse::{SparseColMat, Triplet};
 
 use super::dss::{self, Object, Prop, Script, Span};
@@ -187,6 +188,12 @@ pub struct Feeder {
     /// What was read and not modelled, with file:line, once per kind.
     pub notes: Vec<String>,
     pub max_control_iterations: usize,
+    /// LU factors of Y without and with the loads' admittances, kept until a tap moves.
+    factors: [Option<Lu<usize, c64>>; 2],
+    /// The last solution, where the next solve starts (as OpenDSS's does).
+    last: Option<Vec<c64>>,
+    /// Each bus's voltage base, kV line to line, fixed at the first solve.
+    bus_kv: Option<Vec<f64>>,
 }
 
 /// A converged power flow.
@@ -526,6 +533,9 @@ impl Feeder {
             frequency,
             notes: b.notes,
             max_control_iterations,
+            factors: [None, None],
+            last: None,
+            bus_kv: None,
         };
         for k in 0..feeder.transformers.len() {
             feeder.rebuild_transformer(k);
@@ -574,6 +584,7 @@ impl Feeder {
             yp[i * m + i] += d * (t.ppm * 1e-6);
         }
         let e = t.element;
+        self.factors = [None, None];
         self.elements[e].nodes = nodes;
         self.elements[e].y = yp;
         self.elements[e].buses = vec![w1.bus, w2.bus];
@@ -617,8 +628,13 @@ impl Feeder {
     pub fn solve(&mut self) -> Result<FlowSolution> {
         let mut pending: Vec<Option<f64>> = vec![None; self.regulators.len()];
         let mut total = 0;
+        if self.bus_kv.is_none() {
+            self.bus_kv = Some(self.voltage_base_kv()?);
+        }
         for control in 1..=self.max_control_iterations.max(1) {
-            let (v, iterations) = self.flow(true, None)?;
+            let start = self.last.take();
+            let (v, iterations) = self.flow(true, start.as_deref())?;
+            self.last = Some(v.clone());
             total += iterations;
             // Sample: every regulator recomputes its wanted change; armed ones keep their place in the queue.
             for (k, reg) in self.regulators.iter().enumerate() {
@@ -687,10 +703,22 @@ impl Feeder {
         (change != 0.0 && room).then_some(change)
     }
 
-    /// Per-unit magnitudes on each bus's base: the entry of `Set VoltageBases`
-    /// nearest to the bus's no-load voltage, as `CalcVoltageBases` assigns
-    /// them. Without voltage bases, per unit of the source's.
-    fn per_unit(&self, v: &[c64]) -> Result<Vec<f64>> {
+    /// Per-unit magnitudes on each bus's voltage base.
+    fn per_unit(&mut self, v: &[c64]) -> Result<Vec<f64>> {
+        let bus_kv = match self.bus_kv.take() {
+            Some(kv) => kv,
+            None => self.voltage_base_kv()?,
+        };
+        let pu =
+            self.nodes.iter().enumerate().map(|(n, &(bus, _))| v[n].norm() / (bus_kv[bus] * 1e3 / SQRT3)).collect();
+        self.bus_kv = Some(bus_kv);
+        Ok(pu)
+    }
+
+    /// Each bus's base (kV line to line), chosen as OpenDSS's
+    /// `CalcVoltageBases` chooses it: from an unloaded solve, the nearest
+    /// entry of `Set VoltageBases` (the source's base if none are set).
+    fn voltage_base_kv(&mut self) -> Result<Vec<f64>> {
         let (idle, _) = self.flow(false, None)?;
         let mut bus_kv = vec![f64::NAN; self.buses.len()];
         for (n, &(bus, _)) in self.nodes.iter().enumerate() {
@@ -704,40 +732,19 @@ impl Feeder {
                     .unwrap_or(self.source.e[0].norm() * SQRT3 / 1e3);
             }
         }
-        Ok(self.nodes.iter().enumerate().map(|(n, &(bus, _))| v[n].norm() / (bus_kv[bus] * 1e3 / SQRT3)).collect())
+        Ok(bus_kv)
     }
 
     /// The fixed-point power flow at the present taps; `with_loads = false`
     /// solves the feeder unloaded. Returns node voltages and iterations.
-    pub fn flow(&self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
+    pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
+        let slot = usize::from(with_loads);
+        if self.factors[slot].is_none() {
+            self.factors[slot] = Some(self.factor(with_loads)?);
+        }
+        let Some(lu) = self.factors[slot].as_ref() else { unreachable!("factored above") };
         let n = self.nodes.len();
-        let mut triplets: Vec<Triplet<usize, usize, c64>> = Vec::new();
-        let mut stamp = |nodes: &[Node], y: &[c64]| {
-            let m = nodes.len();
-            for (i, ni) in nodes.iter().enumerate() {
-                for (j, nj) in nodes.iter().enumerate() {
-                    if let (Some(a), Some(c)) = (ni, nj) {
-                        triplets.push(Triplet::new(*a, *c, y[i * m + j]));
-                    }
-                }
-            }
-        };
-        for e in &self.elements {
-            stamp(&e.nodes, &e.y);
-        }
-        stamp(&self.source.nodes, &self.source.y);
         let loads: &[LoadBranch] = if with_loads { &self.loads } else { &[] };
-        for l in loads {
-            let y = l.y_rated();
-            stamp(&[l.from, l.to], &[y, -y, -y, y]);
-        }
-        // Every node needs a path to ground or it floats; a tiny admittance keeps Y regular.
-        for i in 0..n {
-            triplets.push(Triplet::new(i, i, c64::new(1e-12, 0.0)));
-        }
-        let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
-            .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
-        let lu = y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))?;
         let m = self.source.nodes.len();
         let mut i_src = vec![czero(); n];
         for (a, na) in self.source.nodes.iter().enumerate() {
@@ -753,7 +760,7 @@ impl Feeder {
                 (0..n).map(|k| x[k]).collect()
             }
         };
-        if loads.is_empty() {
+        if loads.is_empty() && start.is_none() {
             return Ok((v, 1));
         }
         for iteration in 1..=100 {
@@ -784,6 +791,39 @@ impl Feeder {
             }
         }
         Err(Error::NoConvergence { method: "current injection", iterations: 100, mismatch: f64::NAN })
+    }
+
+    /// The sparse LU of Y (the network, the source and, `with_loads`, the
+    /// loads' rated admittances).
+    fn factor(&self, with_loads: bool) -> Result<Lu<usize, c64>> {
+        let n = self.nodes.len();
+        let mut triplets: Vec<Triplet<usize, usize, c64>> = Vec::new();
+        let mut stamp = |nodes: &[Node], y: &[c64]| {
+            let m = nodes.len();
+            for (i, ni) in nodes.iter().enumerate() {
+                for (j, nj) in nodes.iter().enumerate() {
+                    if let (Some(a), Some(c)) = (ni, nj) {
+                        triplets.push(Triplet::new(*a, *c, y[i * m + j]));
+                    }
+                }
+            }
+        };
+        for e in &self.elements {
+            stamp(&e.nodes, &e.y);
+        }
+        stamp(&self.source.nodes, &self.source.y);
+        let loads: &[LoadBranch] = if with_loads { &self.loads } else { &[] };
+        for l in loads {
+            let y = l.y_rated();
+            stamp(&[l.from, l.to], &[y, -y, -y, y]);
+        }
+        // Every node needs a path to ground or it floats; a tiny admittance keeps Y regular.
+        for i in 0..n {
+            triplets.push(Triplet::new(i, i, c64::new(1e-12, 0.0)));
+        }
+        let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
+            .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
+        y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))
     }
 }
 

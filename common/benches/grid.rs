@@ -1,0 +1,58 @@
+//! Power-system timings, one thread, one line of `key=value` per item, each
+//! the median of repeated runs in milliseconds:
+//! - `nr_<case>`: admittance matrix plus Newton–Raphson from a flat start;
+//! - `feeder_cold`: parse IEEE 123 and solve it with regulator control;
+//! - `feeder_resolve`: solve again with controls settled, from the last
+//!   solution (what OpenDSS's `Solve` does the second time);
+//! - `feeder_observe`: the exact numerical observability check with the
+//!   minimum zero-injection placement.
+//!
+//! `scripts/bench-power` runs this beside OpenDSS, PYPOWER and pandapower
+//! and reports ratios. Run alone: `cargo bench -p imsm-common --bench grid`.
+
+use std::hint::black_box;
+use std::path::Path;
+use std::time::Instant;
+
+use imsm_common::grid::feeder::Feeder;
+use imsm_common::grid::matpower::Case;
+use imsm_common::grid::ybus::Ybus;
+use imsm_common::grid::{Network, observe, pf, place};
+
+fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let t0 = Instant::now();
+            f();
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[reps / 2]
+}
+
+fn main() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
+    for (case, reps) in [("case300", 50), ("case2869pegase", 11)] {
+        let c = Case::load(&data.join(format!("matpower/{case}.m"))).expect("case");
+        let ms = median_ms(reps, || {
+            let y = Ybus::from_case(&c);
+            black_box(pf::newton_raphson(&c, &y, pf::Options::default()).expect("converges"));
+        });
+        println!("nr_{case}={ms:.4}");
+    }
+    let master = data.join("opendss/123Bus/IEEE123Master.dss");
+    let cold = median_ms(21, || {
+        let mut f = Feeder::load(&master).expect("feeder");
+        black_box(f.solve().expect("solves"));
+    });
+    println!("feeder_cold={cold:.4}");
+    let mut f = Feeder::load(&master).expect("feeder");
+    f.solve().expect("solves");
+    println!("feeder_resolve={:.4}", median_ms(201, || drop(black_box(f.solve().expect("solves")))));
+    let net = Network::from_feeder(&f);
+    let pmus = place::minimum(&net, true).expect("placement").pmus;
+    let check = median_ms(51, || drop(black_box(observe::numerical(&net, &pmus, true))));
+    println!("feeder_observe={check:.4}");
+}

@@ -1,0 +1,72 @@
+"""Reference timings for scripts/bench-power, in milliseconds, `key=value`
+per line, each the median of repeated runs:
+- opendss_cold / opendss_resolve: IEEE 123 compile+solve, then Solve again
+  with controls settled (dss-python);
+- opendss_observe: not an OpenDSS feature; absent;
+- pypower_<case>: runpf (PYPOWER), pandapower_<case>: runpp (pandapower,
+  with numba if installed), on MATPOWER cases read by matpowercaseframes.
+"""
+
+import statistics
+import sys
+import time
+import warnings
+
+import numpy as np
+
+warnings.filterwarnings("ignore")
+
+
+def median_ms(reps, f):
+    f()
+    t = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f()
+        t.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(t)
+
+
+def opendss(master):
+    from dss import DSS
+
+    def cold():
+        DSS.Text.Command = "clear"
+        DSS.Text.Command = f'compile "{master}"'
+        DSS.Text.Command = "solve"
+
+    print(f"opendss_cold={median_ms(21, cold):.4f}")
+    cold()
+    print(f"opendss_resolve={median_ms(201, lambda: DSS.ActiveCircuit.Solution.Solve()):.4f}")
+
+
+def matpower(path, name):
+    from matpowercaseframes import CaseFrames
+    from pypower.api import ppoption, runpf
+    import pandapower as pp
+    from pandapower.converter.pypower import from_ppc
+
+    mpc = CaseFrames(path).to_mpc()
+    ppc = {k: np.asarray(mpc[k], dtype=float) for k in ("bus", "gen", "branch")}
+    ppc["baseMVA"] = float(mpc["baseMVA"])
+    ppc["version"] = "2"
+    opt = ppoption(VERBOSE=0, OUT_ALL=0)
+    reps = 11 if "2869" in name else 31
+    print(f"pypower_{name}={median_ms(reps, lambda: runpf(ppc, opt)):.4f}")
+    net = from_ppc(ppc, f_hz=60)
+    try:
+        import numba  # noqa: F401
+        use_numba = True
+    except ImportError:
+        use_numba = False
+    print(f"pandapower_{name}={median_ms(reps, lambda: pp.runpp(net, numba=use_numba, init='flat')):.4f}")
+    print(f"pandapower_numba={int(use_numba)}")
+
+
+if __name__ == "__main__":
+    import os
+
+    root = os.path.abspath(sys.argv[1])
+    opendss(f"{root}/opendss/123Bus/IEEE123Master.dss")
+    for case in ("case300", "case2869pegase"):
+        matpower(f"{root}/matpower/{case}.m", case)
