@@ -24,6 +24,9 @@ pub enum GridCommand {
         /// MATPOWER bus is node `<bus number>.1`).
         #[arg(long, value_name = "FILE.csv")]
         voltages: Option<PathBuf>,
+        /// Scale every load (OpenDSS's `Set LoadMult`); feeders only.
+        #[arg(long, value_name = "M")]
+        load_mult: Option<f64>,
     },
     /// The minimum number of PMUs for full observability, where, and the
     /// proof of minimality (integer program at zero gap, or the tree algorithm).
@@ -113,9 +116,12 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
         }
-        GridCommand::Pf { case, voltages } if is_dss(&case) => {
+        GridCommand::Pf { case, voltages, load_mult } if is_dss(&case) => {
             let start = std::time::Instant::now();
             let mut f = feeder(&case)?;
+            if let Some(m) = load_mult {
+                f.set_load_multiplier(m).context("--load-mult")?;
+            }
             let parsed = start.elapsed();
             let solved = std::time::Instant::now();
             let sol = match f.solve() {
@@ -155,7 +161,10 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                 std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
             }
         }
-        GridCommand::Pf { case, voltages } => {
+        GridCommand::Pf { case, voltages, load_mult } => {
+            if load_mult.is_some() {
+                bail!("--load-mult applies to OpenDSS feeders; scale a MATPOWER case's Pd/Qd instead");
+            }
             let (c, _) = load(&case)?;
             let start = std::time::Instant::now();
             let ybus = Ybus::from_case(&c);

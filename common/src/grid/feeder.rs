@@ -194,6 +194,8 @@ pub struct Feeder {
     last: Option<Vec<c64>>,
     /// Each bus's voltage base, kV line to line, fixed at the first solve.
     bus_kv: Option<Vec<f64>>,
+    /// Scales every load's power, as OpenDSS's `Set LoadMult`.
+    load_multiplier: f64,
 }
 
 /// A converged power flow.
@@ -520,6 +522,7 @@ impl Feeder {
         let regulators = regulators.iter().map(|o| build_regulator(o, &transformers)).collect::<Result<Vec<_>>>()?;
         let voltage_bases = script.option("voltagebases").map_or(Ok(Vec::new()), dss::numbers)?;
         let max_control_iterations = script.option("maxcontroliter").map_or(Ok(15.0), dss::number)? as usize;
+        let load_multiplier = script.option("loadmult").map_or(Ok(1.0), dss::number)?;
         let mut feeder = Feeder {
             name,
             buses: b.buses,
@@ -536,6 +539,7 @@ impl Feeder {
             factors: [None, None],
             last: None,
             bus_kv: None,
+            load_multiplier,
         };
         for k in 0..feeder.transformers.len() {
             feeder.rebuild_transformer(k);
@@ -588,6 +592,17 @@ impl Feeder {
         self.elements[e].nodes = nodes;
         self.elements[e].y = yp;
         self.elements[e].buses = vec![w1.bus, w2.bus];
+    }
+
+    /// Scales every load (one snapshot of a [`super::profile::Profile`]).
+    /// Y keeps the loads' rated admittances, so nothing is refactored; only
+    /// the injected currents change.
+    pub fn set_load_multiplier(&mut self, m: f64) -> Result<()> {
+        if !(m.is_finite() && m >= 0.0) {
+            return Err(Error::config("load multiplier", format!("must be finite and ≥ 0, got {m}")));
+        }
+        self.load_multiplier = m;
+        Ok(())
     }
 
     /// Whether the buses and their links form a tree (connected, no loops).
@@ -768,7 +783,7 @@ impl Feeder {
             for l in loads {
                 let vb = volt(&v, l.from) - volt(&v, l.to);
                 // Compensation: the load's admittance is in Y, so inject Y_rated·V − I(V).
-                let comp = l.y_rated() * vb - l.current(vb);
+                let comp = l.y_rated() * vb - l.current(vb) * self.load_multiplier;
                 if let Some(a) = l.from {
                     rhs[a] += comp;
                 }
@@ -1093,6 +1108,32 @@ mod tests {
         let notes: Vec<&String> = f.notes.iter().filter(|n| n.contains("not modelled")).collect();
         assert_eq!(notes.len(), 2, "{notes:?}");
         assert!(notes[0].starts_with("t.dss:2:") && notes[1].starts_with("t.dss:4:"), "{notes:?}");
+    }
+
+    /// Power drawn at the source rises with the multiplier (a second check
+    /// that scaling reaches every load), and at 0 the feeder is unloaded.
+    #[test]
+    fn load_multiplier_scales_the_snapshot() {
+        let mut f = ieee123();
+        let mut drawn = Vec::new();
+        for m in [0.0, 0.5, 1.0, 1.2] {
+            f.set_load_multiplier(m).unwrap();
+            let sol = f.solve().unwrap();
+            let p: f64 = f
+                .loads
+                .iter()
+                .map(|l| {
+                    let vb = l.from.map_or(czero(), |k| sol.v[k]) - l.to.map_or(czero(), |k| sol.v[k]);
+                    (vb * (l.current(vb) * m).conj()).re
+                })
+                .sum();
+            drawn.push(p);
+        }
+        assert_eq!(drawn[0], 0.0);
+        assert!(drawn.windows(2).all(|w| w[1] > w[0]), "{drawn:?}");
+        // IEEE 123's loads total 3490 kW at rated voltage; voltage-dependent models move that a little.
+        assert!((drawn[2] / 3.49e6 - 1.0).abs() < 0.05, "{}", drawn[2]);
+        assert!(f.set_load_multiplier(f64::NAN).is_err());
     }
 
     #[test]

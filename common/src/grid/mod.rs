@@ -14,6 +14,7 @@ pub mod measure;
 pub mod observe;
 pub mod pf;
 pub mod place;
+pub mod profile;
 pub mod ybus;
 
 use std::collections::BTreeMap;
