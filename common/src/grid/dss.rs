@@ -16,7 +16,7 @@
 //! `BusCoords`, `Show`, `Plot`, …) are accepted and noted once each.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::{Error, Result};
 
@@ -145,7 +145,7 @@ impl Script {
                     let Some(obj) = state.last.and_then(|k| self.objects.get_mut(k)) else {
                         return Err(parse_err(&at, "`~` continues nothing: no object has been defined yet".into()));
                     };
-                    push_props(obj, rest, &at, false)?;
+                    push_props(obj, rest, &at);
                 }
                 "new" | "edit" => {
                     let (target, rest) = match rest.split_first() {
@@ -172,20 +172,15 @@ impl Script {
                         _ => unreachable!(),
                     };
                     state.last = Some(k);
-                    push_props(&mut self.objects[k], rest, &at, verb == "new")?;
+                    push_props(&mut self.objects[k], rest, &at);
                 }
                 "redirect" | "compile" => {
                     let Some(target) = rest.first() else {
                         return Err(parse_err(&at, format!("`{verb}` needs a file name")));
                     };
                     let path = dir.join(target.text.trim());
-                    let keep = state.last;
+                    // `~` after a redirect continues the last object defined, wherever it was.
                     self.read_file(&path, Some(&at), state)?;
-                    // A redirect does not change which object `~` continues in OpenDSS
-                    // only when it defines nothing; follow OpenDSS and keep the last one.
-                    if state.last.is_none() {
-                        state.last = keep;
-                    }
                 }
                 "set" => {
                     for t in rest {
@@ -212,7 +207,7 @@ impl Script {
                         value: head.text.clone(),
                         at: at.clone(),
                     });
-                    push_props(&mut self.objects[k], rest, &at, false)?;
+                    push_props(&mut self.objects[k], rest, &at);
                 }
                 _ => {
                     let note = format!("{at}: `{}` read; it does not change the network", head.text);
@@ -347,9 +342,6 @@ fn word(chars: &[char], start: usize, at: &Span) -> Result<(String, usize)> {
                 '[' | '(' | '{' => depth += 1,
                 ']' | ')' | '}' => depth -= 1,
                 c if depth <= 0 && (c.is_whitespace() || c == ',') => break,
-                '=' if depth <= 0 && !s.is_empty() && !s.contains('=') => {
-                    // `key=value`: keep scanning the value as part of this word.
-                }
                 _ => {}
             },
         }
@@ -404,16 +396,14 @@ fn rpn(text: &str) -> Option<f64> {
     (stack.len() == 1).then(|| stack[0])
 }
 
-/// Appends a line's tokens to an object. A bare token is positional; only
-/// the first ones of `New` name properties OpenDSS would fill in order, and
-/// no element this project models relies on that, so they are kept under
-/// the key `#<position>`.
-fn push_props(obj: &mut Object, tokens: &[Token], at: &Span, _new: bool) -> Result<()> {
+/// Appends a line's tokens to an object. A bare token is positional
+/// (OpenDSS fills properties in order); no element this project models
+/// relies on that, so they are kept under the key `#<position>`.
+fn push_props(obj: &mut Object, tokens: &[Token], at: &Span) {
     for (k, t) in tokens.iter().enumerate() {
         let key = t.key.clone().unwrap_or_else(|| format!("#{k}"));
         obj.props.push(Prop { key, value: t.text.clone(), at: at.clone() });
     }
-    Ok(())
 }
 
 /// Numbers in a value: `4.16`, `[4.16, 0.48]`, `0.1 | 0.2 0.3` (the bars of
@@ -522,11 +512,6 @@ pub fn resolve_like(script: &Script) -> Result<Vec<Object>> {
             Ok(Object { props, ..o.clone() })
         })
         .collect()
-}
-
-/// A path relative to a script's directory.
-pub fn relative(dir: &Path, name: &str) -> PathBuf {
-    dir.join(name)
 }
 
 #[cfg(test)]

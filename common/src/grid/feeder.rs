@@ -510,7 +510,7 @@ impl Feeder {
                     transformers.push(t);
                 }
                 "load" => loads.extend(build_load(o, &mut b)?),
-                "capacitor" => elements.push(build_capacitor(o, &mut b, omega)?),
+                "capacitor" => elements.push(build_capacitor(o, &mut b)?),
                 "regcontrol" => regulators.push(o.clone()),
                 other => {
                     let text = format!("{}: {other}.{} is not modelled (class `{other}` is skipped)", o.at, o.name);
@@ -1001,8 +1001,7 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
     Ok(branches)
 }
 
-fn build_capacitor(o: &Object, b: &mut Builder, omega: f64) -> Result<Element> {
-    let _ = omega;
+fn build_capacitor(o: &Object, b: &mut Builder) -> Result<Element> {
     let phases = num(o, "phases", 3.0)? as usize;
     let kv = num(o, "kv", 12.47)?;
     let kvar = num(o, "kvar", 1200.0)?;

@@ -26,9 +26,6 @@ pub struct Network {
     pub names: Vec<String>,
     /// Neighbours of each bus over in-service branches, sorted, without repeats.
     pub adjacency: Vec<Vec<usize>>,
-    /// Series admittance magnitude of each link in `adjacency` (parallel
-    /// branches summed), per unit: the weights of the linear PMU model.
-    pub admittance: Vec<Vec<f64>>,
     /// Buses with neither load, shunt nor in-service generation: by
     /// Kirchhoff's current law their injections are known to be zero.
     pub zero_injection: Vec<bool>,
@@ -38,12 +35,8 @@ impl Network {
     pub fn from_matpower(case: &matpower::Case) -> Self {
         let index: BTreeMap<u32, usize> = case.buses.iter().enumerate().map(|(i, b)| (b.id, i)).collect();
         let n = case.buses.len();
-        let links: Vec<(usize, usize, f64)> = case
-            .branches
-            .iter()
-            .filter(|b| b.in_service)
-            .map(|br| (index[&br.from], index[&br.to], 1.0 / br.r.hypot(br.x)))
-            .collect();
+        let links: Vec<(usize, usize)> =
+            case.branches.iter().filter(|b| b.in_service).map(|br| (index[&br.from], index[&br.to])).collect();
         let generating: Vec<bool> = {
             let mut g = vec![false; n];
             case.gens.iter().filter(|g| g.in_service).for_each(|unit| g[index[&unit.bus]] = true);
@@ -58,17 +51,19 @@ impl Network {
         Self::from_links(case.buses.iter().map(|b| b.id.to_string()).collect(), &links, zero_injection)
     }
 
-    /// A network from its links `(bus, bus, admittance magnitude)`, by bus
-    /// index; parallel links are merged and their admittances summed.
-    pub fn from_links(names: Vec<String>, links: &[(usize, usize, f64)], zero_injection: Vec<bool>) -> Self {
-        let mut merged: Vec<BTreeMap<usize, f64>> = vec![BTreeMap::new(); names.len()];
-        for &(f, t, y) in links {
-            *merged[f].entry(t).or_default() += y;
-            *merged[t].entry(f).or_default() += y;
+    /// A network from its links `(bus, bus)`, by bus index; parallel links
+    /// are merged.
+    pub fn from_links(names: Vec<String>, links: &[(usize, usize)], zero_injection: Vec<bool>) -> Self {
+        let mut adjacency: Vec<Vec<usize>> = vec![Vec::new(); names.len()];
+        for &(f, t) in links {
+            adjacency[f].push(t);
+            adjacency[t].push(f);
         }
-        let adjacency = merged.iter().map(|l| l.keys().copied().collect()).collect();
-        let admittance = merged.iter().map(|l| l.values().copied().collect()).collect();
-        Self { names, adjacency, admittance, zero_injection }
+        for a in &mut adjacency {
+            a.sort_unstable();
+            a.dedup();
+        }
+        Self { names, adjacency, zero_injection }
     }
 
     pub fn len(&self) -> usize {
@@ -84,24 +79,16 @@ impl Network {
         self.names.iter().position(|b| b.eq_ignore_ascii_case(name))
     }
 
-    /// A feeder's buses and links. Links get deterministic weights spread
-    /// over [1, 2), not their admittances: a feeder's switches are 1e-6 Ω
-    /// beside lines of 0.1 Ω, and that spread would make the rank test a test
-    /// of floating point. The rank of H is the same for almost every choice
-    /// of weights, and spread values avoid exact cancellations. A bus is
+    /// A feeder's buses and links (lines, switches, transformers). A bus is
     /// zero-injection when nothing but lines and transformers touch it (no
     /// load, capacitor or source). A PMU at a bus reads all its phases.
     pub fn from_feeder(f: &feeder::Feeder) -> Self {
-        let mut links = Vec::new();
-        for e in f.elements.iter().filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1]) {
-            let m = e.nodes.len();
-            let half = m / 2;
-            let y = (0..half)
-                .flat_map(|i| (half..m).map(move |j| (i, j)))
-                .map(|(i, j)| e.y[i * m + j].norm())
-                .fold(0.0, f64::max);
-            links.push((e.buses[0], e.buses[1], y.max(1e-12)));
-        }
+        let links: Vec<(usize, usize)> = f
+            .elements
+            .iter()
+            .filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1])
+            .map(|e| (e.buses[0], e.buses[1]))
+            .collect();
         let mut injects = vec![false; f.buses.len()];
         for l in &f.loads {
             for n in [l.from, l.to].into_iter().flatten() {

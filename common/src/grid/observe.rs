@@ -1,4 +1,5 @@
-//! Observability with PMUs, two ways that must agree.
+//! Observability with PMUs, two ways: the topological rules are sufficient
+//! for the numerical test, and equal to it without zero injection.
 //!
 //! Topological (Baldwin et al. 1993; Gou 2008):
 //! 1. a bus with a PMU is observed, and so is every neighbour, since the PMU
@@ -269,13 +270,12 @@ mod tests {
     #[test]
     fn numerical_test_sees_what_measurements_fix_and_no_more() {
         // Path 0 - 1 - 2 - 3: a PMU at 0 fixes 0 and 1, not 2 or 3.
-        let path = Network::from_links(names(4), &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)], vec![false; 4]);
+        let path = Network::from_links(names(4), &[(0, 1), (1, 2), (2, 3)], vec![false; 4]);
         assert_eq!(numerical(&path, &[0], false), vec![true, true, false, false]);
         assert_eq!(numerical(&path, &[0, 3], false), vec![true; 4]);
         // Two zero-injection buses 1 and 2 between PMUs' reach: with a PMU at
         // 0 only, KCL at 1 fixes 2, and KCL at 2 then fixes 3.
-        let zi =
-            Network::from_links(names(4), &[(0, 1, 2.0), (1, 2, 3.0), (2, 3, 4.0)], vec![false, true, true, false]);
+        let zi = Network::from_links(names(4), &[(0, 1), (1, 2), (2, 3)], vec![false, true, true, false]);
         assert_eq!(numerical(&zi, &[0], true), vec![true; 4]);
         assert_eq!(observed(&zi, &[0], true), vec![true; 4]);
     }
@@ -296,7 +296,7 @@ mod tests {
 
     #[test]
     fn islands_are_connected_groups_of_observed_buses() {
-        let path = Network::from_links(names(5), &[(0, 1, 1.0), (1, 2, 1.0), (2, 3, 1.0), (3, 4, 1.0)], vec![false; 5]);
+        let path = Network::from_links(names(5), &[(0, 1), (1, 2), (2, 3), (3, 4)], vec![false; 5]);
         let seen = observed(&path, &[0, 4], false);
         assert_eq!(islands(&path, &seen), vec![vec![0, 1], vec![3, 4]]);
     }

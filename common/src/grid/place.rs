@@ -280,7 +280,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..200 {
             let size = rng.random_range(2..=12);
-            let links: Vec<(usize, usize, f64)> = (1..size).map(|b| (rng.random_range(0..b), b, 1.0)).collect();
+            let links: Vec<(usize, usize)> = (1..size).map(|b| (rng.random_range(0..b), b)).collect();
             let n = Network::from_links(names(size), &links, vec![false; size]);
             let tree = tree_minimum(&n).unwrap();
             assert!(is_observable(&n, &tree, false));
@@ -303,12 +303,11 @@ mod tests {
     fn the_zero_injection_rule_observes_the_last_unseen_bus_of_a_group() {
         // Path 0 - 1 - 2 with bus 1 zero-injection: a PMU at 0 sees 0 and 1;
         // at bus 1 only 2 is unseen, so KCL gives it.
-        let n = Network::from_links(names(3), &[(0, 1, 1.0), (1, 2, 1.0)], vec![false, true, false]);
+        let n = Network::from_links(names(3), &[(0, 1), (1, 2)], vec![false, true, false]);
         assert!(!is_observable(&n, &[0], false));
         assert!(is_observable(&n, &[0], true));
         // A zero-injection hub with two unseen leaves: the rule must not fire.
-        let star =
-            Network::from_links(names(4), &[(0, 1, 1.0), (1, 2, 1.0), (1, 3, 1.0)], vec![false, true, false, false]);
+        let star = Network::from_links(names(4), &[(0, 1), (1, 2), (1, 3)], vec![false, true, false, false]);
         assert_eq!(crate::grid::observe::observed(&star, &[0], true), vec![true, true, false, false]);
     }
 }
