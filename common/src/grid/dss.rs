@@ -241,25 +241,54 @@ fn split_target(target: &str, at: &Span) -> Result<(String, String)> {
     }
 }
 
-fn strip_comment(line: &str) -> &str {
-    let mut depth = 0i32;
-    let mut quote: Option<char> = None;
-    let bytes: Vec<char> = line.chars().collect();
-    let mut offset = 0;
-    for (i, &c) in bytes.iter().enumerate() {
-        match quote {
-            Some(q) if c == q => quote = None,
-            Some(_) => {}
+/// Brackets and quotes seen so far while scanning a line.
+#[derive(Debug, Default)]
+struct Nesting {
+    depth: i32,
+    quote: Option<char>,
+}
+
+impl Nesting {
+    /// Takes one character; true when it stands at the top level (outside
+    /// quotes and brackets) and is not itself a quote or bracket.
+    fn top_level(&mut self, c: char) -> bool {
+        match self.quote {
+            Some(q) => {
+                if c == q {
+                    self.quote = None;
+                }
+                false
+            }
             None => match c {
-                '"' | '\'' => quote = Some(c),
-                '[' | '(' | '{' => depth += 1,
-                ']' | ')' | '}' => depth -= 1,
-                '!' if depth <= 0 => return &line[..offset],
-                '/' if depth <= 0 && bytes.get(i + 1) == Some(&'/') => return &line[..offset],
-                _ => {}
+                '"' | '\'' => {
+                    self.quote = Some(c);
+                    false
+                }
+                '[' | '(' | '{' => {
+                    self.depth += 1;
+                    false
+                }
+                ']' | ')' | '}' => {
+                    self.depth -= 1;
+                    false
+                }
+                _ => self.depth <= 0,
             },
         }
-        offset += c.len_utf8();
+    }
+
+    fn open(&self) -> bool {
+        self.quote.is_some() || self.depth > 0
+    }
+}
+
+fn strip_comment(line: &str) -> &str {
+    let mut nesting = Nesting::default();
+    let mut chars = line.char_indices().peekable();
+    while let Some((i, c)) = chars.next() {
+        if nesting.top_level(c) && (c == '!' || (c == '/' && chars.peek().is_some_and(|&(_, n)| n == '/'))) {
+            return &line[..i];
+        }
     }
     line
 }
@@ -328,27 +357,18 @@ fn tokenize(line: &str, at: &Span) -> Result<Vec<Token>> {
 
 /// One word from `start`: up to a blank or comma outside brackets/quotes.
 fn word(chars: &[char], start: usize, at: &Span) -> Result<(String, usize)> {
-    let mut i = start;
-    let mut depth = 0i32;
-    let mut quote: Option<char> = None;
+    let mut nesting = Nesting::default();
     let mut s = String::new();
+    let mut i = start;
     while i < chars.len() {
         let c = chars[i];
-        match quote {
-            Some(q) if c == q => quote = None,
-            Some(_) => {}
-            None => match c {
-                '"' | '\'' => quote = Some(c),
-                '[' | '(' | '{' => depth += 1,
-                ']' | ')' | '}' => depth -= 1,
-                c if depth <= 0 && (c.is_whitespace() || c == ',') => break,
-                _ => {}
-            },
+        if nesting.top_level(c) && (c.is_whitespace() || c == ',') {
+            break;
         }
         s.push(c);
         i += 1;
     }
-    if quote.is_some() || depth > 0 {
+    if nesting.open() {
         return Err(parse_err(at, format!("unclosed bracket or quote in `{s}`")));
     }
     Ok((s, i))
