@@ -135,10 +135,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let resolve = std::time::Instant::now();
             f.solve()?;
             let again = resolve.elapsed();
-            let pick = |better: fn(f64, f64) -> bool| {
-                (0..sol.vm_pu.len()).reduce(|a, b| if better(sol.vm_pu[b], sol.vm_pu[a]) { b } else { a }).unwrap_or(0)
-            };
-            let (lo, hi) = (pick(|a, b| a < b), pick(|a, b| a > b));
+            let (lo, hi) = extremes(&sol.vm_pu);
             println!("converged: yes");
             println!("iterations: {}", sol.iterations);
             println!("control iterations: {}", sol.control_iterations);
@@ -154,11 +151,8 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                 again.as_secs_f64() * 1e3
             );
             if let Some(path) = voltages {
-                let mut out = String::from("node,vmag_pu,vang_deg\n");
-                for n in 0..f.nodes.len() {
-                    out += &format!("{},{:.12},{:.9}\n", f.node_name(n), sol.vm_pu[n], sol.v[n].arg().to_degrees());
-                }
-                std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
+                let rows = (0..f.nodes.len()).map(|n| (f.node_name(n), sol.vm_pu[n], sol.v[n].arg().to_degrees()));
+                write_voltages(&path, rows)?;
             }
         }
         GridCommand::Pf { case, voltages, load_mult } => {
@@ -177,10 +171,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                     bail!("{}: {e}", case.case.display());
                 }
             };
-            let extreme = |better: fn(f64, f64) -> bool| {
-                (0..sol.vm.len()).reduce(|a, b| if better(sol.vm[b], sol.vm[a]) { b } else { a }).unwrap_or(0)
-            };
-            let (lo, hi) = (extreme(|a, b| a < b), extreme(|a, b| a > b));
+            let (lo, hi) = extremes(&sol.vm);
             println!("converged: yes");
             println!("iterations: {}", sol.iterations);
             println!("largest mismatch: {:.2e} pu", sol.mismatch);
@@ -188,11 +179,8 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             println!("max voltage: {:.6} pu at bus {}", sol.vm[hi], c.buses[hi].id);
             println!("time: {:.3} ms (admittance matrix and solve)", took.as_secs_f64() * 1e3);
             if let Some(path) = voltages {
-                let mut out = String::from("node,vmag_pu,vang_deg\n");
-                for (i, b) in c.buses.iter().enumerate() {
-                    out += &format!("{}.1,{:.12},{:.12}\n", b.id, sol.vm[i], sol.va[i]);
-                }
-                std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
+                let rows = c.buses.iter().enumerate().map(|(i, b)| (format!("{}.1", b.id), sol.vm[i], sol.va[i]));
+                write_voltages(&path, rows)?;
             }
         }
         GridCommand::Place { case, zero_injection } => {
@@ -235,6 +223,21 @@ pub fn run(cmd: GridCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Indices of the smallest and the largest value.
+fn extremes(v: &[f64]) -> (usize, usize) {
+    let pick = |better: fn(f64, f64) -> bool| (0..v.len()).reduce(|a, b| if better(v[b], v[a]) { b } else { a });
+    (pick(|a, b| a < b).unwrap_or(0), pick(|a, b| a > b).unwrap_or(0))
+}
+
+/// `node,vmag_pu,vang_deg`, one row per node.
+fn write_voltages(path: &std::path::Path, rows: impl Iterator<Item = (String, f64, f64)>) -> Result<()> {
+    let mut out = String::from("node,vmag_pu,vang_deg\n");
+    for (node, vm, va) in rows {
+        out += &format!("{node},{vm:.12},{va:.12}\n");
+    }
+    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Bus numbers from a placement file, with the line of anything that is not one.
