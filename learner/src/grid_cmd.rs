@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use imsm_common::grid::dss::{Prop, Script, Span};
 use imsm_common::grid::feeder::Feeder;
 use imsm_common::grid::matpower::Case;
 use imsm_common::grid::ybus::Ybus;
@@ -27,6 +28,10 @@ pub enum GridCommand {
         /// Scale every load (OpenDSS's `Set LoadMult`); feeders only.
         #[arg(long, value_name = "M")]
         load_mult: Option<f64>,
+        /// Print every control action (tap and capacitor changes) in order,
+        /// as OpenDSS's event log; feeders only.
+        #[arg(long)]
+        events: bool,
     },
     /// The minimum number of PMUs for full observability, where, and the
     /// proof of minimality (integer program at zero gap, or the tree algorithm).
@@ -59,6 +64,10 @@ pub struct CaseArg {
     /// A MATPOWER case (`.m`, format version 2) or an OpenDSS master script
     /// (`.dss`).
     case: PathBuf,
+    /// An OpenDSS `Set` option applied after the script, e.g. `--set
+    /// controlmode=off` or `--set maxcontroliter=50`; repeatable, feeders only.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 fn is_dss(a: &CaseArg) -> bool {
@@ -66,7 +75,13 @@ fn is_dss(a: &CaseArg) -> bool {
 }
 
 fn feeder(a: &CaseArg) -> Result<Feeder> {
-    Ok(Feeder::load(&a.case)?)
+    let mut script = Script::load(&a.case)?;
+    for s in &a.set {
+        let Some((key, value)) = s.split_once('=') else { bail!("--set {s}: expected KEY=VALUE") };
+        let at = Span { file: "--set".into(), line: 0 };
+        script.options.push(Prop { key: key.trim().to_ascii_lowercase(), value: value.trim().to_string(), at });
+    }
+    Ok(Feeder::from_script(&script)?)
 }
 
 /// The case's topology; for a feeder, a `Case` is not available.
@@ -75,6 +90,9 @@ fn network(a: &CaseArg) -> Result<Network> {
 }
 
 fn load(a: &CaseArg) -> Result<(Case, Network)> {
+    if !a.set.is_empty() {
+        bail!("--set applies to OpenDSS feeders, not to {}", a.case.display());
+    }
     if is_dss(a) {
         bail!("{}: this command reads MATPOWER cases only so far", a.case.display());
     }
@@ -116,7 +134,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
         }
-        GridCommand::Pf { case, voltages, load_mult } if is_dss(&case) => {
+        GridCommand::Pf { case, voltages, load_mult, events } if is_dss(&case) => {
             let start = std::time::Instant::now();
             let mut f = feeder(&case)?;
             if let Some(m) = load_mult {
@@ -142,8 +160,15 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             let taps: Vec<String> =
                 f.regulators.iter().zip(&sol.taps).map(|(r, t)| format!("{}={t}", r.name)).collect();
             println!("regulator taps: {}", taps.join(" "));
+            if events {
+                for e in &sol.events {
+                    println!("control iteration {}: {}", e.iteration, e.action);
+                }
+            }
             println!("min voltage: {:.6} pu at node {}", sol.vm_pu[lo], f.node_name(lo));
             println!("max voltage: {:.6} pu at node {}", sol.vm_pu[hi], f.node_name(hi));
+            let s = f.source_power(&sol.v) / 1e3;
+            println!("source power: {:.1} kW, {:.1} kvar", s.re, s.im);
             println!(
                 "time: {:.3} ms parse, {:.3} ms solve with controls, {:.3} ms re-solve (controls settled)",
                 parsed.as_secs_f64() * 1e3,
@@ -155,7 +180,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                 write_voltages(&path, rows)?;
             }
         }
-        GridCommand::Pf { case, voltages, load_mult } => {
+        GridCommand::Pf { case, voltages, load_mult, .. } => {
             if load_mult.is_some() {
                 bail!("--load-mult applies to OpenDSS feeders; scale a MATPOWER case's Pd/Qd instead");
             }

@@ -9,8 +9,10 @@
 //! - `Redirect`/`Compile` with paths relative to the current file (a
 //!   missing target is an error at the line that names it);
 //! - `Set k=v` (also `Set VoltageBases=[…]`), `Clear`;
-//! - values in `[…]`, `(…)`, `{…}`, `"…"` or `'…'`; `(…)` holding reverse
-//!   Polish arithmetic, as OpenDSS allows, is evaluated.
+//! - values in `[…]`, `(…)`, `{…}`, `"…"` or `'…'`; a group holding reverse
+//!   Polish arithmetic, as OpenDSS allows, is evaluated;
+//! - positional values (`R1=1 1 1 1` sets r1, x1, r0 and x0) and abbreviated
+//!   property names, in OpenDSS's property order for each class.
 //!
 //! Commands that do not change the network (`Solve`, `CalcVoltageBases`,
 //! `BusCoords`, `Show`, `Plot`, …) are accepted and noted once each.
@@ -153,8 +155,7 @@ impl Script {
                         _ => return Err(parse_err(&at, format!("`{verb}` needs class.name"))),
                     };
                     let (class, name) = split_target(&target, &at)?;
-                    let k = match (verb.as_str(), self.objects.iter().position(|o| o.class == class && o.name == name))
-                    {
+                    let k = match (verb.as_str(), state.index.get(&(class.clone(), name.clone())).copied()) {
                         ("edit", None) => return Err(parse_err(&at, format!("`Edit {class}.{name}`: no such object"))),
                         (_, Some(k)) => {
                             // OpenDSS redefines an existing object with `New`; keep the old properties
@@ -166,6 +167,7 @@ impl Script {
                             k
                         }
                         ("new", None) => {
+                            state.index.insert((class.clone(), name.clone()), self.objects.len());
                             self.objects.push(Object { class, name, props: Vec::new(), at: at.clone() });
                             self.objects.len() - 1
                         }
@@ -193,17 +195,19 @@ impl Script {
                 "clear" | "clearall" => {
                     *self = Script::default();
                     state.last = None;
+                    state.index.clear();
                 }
                 _ if verb.contains('.') && head.key.is_some() => {
                     // `Class.name.property=value`
                     let key = head.key.clone().unwrap_or_default();
                     let Some((target, prop)) = key.rsplit_once('.') else { unreachable!() };
                     let (class, name) = split_target(target, &at)?;
-                    let Some(k) = self.objects.iter().position(|o| o.class == class && o.name == name) else {
+                    let Some(&k) = state.index.get(&(class, name)) else {
                         return Err(parse_err(&at, format!("`{target}`: no such object")));
                     };
+                    let order = property_order(&self.objects[k].class);
                     self.objects[k].props.push(Prop {
-                        key: prop.to_string(),
+                        key: canonical(order, prop),
                         value: head.text.clone(),
                         at: at.clone(),
                     });
@@ -224,6 +228,8 @@ impl Script {
 #[derive(Debug, Default)]
 struct State {
     last: Option<usize>,
+    /// (class, name) → position in `objects`: a feeder has tens of thousands.
+    index: BTreeMap<(String, String), usize>,
     depth: usize,
     noted: BTreeSet<String>,
 }
@@ -379,7 +385,7 @@ fn unwrap_group(text: &str) -> String {
     for (open, close) in [('[', ']'), ('(', ')'), ('{', '}'), ('"', '"'), ('\'', '\'')] {
         if t.len() >= 2 && t.starts_with(open) && t.ends_with(close) {
             let inner = &t[1..t.len() - 1];
-            if open == '('
+            if matches!(open, '(' | '[' | '{')
                 && let Some(v) = rpn(inner)
             {
                 return v.to_string();
@@ -390,39 +396,571 @@ fn unwrap_group(text: &str) -> String {
     t.to_string()
 }
 
-/// OpenDSS's inline reverse Polish arithmetic, e.g. `(0.00625 7 * 1 +)`.
-/// `None` when the text is not such an expression (a plain list stays a list).
+/// OpenDSS's inline reverse Polish arithmetic, e.g. `(0.00625 7 * 1 +)` or
+/// `(115 12.47 / sqr)`: `+ - * / ^`, `sqr sqrt inv exp ln log10`, `pi`,
+/// `swap`, and `sin cos tan asin acos atan atan2` in degrees, as OpenDSS's
+/// calculator has them. `None` when the text is not such an expression (a
+/// plain list stays a list).
 fn rpn(text: &str) -> Option<f64> {
-    let words: Vec<&str> = text.split(|c: char| c.is_whitespace() || c == ',').filter(|w| !w.is_empty()).collect();
-    if !words.iter().any(|w| matches!(*w, "+" | "-" | "*" | "/")) {
+    const BINARY: [&str; 6] = ["+", "-", "*", "/", "^", "atan2"];
+    const UNARY: [&str; 12] = ["sqr", "sqrt", "inv", "exp", "ln", "log10", "sin", "cos", "tan", "asin", "acos", "atan"];
+    let words: Vec<String> = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|w| !w.is_empty())
+        .map(str::to_ascii_lowercase)
+        .collect();
+    let is_op = |w: &str| BINARY.contains(&w) || UNARY.contains(&w) || w == "pi" || w == "swap";
+    if !words.iter().any(|w| is_op(w) && w != "pi") {
         return None;
     }
     let mut stack: Vec<f64> = Vec::new();
-    for w in words {
-        let v = match w {
-            "+" | "-" | "*" | "/" => {
-                let (b, a) = (stack.pop()?, stack.pop()?);
-                match w {
-                    "+" => a + b,
-                    "-" => a - b,
-                    "*" => a * b,
-                    _ => a / b,
+    for w in &words {
+        let w = w.as_str();
+        let v = if BINARY.contains(&w) || w == "swap" {
+            let (b, a) = (stack.pop()?, stack.pop()?);
+            match w {
+                "+" => a + b,
+                "-" => a - b,
+                "*" => a * b,
+                "/" => a / b,
+                "^" => a.powf(b),
+                "atan2" => a.atan2(b).to_degrees(),
+                _ => {
+                    stack.push(b);
+                    a
                 }
             }
-            _ => w.parse().ok()?,
+        } else if UNARY.contains(&w) {
+            let a = stack.pop()?;
+            match w {
+                "sqr" => a * a,
+                "sqrt" => a.sqrt(),
+                "inv" => 1.0 / a,
+                "exp" => a.exp(),
+                "ln" => a.ln(),
+                "log10" => a.log10(),
+                "sin" => a.to_radians().sin(),
+                "cos" => a.to_radians().cos(),
+                "tan" => a.to_radians().tan(),
+                "asin" => a.asin().to_degrees(),
+                "acos" => a.acos().to_degrees(),
+                _ => a.atan().to_degrees(),
+            }
+        } else if w == "pi" {
+            std::f64::consts::PI
+        } else {
+            w.parse().ok()?
         };
         stack.push(v);
     }
-    (stack.len() == 1).then(|| stack[0])
+    (stack.len() == 1 && stack[0].is_finite()).then(|| stack[0])
 }
 
-/// Appends a line's tokens to an object. A bare token is positional
-/// (OpenDSS fills properties in order); no element this project models
-/// relies on that, so they are kept under the key `#<position>`.
+/// Appends a line's tokens to an object. Keys are completed from
+/// abbreviations, and a bare token is positional: it sets the property after
+/// the last one named on this line (the first, at the start), in OpenDSS's
+/// order for the class. Classes without a known order keep bare tokens under
+/// `#<position>`.
 fn push_props(obj: &mut Object, tokens: &[Token], at: &Span) {
+    let order = property_order(&obj.class);
+    let mut next = 0;
     for (k, t) in tokens.iter().enumerate() {
-        let key = t.key.clone().unwrap_or_else(|| format!("#{k}"));
+        let key = match &t.key {
+            Some(key) => canonical(order, key),
+            None => order.get(next).map_or_else(|| format!("#{k}"), |s| (*s).to_string()),
+        };
+        next = order.iter().position(|p| *p == key).map_or(next + 1, |i| i + 1);
         obj.props.push(Prop { key, value: t.text.clone(), at: at.clone() });
+    }
+}
+
+/// A property's full name: itself when exact, else the first property in
+/// the class's order that it abbreviates (as OpenDSS allows), else itself.
+fn canonical(order: &[&str], key: &str) -> String {
+    if order.contains(&key) {
+        return key.to_string();
+    }
+    order.iter().find(|p| p.starts_with(key)).map_or_else(|| key.to_string(), |p| (*p).to_string())
+}
+
+/// The leading properties of each class in OpenDSS's own order (as
+/// `AllPropertyNames` lists them), which positional values and abbreviations
+/// follow.
+fn property_order(class: &str) -> &'static [&'static str] {
+    match class {
+        "line" => &[
+            "bus1",
+            "bus2",
+            "linecode",
+            "length",
+            "phases",
+            "r1",
+            "x1",
+            "r0",
+            "x0",
+            "c1",
+            "c0",
+            "rmatrix",
+            "xmatrix",
+            "cmatrix",
+            "switch",
+            "rg",
+            "xg",
+            "rho",
+            "geometry",
+            "units",
+            "spacing",
+            "wires",
+            "earthmodel",
+            "cncables",
+            "tscables",
+            "b1",
+            "b0",
+            "seasons",
+            "ratings",
+            "linetype",
+            "normamps",
+            "emergamps",
+            "faultrate",
+            "pctperm",
+            "repair",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "linecode" => &[
+            "nphases",
+            "r1",
+            "x1",
+            "r0",
+            "x0",
+            "c1",
+            "c0",
+            "units",
+            "rmatrix",
+            "xmatrix",
+            "cmatrix",
+            "basefreq",
+            "normamps",
+            "emergamps",
+            "faultrate",
+            "pctperm",
+            "repair",
+            "kron",
+            "rg",
+            "xg",
+            "rho",
+            "neutral",
+            "b1",
+            "b0",
+            "seasons",
+            "ratings",
+            "linetype",
+            "like",
+        ],
+        "transformer" => &[
+            "phases",
+            "windings",
+            "wdg",
+            "bus",
+            "conn",
+            "kv",
+            "kva",
+            "tap",
+            "%r",
+            "rneut",
+            "xneut",
+            "buses",
+            "conns",
+            "kvs",
+            "kvas",
+            "taps",
+            "xhl",
+            "xht",
+            "xlt",
+            "xscarray",
+            "thermal",
+            "n",
+            "m",
+            "flrise",
+            "hsrise",
+            "%loadloss",
+            "%noloadloss",
+            "normhkva",
+            "emerghkva",
+            "sub",
+            "maxtap",
+            "mintap",
+            "numtaps",
+            "subname",
+            "%imag",
+            "ppm_antifloat",
+            "%rs",
+            "bank",
+            "xfmrcode",
+            "xrconst",
+            "x12",
+            "x13",
+            "x23",
+            "leadlag",
+            "enabled",
+            "like",
+        ],
+        "xfmrcode" => &[
+            "phases",
+            "windings",
+            "wdg",
+            "conn",
+            "kv",
+            "kva",
+            "tap",
+            "%r",
+            "rneut",
+            "xneut",
+            "conns",
+            "kvs",
+            "kvas",
+            "taps",
+            "xhl",
+            "xht",
+            "xlt",
+            "xscarray",
+            "thermal",
+            "n",
+            "m",
+            "flrise",
+            "hsrise",
+            "%loadloss",
+            "%noloadloss",
+            "normhkva",
+            "emerghkva",
+            "maxtap",
+            "mintap",
+            "numtaps",
+            "%imag",
+            "ppm_antifloat",
+            "%rs",
+            "x12",
+            "x13",
+            "x23",
+            "like",
+        ],
+        "load" => &[
+            "phases",
+            "bus1",
+            "kv",
+            "kw",
+            "pf",
+            "model",
+            "yearly",
+            "daily",
+            "duty",
+            "growth",
+            "conn",
+            "kvar",
+            "rneut",
+            "xneut",
+            "status",
+            "class",
+            "vminpu",
+            "vmaxpu",
+            "vminnorm",
+            "vminemerg",
+            "xfkva",
+            "allocationfactor",
+            "kva",
+            "%mean",
+            "%stddev",
+            "cvrwatts",
+            "cvrvars",
+            "kwh",
+            "kwhdays",
+            "cfactor",
+            "cvrcurve",
+            "numcust",
+            "zipv",
+            "%seriesrl",
+            "relweight",
+            "vlowpu",
+            "enabled",
+            "like",
+        ],
+        "capacitor" => &[
+            "bus1",
+            "bus2",
+            "phases",
+            "kvar",
+            "kv",
+            "conn",
+            "cmatrix",
+            "cuf",
+            "r",
+            "xl",
+            "harm",
+            "numsteps",
+            "states",
+            "normamps",
+            "emergamps",
+            "faultrate",
+            "pctperm",
+            "repair",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "reactor" => &[
+            "bus1",
+            "bus2",
+            "phases",
+            "kvar",
+            "kv",
+            "conn",
+            "rmatrix",
+            "xmatrix",
+            "parallel",
+            "r",
+            "x",
+            "rp",
+            "z1",
+            "z2",
+            "z0",
+            "z",
+            "rcurve",
+            "lcurve",
+            "lmh",
+            "normamps",
+            "emergamps",
+            "faultrate",
+            "pctperm",
+            "repair",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "vsource" | "circuit" => &[
+            "bus1",
+            "basekv",
+            "pu",
+            "angle",
+            "frequency",
+            "phases",
+            "mvasc3",
+            "mvasc1",
+            "x1r1",
+            "x0r0",
+            "isc3",
+            "isc1",
+            "r1",
+            "x1",
+            "r0",
+            "x0",
+            "scantype",
+            "sequence",
+            "bus2",
+            "z1",
+            "z0",
+            "z2",
+            "puz1",
+            "puz0",
+            "puz2",
+            "basemva",
+            "yearly",
+            "daily",
+            "duty",
+            "model",
+            "puzideal",
+            "spectrum",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "regcontrol" => &[
+            "transformer",
+            "winding",
+            "vreg",
+            "band",
+            "ptratio",
+            "ctprim",
+            "r",
+            "x",
+            "bus",
+            "delay",
+            "reversible",
+            "revvreg",
+            "revband",
+            "revr",
+            "revx",
+            "tapdelay",
+            "debugtrace",
+            "maxtapchange",
+            "inversetime",
+            "tapwinding",
+            "vlimit",
+            "ptphase",
+            "revthreshold",
+            "revdelay",
+            "revneutral",
+            "eventlog",
+            "remoteptratio",
+            "tapnum",
+            "reset",
+            "ldc_z",
+            "rev_z",
+            "cogen",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "capcontrol" => &[
+            "element",
+            "terminal",
+            "capacitor",
+            "type",
+            "ptratio",
+            "ctratio",
+            "onsetting",
+            "offsetting",
+            "delay",
+            "voltoverride",
+            "vmax",
+            "vmin",
+            "delayoff",
+            "deadtime",
+            "ctphase",
+            "ptphase",
+            "vbus",
+            "eventlog",
+            "usermodel",
+            "userdata",
+            "pctminkvar",
+            "reset",
+            "controlsignal",
+            "basefreq",
+            "enabled",
+            "like",
+        ],
+        "loadshape" => &[
+            "npts",
+            "interval",
+            "mult",
+            "hour",
+            "mean",
+            "stddev",
+            "csvfile",
+            "sngfile",
+            "dblfile",
+            "action",
+            "qmult",
+            "useactual",
+            "pmax",
+            "qmax",
+            "sinterval",
+            "minterval",
+            "pbase",
+            "qbase",
+            "pmult",
+            "pqcsvfile",
+            "memorymapping",
+            "interpolation",
+            "like",
+        ],
+        "generator" => &[
+            "phases",
+            "bus1",
+            "kv",
+            "kw",
+            "pf",
+            "kvar",
+            "model",
+            "vminpu",
+            "vmaxpu",
+            "yearly",
+            "daily",
+            "duty",
+            "dispmode",
+            "dispvalue",
+            "conn",
+            "status",
+            "class",
+            "vpu",
+            "maxkvar",
+            "minkvar",
+            "pvfactor",
+            "forceon",
+            "kva",
+            "mva",
+            "enabled",
+            "like",
+        ],
+        "pvsystem" => &[
+            "phases",
+            "bus1",
+            "kv",
+            "irradiance",
+            "pmpp",
+            "%pmpp",
+            "temperature",
+            "pf",
+            "conn",
+            "kvar",
+            "kva",
+            "%cutin",
+            "%cutout",
+            "effcurve",
+            "p-tcurve",
+            "%r",
+            "%x",
+            "model",
+            "vminpu",
+            "vmaxpu",
+            "balanced",
+            "limitcurrent",
+            "yearly",
+            "daily",
+            "duty",
+            "enabled",
+            "like",
+        ],
+        "wiredata" => &[
+            "rdc",
+            "rac",
+            "runits",
+            "gmrac",
+            "gmrunits",
+            "radius",
+            "radunits",
+            "normamps",
+            "emergamps",
+            "diam",
+            "seasons",
+            "ratings",
+            "capradius",
+            "like",
+        ],
+        "linegeometry" => &[
+            "nconds",
+            "nphases",
+            "cond",
+            "wire",
+            "x",
+            "h",
+            "units",
+            "normamps",
+            "emergamps",
+            "reduce",
+            "spacing",
+            "wires",
+            "cncable",
+            "tscable",
+            "cncables",
+            "tscables",
+            "seasons",
+            "ratings",
+            "linetype",
+            "like",
+        ],
+        "linespacing" => &["nconds", "nphases", "x", "h", "units", "like"],
+        _ => &[],
     }
 }
 
@@ -574,6 +1112,53 @@ mod tests {
         assert!(e.starts_with("t.dss:1:") && e.contains("1x"), "{e}");
         let e = parse("Edit Line.b r1=1\n").unwrap_err().to_string();
         assert!(e.contains("no such object"), "{e}");
+    }
+
+    /// The 8500-node feeder's switches read `R1=1 1 1 1`: r1, then x1, r0
+    /// and x0 by position; `~` starts again at the first property.
+    #[test]
+    fn positional_values_and_abbreviations_follow_the_class_order() {
+        let s = parse(
+            "New Line.sw bus1=a bus2=b switch=y R1=1 2 3 4 Length=0.001\n~ c 5\nNew Load.l Bus1=x Conn=delta vmin=.9\n",
+        )
+        .unwrap();
+        let line = &s.objects[0];
+        let keys: Vec<(&str, &str)> = line.props.iter().map(|p| (p.key.as_str(), p.value.as_str())).collect();
+        assert_eq!(
+            keys,
+            [
+                ("bus1", "a"),
+                ("bus2", "b"),
+                ("switch", "y"),
+                ("r1", "1"),
+                ("x1", "2"),
+                ("r0", "3"),
+                ("x0", "4"),
+                ("length", "0.001"),
+                ("bus1", "c"),
+                ("bus2", "5")
+            ]
+        );
+        let load = &s.objects[1];
+        assert_eq!(load.get("conn").unwrap().value, "delta");
+        assert_eq!(load.get("vminpu").unwrap().value, ".9");
+    }
+
+    /// OpenDSS's calculator, as the 8500-node feeder's source reactor uses it.
+    #[test]
+    fn reverse_polish_values_in_any_bracket() {
+        let s =
+            parse("New Reactor.r x=(1.051 0.88 0.001 3 * - - 115 12.47 / sqr *) normamps={580 1.25 *} r=[2 sqrt]\n")
+                .unwrap();
+        let r = &s.objects[0];
+        let expect = (1.051 - (0.88 - 0.003)) * (115.0f64 / 12.47).powi(2);
+        assert!((number(r.get("x").unwrap()).unwrap() - expect).abs() < 1e-12);
+        assert_eq!(number(r.get("normamps").unwrap()).unwrap(), 725.0);
+        assert!((number(r.get("r").unwrap()).unwrap() - 2f64.sqrt()).abs() < 1e-15);
+        assert_eq!(rpn("30 sin 1 2 swap /"), None, "two values left on the stack");
+        assert!((rpn("30 sin").unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(rpn("1 2 swap /"), Some(2.0));
+        assert_eq!(rpn("1 2 3"), None);
     }
 
     #[test]

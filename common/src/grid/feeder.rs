@@ -25,21 +25,31 @@ use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::solvers::Lu;
 use faer::sparse::{SparseColMat, Triplet};
 
+use super::control::{CapAction, build_capcontrol, build_regulator};
+pub use super::control::{CapControl, Capacitor, Regulator};
 use super::dss::{self, Object, Prop, Script, Span};
+pub use super::transformer::{Transformer, Winding};
 use crate::{Error, Result};
 
 const SQRT3: f64 = 1.732_050_807_568_877_2;
 
-fn czero() -> c64 {
+/// Largest change of any node voltage between iterations, relative to its
+/// magnitude (or 1 V), at which the flow has converged. OpenDSS's default is
+/// 1e-4; tighter than 1e-8 runs into round-off where a winding floats on
+/// nothing but its anti-float admittance (a delta secondary).
+const TOLERANCE: f64 = 1e-8;
+const MAX_ITERATIONS: usize = 100;
+
+pub(super) fn czero() -> c64 {
     c64::new(0.0, 0.0)
 }
 
-fn err(at: &Span, reason: String) -> Error {
+pub(super) fn err(at: &Span, reason: String) -> Error {
     Error::Parse { file: at.file.clone(), line: at.line, reason }
 }
 
 /// A conductor's node: `None` is ground.
-type Node = Option<usize>;
+pub type Node = Option<usize>;
 
 /// An element as the solver sees it: a primitive admittance between nodes.
 #[derive(Clone, Debug)]
@@ -72,6 +82,11 @@ pub struct LoadBranch {
     pub model: LoadModel,
     pub vmin: f64,
     pub vmax: f64,
+    /// Below this (per unit) the load is its rated admittance (`vlowpu`).
+    pub vlow: f64,
+    /// Whether the load multiplier scales it: OpenDSS's `status=variable`
+    /// (the default), not `fixed` or `exempt`.
+    pub scaled: bool,
 }
 
 impl LoadBranch {
@@ -79,87 +94,34 @@ impl LoadBranch {
         self.s.conj() / (self.v_base * self.v_base)
     }
 
-    /// The current drawn from `from` to `to` at branch voltage `v`.
+    /// The current drawn from `from` to `to` at branch voltage `v`, with
+    /// OpenDSS's voltage limits: outside [vmin, vmax] constant power and
+    /// constant current become an impedance that matches at the limit; from
+    /// vmin down to vlow the current magnitude falls linearly to the rated
+    /// admittance's, and below vlow the load is that admittance.
     fn current(&self, v: c64) -> c64 {
         let vm = v.norm() / self.v_base;
         let y = self.y_rated();
+        // The current at the lower limit, per unit of the rated current.
+        let at_vmin = match self.model {
+            LoadModel::ConstantImpedance => return y * v,
+            LoadModel::ConstantPower => 1.0 / self.vmin,
+            LoadModel::ConstantCurrent => 1.0,
+        };
+        if vm <= self.vlow {
+            return y * v;
+        }
+        if vm <= self.vmin {
+            let i = self.vlow + (at_vmin - self.vlow) * (vm - self.vlow) / (self.vmin - self.vlow);
+            return y * (i / vm) * v;
+        }
         match self.model {
-            LoadModel::ConstantImpedance => y * v,
-            // OpenDSS turns constant power into constant impedance outside [vmin, vmax].
-            LoadModel::ConstantPower if vm < self.vmin => y / (self.vmin * self.vmin) * v,
             LoadModel::ConstantPower if vm > self.vmax => y / (self.vmax * self.vmax) * v,
+            LoadModel::ConstantCurrent if vm > self.vmax => y / self.vmax * v,
             LoadModel::ConstantPower => (self.s / v).conj(),
-            LoadModel::ConstantCurrent if vm < self.vmin => y / self.vmin * v,
-            LoadModel::ConstantCurrent => (self.s / v).conj() * vm,
+            _ => (self.s / v).conj() * vm,
         }
     }
-}
-
-/// A two-winding transformer, kept so its admittance can be rebuilt when a tap moves.
-#[derive(Clone, Debug)]
-pub struct Transformer {
-    pub name: String,
-    pub phases: usize,
-    pub windings: Vec<Winding>,
-    /// Leakage reactance, percent on winding 1's rating.
-    pub xhl: f64,
-    pub ppm: f64,
-    pub element: usize,
-}
-
-#[derive(Clone, Debug)]
-pub struct Winding {
-    pub bus: usize,
-    /// Phase nodes, then the neutral (wye) — one per conductor.
-    pub nodes: Vec<Node>,
-    pub delta: bool,
-    pub kv: f64,
-    pub kva: f64,
-    pub r_percent: f64,
-    pub tap: f64,
-    pub min_tap: f64,
-    pub max_tap: f64,
-    pub taps: u32,
-}
-
-impl Winding {
-    /// Voltage across one coil at rated tap, volts.
-    fn coil_volts(&self, phases: usize) -> f64 {
-        if phases == 1 || self.delta { self.kv * 1e3 } else { self.kv * 1e3 / SQRT3 }
-    }
-
-    /// The coil of phase `p`: (positive node, negative node).
-    fn coil(&self, p: usize, phases: usize) -> (Node, Node) {
-        if self.delta {
-            (self.nodes[p], self.nodes[(p + 1) % phases])
-        } else {
-            (self.nodes[p], self.nodes.get(phases).copied().flatten())
-        }
-    }
-
-    pub fn tap_increment(&self) -> f64 {
-        (self.max_tap - self.min_tap) / f64::from(self.taps)
-    }
-}
-
-/// A `RegControl` (OpenDSS's static-mode algorithm, without reverse power
-/// or a remote bus).
-#[derive(Clone, Debug)]
-pub struct Regulator {
-    pub name: String,
-    pub transformer: usize,
-    /// Monitored (and tapped) winding, 0-based.
-    pub winding: usize,
-    pub vreg: f64,
-    pub band: f64,
-    pub pt_ratio: f64,
-    pub ct_primary: f64,
-    pub r: f64,
-    pub x: f64,
-    pub delay: f64,
-    pub max_tap_change: u32,
-    /// Phase monitored, 0-based.
-    pub pt_phase: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -181,6 +143,8 @@ pub struct Feeder {
     pub loads: Vec<LoadBranch>,
     pub transformers: Vec<Transformer>,
     pub regulators: Vec<Regulator>,
+    pub capacitors: Vec<Capacitor>,
+    pub capcontrols: Vec<CapControl>,
     pub source: Source,
     /// `Set VoltageBases`, kV line to line.
     pub voltage_bases: Vec<f64>,
@@ -188,6 +152,8 @@ pub struct Feeder {
     /// What was read and not modelled, with file:line, once per kind.
     pub notes: Vec<String>,
     pub max_control_iterations: usize,
+    /// `Set ControlMode=Off`: solve at the present taps and capacitor states.
+    pub controls_off: bool,
     /// LU factors of Y without and with the loads' admittances, kept until a tap moves.
     factors: [Option<Lu<usize, c64>>; 2],
     /// The last solution, where the next solve starts (as OpenDSS's does).
@@ -196,6 +162,9 @@ pub struct Feeder {
     bus_kv: Option<Vec<f64>>,
     /// Scales every load's power, as OpenDSS's `Set LoadMult`.
     load_multiplier: f64,
+    /// Capacitor controls that have opened their bank: a reclose waits
+    /// for the dead time (static mode's clock stands still).
+    cap_opened: Vec<bool>,
 }
 
 /// A converged power flow.
@@ -209,9 +178,18 @@ pub struct FlowSolution {
     pub control_iterations: usize,
     /// Tap position of each regulator, in steps from neutral.
     pub taps: Vec<i32>,
+    /// Every control action, in order (OpenDSS's event log).
+    pub events: Vec<ControlEvent>,
 }
 
-struct Builder {
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControlEvent {
+    pub iteration: usize,
+    /// `regcontrol.x: 3 taps to 1.01875`, `capcontrol.y: capacitor.z off`.
+    pub action: String,
+}
+
+pub(super) struct Builder {
     buses: Vec<String>,
     bus_index: BTreeMap<String, usize>,
     nodes: Vec<(usize, u8)>,
@@ -245,7 +223,7 @@ impl Builder {
 
     /// `name.1.2.3`: the bus and its conductors' nodes; with no nodes given,
     /// phases 1..=n and then zeros (ground) for any extra conductors.
-    fn terminal(&mut self, spec: &Prop, conductors: usize, phases: usize) -> Result<(usize, Vec<Node>)> {
+    pub(super) fn terminal(&mut self, spec: &Prop, conductors: usize, phases: usize) -> Result<(usize, Vec<Node>)> {
         let mut parts = spec.value.split('.');
         let name = parts.next().unwrap_or_default();
         if name.is_empty() {
@@ -284,14 +262,19 @@ fn yes(p: &Prop) -> bool {
     matches!(p.value.to_ascii_lowercase().chars().next(), Some('y' | 't'))
 }
 
+/// Inverse of a small dense complex matrix, naming the element when it is singular.
+fn invert_or(n: usize, m: &[c64], at: &Span, what: &str) -> Result<Vec<c64>> {
+    invert(n, m).ok_or_else(|| err(at, format!("{what}: singular impedance matrix")))
+}
+
 /// Inverse of a small dense complex matrix (Gauss–Jordan, partial pivoting).
-fn invert(n: usize, m: &[c64], at: &Span, what: &str) -> Result<Vec<c64>> {
+pub(super) fn invert(n: usize, m: &[c64]) -> Option<Vec<c64>> {
     let mut a = m.to_vec();
     let mut inv: Vec<c64> = (0..n * n).map(|k| if k / n == k % n { c64::new(1.0, 0.0) } else { czero() }).collect();
     for col in 0..n {
         let piv = (col..n).max_by(|&i, &j| a[i * n + col].norm().total_cmp(&a[j * n + col].norm())).unwrap_or(col);
         if a[piv * n + col].norm() < 1e-300 {
-            return Err(err(at, format!("{what}: singular impedance matrix")));
+            return None;
         }
         for k in 0..n {
             a.swap(col * n + k, piv * n + k);
@@ -313,7 +296,7 @@ fn invert(n: usize, m: &[c64], at: &Span, what: &str) -> Result<Vec<c64>> {
             }
         }
     }
-    Ok(inv)
+    Some(inv)
 }
 
 /// Metres per length unit.
@@ -418,8 +401,11 @@ impl Feeder {
         for o in objects.iter().filter(|o| o.class == "linecode") {
             codes.insert(o.name.clone(), per_length(o, 3, None)?);
         }
+        let xfmr_codes: BTreeMap<String, Object> =
+            objects.iter().filter(|o| o.class == "xfmrcode").map(|o| (o.name.clone(), o.clone())).collect();
         let (mut elements, mut loads, mut transformers, mut regulators) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut capacitors, mut capcontrols) = (Vec::new(), Vec::new());
         let mut source = None;
         let mut name = String::from("circuit");
         for o in &objects {
@@ -436,7 +422,7 @@ impl Feeder {
                     }
                     source = Some(build_source(o, &mut b)?);
                 }
-                "linecode" => {}
+                "linecode" | "xfmrcode" => {}
                 "line" => {
                     let code = match o.get("linecode") {
                         Some(p) => Some(
@@ -480,7 +466,7 @@ impl Feeder {
                     let (ba, na) = b.terminal(bus1, phases, phases)?;
                     let (bb, nb) = b.terminal(bus2, phases, phases)?;
                     let z: Vec<c64> = data.z.iter().map(|&z| z * scale).collect();
-                    let ys = invert(phases, &z, &o.at, &format!("line.{}", o.name))?;
+                    let ys = invert_or(phases, &z, &o.at, &format!("line.{}", o.name))?;
                     let n = phases;
                     let mut y = vec![czero(); 4 * n * n];
                     for i in 0..n {
@@ -500,7 +486,7 @@ impl Feeder {
                     });
                 }
                 "transformer" => {
-                    let t = build_transformer(o, &mut b, elements.len())?;
+                    let t = super::transformer::build(o, &mut b, elements.len(), &xfmr_codes)?;
                     elements.push(Element {
                         name: format!("transformer.{}", o.name),
                         nodes: Vec::new(),
@@ -510,8 +496,14 @@ impl Feeder {
                     transformers.push(t);
                 }
                 "load" => loads.extend(build_load(o, &mut b)?),
-                "capacitor" => elements.push(build_capacitor(o, &mut b)?),
+                "capacitor" => {
+                    let (element, cap) = build_capacitor(o, &mut b, elements.len())?;
+                    elements.push(element);
+                    capacitors.push(cap);
+                }
+                "reactor" => elements.push(build_reactor(o, &mut b, omega)?),
                 "regcontrol" => regulators.push(o.clone()),
+                "capcontrol" => capcontrols.push(o.clone()),
                 other => {
                     let text = format!("{}: {other}.{} is not modelled (class `{other}` is skipped)", o.at, o.name);
                     b.note(other, text);
@@ -520,8 +512,21 @@ impl Feeder {
         }
         let source = source.ok_or_else(|| Error::config("circuit", "the script defines no circuit (New Circuit.…)"))?;
         let regulators = regulators.iter().map(|o| build_regulator(o, &transformers)).collect::<Result<Vec<_>>>()?;
+        let capcontrols =
+            capcontrols.iter().map(|o| build_capcontrol(o, &elements, &capacitors)).collect::<Result<Vec<_>>>()?;
         let voltage_bases = script.option("voltagebases").map_or(Ok(Vec::new()), dss::numbers)?;
         let max_control_iterations = script.option("maxcontroliter").map_or(Ok(15.0), dss::number)? as usize;
+        let controls_off = match script.option("controlmode") {
+            None => false,
+            Some(p) => match p.value.to_ascii_lowercase().as_str() {
+                "off" => true,
+                "static" => false,
+                other => {
+                    b.note("controlmode", format!("{}: ControlMode={other} is solved as static", p.at));
+                    false
+                }
+            },
+        };
         let load_multiplier = script.option("loadmult").map_or(Ok(1.0), dss::number)?;
         let mut feeder = Feeder {
             name,
@@ -531,11 +536,15 @@ impl Feeder {
             loads,
             transformers,
             regulators,
+            capacitors,
+            cap_opened: vec![false; capcontrols.len()],
+            capcontrols,
             source,
             voltage_bases,
             frequency,
             notes: b.notes,
             max_control_iterations,
+            controls_off,
             factors: [None, None],
             last: None,
             bus_kv: None,
@@ -544,54 +553,27 @@ impl Feeder {
         for k in 0..feeder.transformers.len() {
             feeder.rebuild_transformer(k);
         }
+        for k in 0..feeder.capacitors.len() {
+            let closed = feeder.capacitors[k].closed;
+            feeder.set_capacitor(k, closed);
+        }
         Ok(feeder)
     }
 
     /// Recomputes transformer `k`'s admittance from its windings and taps.
     fn rebuild_transformer(&mut self, k: usize) {
         let t = &self.transformers[k];
-        let (w1, w2) = (&t.windings[0], &t.windings[1]);
-        let phases = t.phases;
-        let z = c64::new((w1.r_percent + w2.r_percent) / 100.0, t.xhl / 100.0);
-        let s_phase = w1.kva * 1e3 / phases as f64;
-        let n1 = w1.coil_volts(phases) * w1.tap;
-        let n2 = w2.coil_volts(phases) * w2.tap;
-        let y = c64::new(1.0, 0.0) / z * s_phase;
-        let yc = [[y / (n1 * n1), -y / (n1 * n2)], [-y / (n1 * n2), y / (n2 * n2)]];
-        // Conductors: winding 1's, then winding 2's.
-        let nodes: Vec<Node> = w1.nodes.iter().chain(&w2.nodes).copied().collect();
-        let offset = [0, w1.nodes.len()];
-        let local = |w: &Winding, base: usize, p: usize| -> (Option<usize>, Option<usize>) {
-            let (a, bneg) =
-                if w.delta { (p, Some((p + 1) % phases)) } else { (p, (w.nodes.len() > phases).then_some(phases)) };
-            (Some(base + a), bneg.map(|j| base + j))
-        };
-        let m = nodes.len();
-        let mut yp = vec![czero(); m * m];
-        for p in 0..phases {
-            let coils = [local(w1, offset[0], p), local(w2, offset[1], p)];
-            for (i, &(ai, bi)) in coils.iter().enumerate() {
-                for (j, &(aj, bj)) in coils.iter().enumerate() {
-                    for (x, sx) in [(ai, 1.0), (bi, -1.0)] {
-                        for (yv, sy) in [(aj, 1.0), (bj, -1.0)] {
-                            if let (Some(x), Some(yv)) = (x, yv) {
-                                yp[x * m + yv] += yc[i][j] * (sx * sy);
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        // OpenDSS's anti-float: a small admittance from each conductor to ground.
-        for i in 0..m {
-            let d = yp[i * m + i];
-            yp[i * m + i] += d * (t.ppm * 1e-6);
-        }
+        let (nodes, y) = t.admittance();
+        let buses = t.windings.iter().map(|w| w.bus).collect();
+        let element = Element { name: format!("transformer.{}", t.name), nodes, y, buses };
         let e = t.element;
+        self.elements[e] = element;
+        self.invalidate_factors();
+    }
+
+    /// Drops the LU factors after Y changed (a tap moved, a capacitor switched).
+    pub(super) fn invalidate_factors(&mut self) {
         self.factors = [None, None];
-        self.elements[e].nodes = nodes;
-        self.elements[e].y = yp;
-        self.elements[e].buses = vec![w1.bus, w2.bus];
     }
 
     /// Scales every load (one snapshot of a [`super::profile::Profile`]).
@@ -633,16 +615,34 @@ impl Feeder {
         links.len() + 1 == self.buses.len()
     }
 
+    /// Complex power the source delivers into the feeder at node voltages
+    /// `v`, VA (OpenDSS reports its negative as `TotalPower`).
+    pub fn source_power(&self, v: &[c64]) -> c64 {
+        let m = self.source.nodes.len();
+        let volt = |n: Node| n.map_or(czero(), |k| v[k]);
+        (0..m)
+            .map(|a| {
+                let i: c64 =
+                    (0..m).map(|b| self.source.y[a * m + b] * (self.source.e[b] - volt(self.source.nodes[b]))).sum();
+                volt(self.source.nodes[a]) * i.conj()
+            })
+            .sum()
+    }
+
     /// `bus.phase`, as OpenDSS names nodes.
     pub fn node_name(&self, n: usize) -> String {
         let (bus, phase) = self.nodes[n];
         format!("{}.{phase}", self.buses[bus])
     }
 
-    /// Solves with regulator control, as OpenDSS's `Solve` in snapshot mode.
+    /// Solves with regulator and capacitor control, as OpenDSS's `Solve` in
+    /// snapshot mode (see [`super::control`] for the order controls act in).
     pub fn solve(&mut self) -> Result<FlowSolution> {
-        let mut pending: Vec<Option<f64>> = vec![None; self.regulators.len()];
+        // Armed controls: the delay they were armed with, and what they want now.
+        let mut taps: Vec<Option<(f64, f64)>> = vec![None; self.regulators.len()];
+        let mut caps: Vec<Option<(f64, CapAction)>> = vec![None; self.capcontrols.len()];
         let mut total = 0;
+        let mut events = Vec::new();
         if self.bus_kv.is_none() {
             self.bus_kv = Some(self.voltage_base_kv()?);
         }
@@ -651,24 +651,29 @@ impl Feeder {
             let (v, iterations) = self.flow(true, start.as_deref())?;
             self.last = Some(v.clone());
             total += iterations;
-            // Sample: every regulator recomputes its wanted change; armed ones keep their place in the queue.
-            for (k, reg) in self.regulators.iter().enumerate() {
-                let change = self.wanted_change(reg, &v);
-                pending[k] = match (pending[k], change) {
-                    (_, None) => None,
-                    (_, Some(c)) => Some(c),
-                };
+            if !self.controls_off {
+                for (k, reg) in self.regulators.iter().enumerate() {
+                    taps[k] = self.wanted_change(reg, &v).map(|c| (taps[k].map_or(reg.delay, |(d, _)| d), c));
+                }
+                for (k, cc) in self.capcontrols.iter().enumerate() {
+                    caps[k] = self.cap_wanted(cc, &v).map(|a| {
+                        let delay = match a {
+                            CapAction::Open => cc.delay_off,
+                            CapAction::Close if self.cap_opened[k] => cc.delay_on.max(cc.dead_time + cc.delay_on),
+                            CapAction::Close => cc.delay_on,
+                        };
+                        (caps[k].map_or(delay, |(d, _)| d), a)
+                    });
+                }
             }
-            let Some(next) =
-                pending.iter().zip(&self.regulators).filter_map(|(p, r)| p.map(|_| r.delay)).reduce(f64::min)
-            else {
+            let nearest = taps.iter().flatten().map(|t| t.0).chain(caps.iter().flatten().map(|c| c.0)).reduce(f64::min);
+            let Some(nearest) = nearest else {
                 let vm_pu = self.per_unit(&v)?;
                 let taps = self.regulators.iter().map(|r| self.tap_step(r)).collect();
-                return Ok(FlowSolution { v, vm_pu, iterations: total, control_iterations: control, taps });
+                return Ok(FlowSolution { v, vm_pu, iterations: total, control_iterations: control, taps, events });
             };
-            // Do the nearest actions: every armed regulator whose delay is the smallest.
             for k in 0..self.regulators.len() {
-                let Some(change) = pending[k].filter(|_| self.regulators[k].delay == next) else { continue };
+                let Some((_, change)) = taps[k].filter(|t| t.0 == nearest) else { continue };
                 let reg = self.regulators[k].clone();
                 let w = &mut self.transformers[reg.transformer].windings[reg.winding];
                 let inc = w.tap_increment();
@@ -676,46 +681,38 @@ impl Feeder {
                 let steps = ((0.7 * change.abs() / inc).trunc() as u32).max(1).min(reg.max_tap_change);
                 let moved = f64::from(steps) * inc * change.signum();
                 w.tap = (w.tap + moved).clamp(w.min_tap, w.max_tap);
-                pending[k] = None;
+                let signed = i64::from(steps) * change.signum() as i64;
+                let action = format!("regcontrol.{}: {signed} taps to {:.6}", reg.name, w.tap);
+                events.push(ControlEvent { iteration: control, action });
+                taps[k] = None;
                 self.rebuild_transformer(reg.transformer);
+            }
+            for k in 0..self.capcontrols.len() {
+                let Some((_, action)) = caps[k].filter(|c| c.0 == nearest) else { continue };
+                let cap = self.capcontrols[k].capacitor;
+                let closed = self.capacitors[cap].closed;
+                let (now, word) = match action {
+                    CapAction::Close => (closed + 1, "closed"),
+                    CapAction::Open => (closed.saturating_sub(1), "opened"),
+                };
+                if action == CapAction::Open {
+                    self.cap_opened[k] = true;
+                }
+                self.set_capacitor(cap, now);
+                let c = &self.capacitors[cap];
+                let action = format!(
+                    "capcontrol.{}: capacitor.{} {word} ({} of {} steps)",
+                    self.capcontrols[k].name, c.name, c.closed, c.steps
+                );
+                events.push(ControlEvent { iteration: control, action });
+                caps[k] = None;
             }
         }
         Err(Error::NoConvergence {
-            method: "regulator control",
+            method: "control (regulators and capacitors)",
             iterations: self.max_control_iterations,
             mismatch: f64::NAN,
         })
-    }
-
-    fn tap_step(&self, r: &Regulator) -> i32 {
-        let w = &self.transformers[r.transformer].windings[r.winding];
-        ((w.tap - (w.max_tap + w.min_tap) / 2.0) / w.tap_increment()).round() as i32
-    }
-
-    /// The tap change (per unit) a regulator wants, or `None` inside its band.
-    fn wanted_change(&self, reg: &Regulator, v: &[c64]) -> Option<f64> {
-        let t = &self.transformers[reg.transformer];
-        let w = &t.windings[reg.winding];
-        let volt = |n: Node| n.map_or(czero(), |i| v[i]);
-        let (a, bneg) = w.coil(reg.pt_phase, t.phases);
-        let mut vcontrol = (volt(a) - volt(bneg)) / reg.pt_ratio;
-        if reg.ct_primary > 0.0 && (reg.r != 0.0 || reg.x != 0.0) {
-            // Current into the winding's terminal at the monitored phase.
-            let e = &self.elements[t.element];
-            let m = e.nodes.len();
-            let row = t.windings[..reg.winding].iter().map(|w| w.nodes.len()).sum::<usize>() + reg.pt_phase;
-            let i_in: c64 = (0..m).map(|j| e.y[row * m + j] * volt(e.nodes[j])).sum();
-            vcontrol += c64::new(reg.r, reg.x) * (i_in / reg.ct_primary);
-        }
-        let actual = vcontrol.norm();
-        if (reg.vreg - actual).abs() <= reg.band / 2.0 {
-            return None;
-        }
-        let boost = (reg.vreg - actual) * reg.pt_ratio / w.coil_volts(t.phases);
-        let inc = w.tap_increment();
-        let change = (boost / inc).round() * inc;
-        let room = if change > 0.0 { w.tap < w.max_tap } else { w.tap > w.min_tap };
-        (change != 0.0 && room).then_some(change)
     }
 
     /// Per-unit magnitudes on each bus's voltage base.
@@ -778,12 +775,13 @@ impl Feeder {
         if loads.is_empty() && start.is_none() {
             return Ok((v, 1));
         }
-        for iteration in 1..=100 {
+        let mut worst = f64::NAN;
+        for iteration in 1..=MAX_ITERATIONS {
             let mut rhs = i_src.clone();
             for l in loads {
                 let vb = volt(&v, l.from) - volt(&v, l.to);
                 // Compensation: the load's admittance is in Y, so inject Y_rated·V − I(V).
-                let comp = l.y_rated() * vb - l.current(vb) * self.load_multiplier;
+                let comp = l.y_rated() * vb - l.current(vb) * if l.scaled { self.load_multiplier } else { 1.0 };
                 if let Some(a) = l.from {
                     rhs[a] += comp;
                 }
@@ -792,7 +790,7 @@ impl Feeder {
                 }
             }
             let x = lu.solve(faer::col::ColRef::from_slice(&rhs));
-            let mut worst = 0.0f64;
+            worst = 0.0f64;
             for k in 0..n {
                 let scale = v[k].norm().max(1.0);
                 worst = worst.max((x[k] - v[k]).norm() / scale);
@@ -801,11 +799,11 @@ impl Feeder {
             if !worst.is_finite() {
                 break;
             }
-            if worst < 1e-10 {
+            if worst < TOLERANCE {
                 return Ok((v, iteration));
             }
         }
-        Err(Error::NoConvergence { method: "current injection", iterations: 100, mismatch: f64::NAN })
+        Err(Error::NoConvergence { method: "current injection", iterations: MAX_ITERATIONS, mismatch: worst })
     }
 
     /// The sparse LU of Y (the network, the source and, `with_loads`, the
@@ -864,88 +862,10 @@ fn build_source(o: &Object, b: &mut Builder) -> Result<Source> {
     };
     let (zs, zm) = ((z1 * 2.0 + z0) / 3.0, (z0 - z1) / 3.0);
     let z: Vec<c64> = (0..phases * phases).map(|k| if k / phases == k % phases { zs } else { zm }).collect();
-    let y = invert(phases, &z, &o.at, "vsource")?;
+    let y = invert_or(phases, &z, &o.at, "vsource")?;
     let vln = kv * 1e3 / SQRT3 * pu;
     let e = (0..phases).map(|p| c64::from_polar(vln, (angle - 120.0 * p as f64).to_radians())).collect();
     Ok(Source { nodes, y, e })
-}
-
-fn build_transformer(o: &Object, b: &mut Builder, element: usize) -> Result<Transformer> {
-    let phases = num(o, "phases", 3.0)? as usize;
-    let count = num(o, "windings", 2.0)? as usize;
-    if count != 2 {
-        return Err(err(&o.at, format!("transformer.{}: {count} windings (only 2 are modelled)", o.name)));
-    }
-    let mut w: Vec<(Option<Prop>, bool, f64, f64, f64, f64)> = vec![(None, false, 12.47, 1000.0, 0.2, 1.0); 2];
-    let (mut xhl, mut ppm, mut active) = (7.0, 1.0, 0usize);
-    let (mut min_tap, mut max_tap, mut taps) = ([0.9; 2], [1.1; 2], [32u32; 2]);
-    let list = |p: &Prop| -> Vec<Prop> {
-        dss::words(p).into_iter().map(|v| Prop { key: p.key.clone(), value: v, at: p.at.clone() }).collect()
-    };
-    for p in &o.props {
-        match p.key.as_str() {
-            "wdg" => {
-                let k = dss::number(p)? as usize;
-                if !(1..=2).contains(&k) {
-                    return Err(err(&p.at, format!("wdg={k}: this transformer has 2 windings")));
-                }
-                active = k - 1;
-            }
-            "bus" => w[active].0 = Some(p.clone()),
-            "conn" => w[active].1 = p.value.to_ascii_lowercase().starts_with('d'),
-            "kv" => w[active].2 = dss::number(p)?,
-            "kva" => w[active].3 = dss::number(p)?,
-            "%r" => w[active].4 = dss::number(p)?,
-            "tap" => w[active].5 = dss::number(p)?,
-            "mintap" => min_tap[active] = dss::number(p)?,
-            "maxtap" => max_tap[active] = dss::number(p)?,
-            "numtaps" => taps[active] = dss::number(p)? as u32,
-            "buses" => list(p).into_iter().take(2).enumerate().for_each(|(k, v)| w[k].0 = Some(v)),
-            "conns" => list(p)
-                .iter()
-                .take(2)
-                .enumerate()
-                .for_each(|(k, v)| w[k].1 = v.value.to_ascii_lowercase().starts_with('d')),
-            "kvs" | "kvas" | "%rs" | "taps" => {
-                for (k, v) in list(p).iter().take(2).enumerate() {
-                    let x = dss::number(v)?;
-                    match p.key.as_str() {
-                        "kvs" => w[k].2 = x,
-                        "kvas" => w[k].3 = x,
-                        "%rs" => w[k].4 = x,
-                        _ => w[k].5 = x,
-                    }
-                }
-            }
-            "xhl" | "x12" => xhl = dss::number(p)?,
-            "%loadloss" => {
-                let r = dss::number(p)? / 2.0;
-                w[0].4 = r;
-                w[1].4 = r;
-            }
-            "ppm" | "ppm_antifloat" => ppm = dss::number(p)?,
-            _ => {}
-        }
-    }
-    let mut windings = Vec::new();
-    for (k, (bus, delta, kv, kva, r, tap)) in w.into_iter().enumerate() {
-        let bus = bus.ok_or_else(|| err(&o.at, format!("transformer.{}: winding {} has no bus", o.name, k + 1)))?;
-        let conductors = if delta { phases } else { phases + 1 };
-        let (bus_index, nodes) = b.terminal(&bus, conductors, phases)?;
-        windings.push(Winding {
-            bus: bus_index,
-            nodes,
-            delta,
-            kv,
-            kva,
-            r_percent: r,
-            tap,
-            min_tap: min_tap[k],
-            max_tap: max_tap[k],
-            taps: taps[k],
-        });
-    }
-    Ok(Transformer { name: o.name.clone(), phases, windings, xhl, ppm, element })
 }
 
 fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
@@ -973,7 +893,19 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
             LoadModel::ConstantPower
         }
     };
-    let (vmin, vmax) = (num(o, "vminpu", 0.95)?, num(o, "vmaxpu", 1.05)?);
+    let (vmin, vmax, vlow) = (num(o, "vminpu", 0.95)?, num(o, "vmaxpu", 1.05)?, num(o, "vlowpu", 0.5)?);
+    let scaled = match o.get("status").map(|p| (p, p.value.to_ascii_lowercase())) {
+        None => true,
+        Some((_, s)) if s.starts_with('v') => true,
+        Some((_, s)) if s.starts_with('f') || s.starts_with('e') => false,
+        Some((p, s)) => return Err(err(&p.at, format!("status={s}: expected variable, fixed or exempt"))),
+    };
+    if !(0.0 <= vlow && vlow < vmin && vmin < vmax) {
+        return Err(err(
+            &o.at,
+            format!("load.{}: needs 0 ≤ vlowpu < vminpu < vmaxpu, got {vlow}, {vmin}, {vmax}", o.name),
+        ));
+    }
     let bus = o.get("bus1").ok_or_else(|| err(&o.at, format!("load.{}: no bus1", o.name)))?;
     // One-phase delta loads sit between two phases; wye loads between phase and neutral.
     let conductors = if delta && phases == 1 {
@@ -995,13 +927,15 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
             } else {
                 (nodes[p], nodes[phases])
             };
-            LoadBranch { name: format!("load.{}", o.name), from, to, s, v_base, model, vmin, vmax }
+            LoadBranch { name: format!("load.{}", o.name), from, to, s, v_base, model, vmin, vmax, vlow, scaled }
         })
         .collect();
     Ok(branches)
 }
 
-fn build_capacitor(o: &Object, b: &mut Builder) -> Result<Element> {
+/// A `Capacitor` to ground (wye) or between phases (delta), in `numsteps`
+/// equal steps of which `states` says which are closed (all, by default).
+fn build_capacitor(o: &Object, b: &mut Builder, element: usize) -> Result<(Element, Capacitor)> {
     let phases = num(o, "phases", 3.0)? as usize;
     let kv = num(o, "kv", 12.47)?;
     let kvar = num(o, "kvar", 1200.0)?;
@@ -1023,33 +957,93 @@ fn build_capacitor(o: &Object, b: &mut Builder) -> Result<Element> {
             yp[p * m + p] += y;
         }
     }
-    Ok(Element { name: format!("capacitor.{}", o.name), nodes, y: yp, buses: vec![bus_index] })
+    let steps = (num(o, "numsteps", 1.0)? as usize).max(1);
+    let closed = match o.get("states") {
+        Some(p) => dss::numbers(p)?.iter().take(steps).filter(|&&s| s != 0.0).count(),
+        None => steps,
+    };
+    if o.get("bus2").is_some() {
+        b.note(
+            "capacitor bus2",
+            format!("{}: capacitor bus2 (a series capacitor) is not modelled; solved as a shunt", o.at),
+        );
+    }
+    let name = format!("capacitor.{}", o.name);
+    let cap = Capacitor { name: o.name.clone(), element, y_full: yp.clone(), steps, closed };
+    Ok((Element { name, nodes, y: yp, buses: vec![bus_index] }, cap))
 }
 
-fn build_regulator(o: &Object, transformers: &[Transformer]) -> Result<Regulator> {
-    let t = o.get("transformer").ok_or_else(|| err(&o.at, format!("regcontrol.{}: no transformer=", o.name)))?;
-    let name = t.value.to_ascii_lowercase();
-    let transformer = transformers
-        .iter()
-        .position(|x| x.name == name)
-        .ok_or_else(|| err(&t.at, format!("transformer={}: no such transformer", t.value)))?;
-    let winding = num(o, "winding", 1.0)? as usize;
-    if !(1..=2).contains(&winding) {
-        return Err(err(&o.at, format!("regcontrol.{}: winding={winding}", o.name)));
+/// A `Reactor`: in series between `bus1` and `bus2` when `bus2` is given,
+/// else a shunt to ground. Its impedance is `rmatrix`/`xmatrix`, or `r` and
+/// `x` per phase, or (neither given) the reactance that draws `kvar` at `kv`.
+/// `lmh` (millihenries) stands for `x` at the base frequency.
+fn build_reactor(o: &Object, b: &mut Builder, omega: f64) -> Result<Element> {
+    let phases = num(o, "phases", 3.0)? as usize;
+    let what = format!("reactor.{}", o.name);
+    let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
+    for key in ["rp", "z1", "z2", "z0", "z", "rcurve", "lcurve", "parallel"] {
+        if let Some(p) = o.get(key) {
+            b.note(
+                &format!("reactor {key}"),
+                format!("{}: reactor `{key}=` is not modelled; r, x, lmh or kvar are", p.at),
+            );
+        }
     }
-    Ok(Regulator {
-        name: o.name.clone(),
-        transformer,
-        winding: winding - 1,
-        vreg: num(o, "vreg", 120.0)?,
-        band: num(o, "band", 3.0)?,
-        pt_ratio: num(o, "ptratio", 60.0)?,
-        ct_primary: num(o, "ctprim", 300.0)?,
-        r: num(o, "r", 0.0)?,
-        x: num(o, "x", 0.0)?,
-        delay: num(o, "delay", 15.0)?,
-        max_tap_change: num(o, "maxtapchange", 16.0)? as u32,
-        pt_phase: (num(o, "ptphase", 1.0)? as usize).saturating_sub(1),
+    let mut z = vec![czero(); phases * phases];
+    if o.get("rmatrix").is_some() || o.get("xmatrix").is_some() {
+        for (key, part) in [("rmatrix", 0), ("xmatrix", 1)] {
+            if let Some(p) = o.get(key) {
+                let (order, vals) = dss::matrix(p)?;
+                if order != phases {
+                    return Err(err(&p.at, format!("{what}: {key} of order {order} for {phases} phases")));
+                }
+                for (k, v) in vals.into_iter().enumerate() {
+                    if part == 0 { z[k].re = v } else { z[k].im = v }
+                }
+            }
+        }
+    } else {
+        let (r, x) = if o.get("r").is_some() || o.get("x").is_some() || o.get("lmh").is_some() {
+            let x = match o.get("lmh") {
+                Some(p) => omega * dss::number(p)? * 1e-3,
+                None => num(o, "x", 0.0)?,
+            };
+            (num(o, "r", 0.0)?, x)
+        } else {
+            let (kvar, kv) = (num(o, "kvar", 1200.0)?, num(o, "kv", 12.47)?);
+            let v = if phases == 1 || delta { kv * 1e3 } else { kv * 1e3 / SQRT3 };
+            (0.0, v * v / (kvar * 1e3 / phases as f64))
+        };
+        for p in 0..phases {
+            z[p * phases + p] = c64::new(r, x);
+        }
+    }
+    let ys = invert_or(phases, &z, &o.at, &what)?;
+    let bus1 = o.get("bus1").ok_or_else(|| err(&o.at, format!("{what}: no bus1")))?;
+    let (ba, na) = b.terminal(bus1, phases, phases)?;
+    let Some(bus2) = o.get("bus2") else {
+        if delta {
+            return Err(err(&o.at, format!("{what}: a delta shunt reactor is not modelled (wye, or give bus2)")));
+        }
+        return Ok(Element { name: format!("reactor.{}", o.name), nodes: na, y: ys, buses: vec![ba] });
+    };
+    let (bb, nb) = b.terminal(bus2, phases, phases)?;
+    let n = phases;
+    let mut y = vec![czero(); 4 * n * n];
+    for i in 0..n {
+        for j in 0..n {
+            let v = ys[i * n + j];
+            y[i * 2 * n + j] = v;
+            y[(i + n) * 2 * n + j + n] = v;
+            y[i * 2 * n + j + n] = -v;
+            y[(i + n) * 2 * n + j] = -v;
+        }
+    }
+    Ok(Element {
+        name: format!("reactor.{}", o.name),
+        nodes: na.into_iter().chain(nb).collect(),
+        y,
+        buses: vec![ba, bb],
     })
 }
 
@@ -1123,7 +1117,7 @@ mod tests {
                 .iter()
                 .map(|l| {
                     let vb = l.from.map_or(czero(), |k| sol.v[k]) - l.to.map_or(czero(), |k| sol.v[k]);
-                    (vb * (l.current(vb) * m).conj()).re
+                    (vb * (l.current(vb) * if l.scaled { m } else { 1.0 }).conj()).re
                 })
                 .sum();
             drawn.push(p);
@@ -1133,6 +1127,47 @@ mod tests {
         // IEEE 123's loads total 3490 kW at rated voltage; voltage-dependent models move that a little.
         assert!((drawn[2] / 3.49e6 - 1.0).abs() < 0.05, "{}", drawn[2]);
         assert!(f.set_load_multiplier(f64::NAN).is_err());
+    }
+
+    /// OpenDSS's voltage limits on a constant-power load: rated power down
+    /// to vminpu, then a current falling linearly to the rated admittance's
+    /// at vlowpu, continuous at both knees. The point at 0.8216 pu is OpenDSS's
+    /// own (load 21373784A0 of the IEEE 8500 feeder, controls off: 7.5696 of
+    /// 8.87 kW per phase).
+    #[test]
+    fn load_limits_follow_opendss() {
+        let mk = |model| LoadBranch {
+            name: "load.x".into(),
+            from: Some(0),
+            to: None,
+            s: c64::new(8870.0, 8870.0 * (1.0 / (0.97f64 * 0.97) - 1.0).sqrt()),
+            v_base: 120.0,
+            model,
+            vmin: 0.88,
+            vmax: 1.05,
+            vlow: 0.5,
+            scaled: true,
+        };
+        let p = |l: &LoadBranch, pu: f64| {
+            let v = c64::from_polar(pu * 120.0, 0.3);
+            (v * l.current(v).conj()).re / l.s.re
+        };
+        let power = mk(LoadModel::ConstantPower);
+        assert!((p(&power, 0.82164602) - 7.5696 / 8.87).abs() < 2e-4, "{}", p(&power, 0.82164602));
+        for knee in [0.5, 0.88, 1.05] {
+            let (below, above) = (p(&power, knee - 1e-9), p(&power, knee + 1e-9));
+            assert!((below - above).abs() < 1e-6, "jump at {knee}: {below} {above}");
+        }
+        assert!((p(&power, 0.3) - 0.09).abs() < 1e-12, "rated admittance below vlow");
+        assert!((p(&power, 0.95) - 1.0).abs() < 1e-12);
+        assert!((p(&power, 1.1) - (1.1f64 / 1.05).powi(2)).abs() < 1e-12);
+        let current = mk(LoadModel::ConstantCurrent);
+        assert!((p(&current, 0.95) - 0.95).abs() < 1e-12);
+        assert!((p(&current, 1.1) - 1.1 * 1.1 / 1.05).abs() < 1e-12);
+        for knee in [0.5, 0.88, 1.05] {
+            assert!((p(&current, knee - 1e-9) - p(&current, knee + 1e-9)).abs() < 1e-6, "jump at {knee}");
+        }
+        assert!((p(&mk(LoadModel::ConstantImpedance), 0.8) - 0.64).abs() < 1e-12);
     }
 
     #[test]

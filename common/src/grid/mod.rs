@@ -7,6 +7,7 @@
 //! - [`observe`]: topological observability under PMU and zero-injection rules.
 //! - [`place`]: the minimum PMU placement, exact.
 
+pub mod control;
 pub mod dss;
 pub mod feeder;
 pub mod matpower;
@@ -15,6 +16,7 @@ pub mod observe;
 pub mod pf;
 pub mod place;
 pub mod profile;
+pub mod transformer;
 pub mod ybus;
 
 use std::collections::BTreeMap;
