@@ -4,9 +4,10 @@ OpenDSS master file, compared node by node with the voltages our
 
 Usage:
   opendss_pf.py MASTER.dss OURS.csv [--tol 0.005] [--set "maxiterations=20" ...]
+                [--taps "reg1=3 reg2=-1"]   (our final taps, as `grid pf` prints them)
   opendss_pf.py MASTER.dss --dump OUT.csv       (write OpenDSS's voltages)
 Exits non-zero, naming the worst node, when a relative magnitude difference
-exceeds --tol.
+exceeds --tol, or when --taps differ from OpenDSS's final tap positions.
 """
 
 import argparse
@@ -51,6 +52,7 @@ def main():
     p.add_argument("--dump")
     p.add_argument("--tol", type=float, default=0.005)
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--taps")
     a = p.parse_args()
     names, pu, angles, taps, cold, iters, ctrl = solve(a.master, a.set)
     print(f"{a.master}: OpenDSS {len(set(n.split('.')[0] for n in names))} buses, {len(names)} nodes, "
@@ -75,6 +77,12 @@ def main():
     print(f"max |dV|/V {dev:.2e} at node {worst} (ours {ours[worst]:.6f}, OpenDSS {ref[worst]:.6f})")
     if dev > a.tol:
         sys.exit(f"{a.master}: differs from OpenDSS beyond {a.tol}")
+    if a.taps is not None:
+        mine = {k.lower(): int(v) for k, v in (t.split("=") for t in a.taps.split())}
+        theirs = {k.lower(): v for k, v in taps.items()}
+        if mine != theirs:
+            sys.exit(f"{a.master}: taps differ: ours {mine}, OpenDSS {theirs}")
+        print(f"taps identical to OpenDSS's ({len(mine)} regulators)")
 
 
 if __name__ == "__main__":
