@@ -587,16 +587,25 @@ impl Feeder {
         Ok(())
     }
 
-    /// Whether the buses and their links form a tree (connected, no loops).
-    pub fn is_radial(&self) -> bool {
+    /// Bus pairs joined by an element (lines, switches, series reactors,
+    /// transformers; a three-winding unit joins its first bus to the other
+    /// two), each pair once, smaller index first.
+    pub fn links(&self) -> Vec<(usize, usize)> {
         let mut links: Vec<(usize, usize)> = self
             .elements
             .iter()
-            .filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1])
-            .map(|e| (e.buses[0].min(e.buses[1]), e.buses[0].max(e.buses[1])))
+            .flat_map(|e| e.buses.iter().skip(1).map(|&b| (e.buses[0], b)))
+            .filter(|(a, b)| a != b)
+            .map(|(a, b)| (a.min(b), a.max(b)))
             .collect();
         links.sort_unstable();
         links.dedup();
+        links
+    }
+
+    /// Whether the buses and their links form a tree (connected, no loops).
+    pub fn is_radial(&self) -> bool {
+        let links = self.links();
         let mut parent: Vec<usize> = (0..self.buses.len()).collect();
         fn root(p: &mut [usize], mut x: usize) -> usize {
             while p[x] != x {
@@ -1065,6 +1074,19 @@ mod tests {
         assert_eq!(f.loads.iter().map(|l| l.name.as_str()).collect::<std::collections::BTreeSet<_>>().len(), 91);
     }
 
+    /// OpenDSS itself reports 4876 buses and 8531 nodes for the IEEE 8500
+    /// feeder; its 1177 service transformers are three-winding units and
+    /// the network, with its open switches left out, is a tree.
+    #[test]
+    fn ieee8500_parses_to_opendss_size_and_is_radial() {
+        let f =
+            Feeder::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss")).unwrap();
+        assert_eq!((f.buses.len(), f.nodes.len()), (4876, 8531));
+        assert_eq!(f.transformers.iter().filter(|t| t.windings.len() == 3).count(), 1177);
+        assert_eq!((f.regulators.len(), f.capacitors.len(), f.capcontrols.len()), (12, 10, 9));
+        assert!(f.is_radial());
+    }
+
     /// Malformed scripts fail with file:line and what was expected, never a panic.
     #[test]
     fn malformed_scripts_name_file_and_line() {
@@ -1079,6 +1101,16 @@ mod tests {
             ("Redirect missing.dss\n", 4, "missing.dss"),
             ("New RegControl.r transformer=t9\n", 4, "transformer=t9: no such transformer"),
             ("New Line.l phases=1 bus1=a.1 bus2=b.1 linecode=lc units=furlong\n", 4, "units=furlong"),
+            ("New CapControl.cc capacitor=nope element=line.x\n", 4, "capacitor=nope: no such capacitor"),
+            (
+                "New Capacitor.c bus1=a\nNew CapControl.cc capacitor=c element=line.x\n",
+                5,
+                "element=line.x: no such element",
+            ),
+            ("New Capacitor.c bus1=a\nNew CapControl.cc capacitor=c element=capacitor.c type=pf\n", 5, "type=pf"),
+            ("New Load.l bus1=a status=maybe\n", 4, "status=maybe"),
+            ("New Load.l bus1=a vminpu=1.1\n", 4, "vlowpu < vminpu < vmaxpu"),
+            ("New Reactor.r bus1=a rmatrix=[1 | 0 1]\n", 4, "rmatrix of order 2 for 3 phases"),
         ] {
             let file = dir.join("bad.dss");
             std::fs::write(&file, format!("{head}{body}")).unwrap();

@@ -85,12 +85,7 @@ impl Network {
     /// zero-injection when nothing but lines and transformers touch it (no
     /// load, capacitor or source). A PMU at a bus reads all its phases.
     pub fn from_feeder(f: &feeder::Feeder) -> Self {
-        let links: Vec<(usize, usize)> = f
-            .elements
-            .iter()
-            .filter(|e| e.buses.len() == 2 && e.buses[0] != e.buses[1])
-            .map(|e| (e.buses[0], e.buses[1]))
-            .collect();
+        let links = f.links();
         let mut injects = vec![false; f.buses.len()];
         for l in &f.loads {
             for n in [l.from, l.to].into_iter().flatten() {

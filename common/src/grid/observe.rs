@@ -267,6 +267,28 @@ mod tests {
         }
     }
 
+    /// At 8500-node size, on placements from 90% of the minimum to twice it:
+    /// the exact rank test equals the topological rules without zero
+    /// injection and contains them with it.
+    #[test]
+    fn rules_and_rank_agree_on_the_ieee_8500_feeder() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss");
+        let net = Network::from_feeder(&crate::grid::feeder::Feeder::load(&path).unwrap());
+        let least = crate::grid::place::tree_minimum(&net).unwrap().len();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut partial = 0;
+        for draw in 0..6 {
+            let k = rng.random_range(least * 9 / 10..=least * 2);
+            let pmus = sample(&mut rng, net.len(), k).into_vec();
+            let (topo, num) = (observed(&net, &pmus, false), numerical(&net, &pmus, false));
+            assert_eq!(topo, num, "draw {draw}");
+            partial += usize::from(topo.iter().any(|&s| !s));
+            let (topo, num) = (observed(&net, &pmus, true), numerical(&net, &pmus, true));
+            assert!((0..net.len()).all(|b| !topo[b] || num[b]), "draw {draw}");
+        }
+        assert!(partial > 0, "random draws should leave buses unobserved");
+    }
+
     #[test]
     fn numerical_test_sees_what_measurements_fix_and_no_more() {
         // Path 0 - 1 - 2 - 3: a PMU at 0 fixes 0 and 1, not 2 or 3.

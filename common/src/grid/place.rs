@@ -273,6 +273,30 @@ mod tests {
         assert!(tree_minimum(&net("case14.m")).is_none(), "case14 is meshed");
     }
 
+    /// The IEEE 8500 feeder at full size: the tree algorithm's placement
+    /// equals the integer program's count, the exact rank test finds it
+    /// observable, and it is locally minimal (drop any sampled PMU and some
+    /// bus goes dark).
+    #[test]
+    fn ieee8500_placement_is_minimal_and_observable_by_rank() {
+        use rand::{Rng, SeedableRng};
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss");
+        let n = Network::from_feeder(&crate::grid::feeder::Feeder::load(&path).unwrap());
+        let tree = tree_minimum(&n).expect("IEEE 8500 is radial");
+        let ip = integer_program(&n, false).unwrap();
+        assert_eq!(tree.len(), ip.pmus.len());
+        let (seen, rank) = crate::grid::observe::numerical_with_rank(&n, &tree, false);
+        assert_eq!(rank, n.len());
+        assert!(seen.iter().all(|&s| s));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..10 {
+            let drop = rng.random_range(0..tree.len());
+            let fewer: Vec<usize> = tree.iter().enumerate().filter(|&(k, _)| k != drop).map(|(_, &b)| b).collect();
+            assert!(!is_observable(&n, &fewer, false), "dropping {} keeps it observable", n.names[tree[drop]]);
+            assert!(crate::grid::observe::numerical_with_rank(&n, &fewer, false).1 < n.len());
+        }
+    }
+
     /// Random trees of 2 to 12 buses: the tree algorithm equals exhaustive search.
     #[test]
     fn tree_algorithm_is_minimal_on_random_trees() {
