@@ -1,8 +1,9 @@
 """Reference timings for scripts/bench-power, in milliseconds, `key=value`
 per line, each the median of repeated runs:
-- opendss_cold / opendss_resolve: IEEE 123 compile+solve, then Solve again
+- opendss_<feeder>_cold / opendss_<feeder>_resolve (ieee123, ieee8500):
+  compile+solve, then Solve again
   with controls settled (dss-python);
-- opendss_observe: not an OpenDSS feature; absent;
+- observability: not an OpenDSS feature; absent;
 - pypower_<case>: runpf (PYPOWER), pandapower_<case>: runpp (pandapower,
   with numba if installed), on MATPOWER cases read by matpowercaseframes.
 """
@@ -27,17 +28,20 @@ def median_ms(reps, f):
     return statistics.median(t)
 
 
-def opendss(master):
+def opendss(name, master, settings=()):
     from dss import DSS
 
     def cold():
         DSS.Text.Command = "clear"
         DSS.Text.Command = f'compile "{master}"'
+        for s in settings:
+            DSS.Text.Command = f"set {s}"
         DSS.Text.Command = "solve"
 
-    print(f"opendss_cold={median_ms(21, cold):.4f}")
+    reps = 21 if name == "ieee123" else 7
+    print(f"opendss_{name}_cold={median_ms(reps, cold):.4f}")
     cold()
-    print(f"opendss_resolve={median_ms(201, lambda: DSS.ActiveCircuit.Solution.Solve()):.4f}")
+    print(f"opendss_{name}_resolve={median_ms(10 * reps, lambda: DSS.ActiveCircuit.Solution.Solve()):.4f}")
 
 
 def matpower(path, name):
@@ -67,6 +71,8 @@ if __name__ == "__main__":
     import os
 
     root = os.path.abspath(sys.argv[1])
-    opendss(f"{root}/opendss/123Bus/IEEE123Master.dss")
+    opendss("ieee123", f"{root}/opendss/123Bus/IEEE123Master.dss")
+    # OpenDSS needs more than its default 15 iterations here (Run_8500Node.dss says so).
+    opendss("ieee8500", f"{root}/opendss/8500-Node/Master.dss", ["maxiterations=20"])
     for case in ("case300", "case2869pegase"):
         matpower(f"{root}/matpower/{case}.m", case)

@@ -1,11 +1,13 @@
 //! Power-system timings, one thread, one line of `key=value` per item, each
 //! the median of repeated runs in milliseconds:
 //! - `nr_<case>`: admittance matrix plus Newton–Raphson from a flat start;
-//! - `feeder_cold`: parse IEEE 123 and solve it with regulator control;
-//! - `feeder_resolve`: solve again with controls settled, from the last
+//! - `<feeder>_cold` (IEEE 123 and 8500): parse the feeder and solve it
+//!   with regulator and capacitor control;
+//! - `<feeder>_resolve`: solve again with controls settled, from the last
 //!   solution (what OpenDSS's `Solve` does the second time);
-//! - `feeder_observe`: the exact numerical observability check with the
-//!   minimum zero-injection placement.
+//! - `<feeder>_observe`: the exact numerical observability check with the
+//!   minimum placement (with zero injection on IEEE 123, without on 8500,
+//!   where the zero-injection program is too slow; see the README).
 //!
 //! `scripts/bench-power` runs this beside OpenDSS, PYPOWER and pandapower
 //! and reports ratios. Run alone: `cargo bench -p imsm-common --bench grid`.
@@ -42,17 +44,22 @@ fn main() {
         });
         println!("nr_{case}={ms:.4}");
     }
-    let master = data.join("opendss/123Bus/IEEE123Master.dss");
-    let cold = median_ms(21, || {
+    for (name, file, zero_injection) in
+        [("ieee123", "123Bus/IEEE123Master.dss", true), ("ieee8500", "8500-Node/Master.dss", false)]
+    {
+        let master = data.join("opendss").join(file);
+        let reps = if name == "ieee123" { 21 } else { 7 };
+        let cold = median_ms(reps, || {
+            let mut f = Feeder::load(&master).expect("feeder");
+            black_box(f.solve().expect("solves"));
+        });
+        println!("{name}_cold={cold:.4}");
         let mut f = Feeder::load(&master).expect("feeder");
-        black_box(f.solve().expect("solves"));
-    });
-    println!("feeder_cold={cold:.4}");
-    let mut f = Feeder::load(&master).expect("feeder");
-    f.solve().expect("solves");
-    println!("feeder_resolve={:.4}", median_ms(201, || drop(black_box(f.solve().expect("solves")))));
-    let net = Network::from_feeder(&f);
-    let pmus = place::minimum(&net, true).expect("placement").pmus;
-    let check = median_ms(51, || drop(black_box(observe::numerical(&net, &pmus, true))));
-    println!("feeder_observe={check:.4}");
+        f.solve().expect("solves");
+        println!("{name}_resolve={:.4}", median_ms(10 * reps, || drop(black_box(f.solve().expect("solves")))));
+        let net = Network::from_feeder(&f);
+        let pmus = place::minimum(&net, zero_injection).expect("placement").pmus;
+        let check = median_ms(reps, || drop(black_box(observe::numerical(&net, &pmus, zero_injection))));
+        println!("{name}_observe={check:.4}");
+    }
 }
