@@ -72,8 +72,12 @@ def main():
     extra = sorted(set(ours) - set(ref))
     if missing or extra:
         sys.exit(f"node sets differ: missing {missing[:10]}, extra {extra[:10]}")
-    worst = max(ref, key=lambda n: abs(ours[n] - ref[n]) / ref[n])
-    dev = abs(ours[worst] - ref[worst]) / ref[worst]
+    # Relative, except at dead (islanded) nodes, where 0 V is compared absolutely.
+    def rel(n):
+        return abs(ours[n] - ref[n]) / max(ref[n], 1e-3)
+
+    worst = max(ref, key=rel)
+    dev = rel(worst)
     print(f"max |dV|/V {dev:.2e} at node {worst} (ours {ours[worst]:.6f}, OpenDSS {ref[worst]:.6f})")
     if dev > a.tol:
         sys.exit(f"{a.master}: differs from OpenDSS beyond {a.tol}")

@@ -228,7 +228,10 @@ impl Feeder {
         let volt = |n: Node| n.map_or(czero(), |i| v[i]);
         let rows = terminal * per..(terminal + 1) * per;
         let vt = rows.clone().map(|k| volt(e.nodes[k])).collect();
-        let it = rows.map(|k| (0..m).map(|j| e.y[k * m + j] * volt(e.nodes[j])).sum()).collect();
+        // An opened element carries nothing.
+        let it = rows
+            .map(|k| if e.open { czero() } else { (0..m).map(|j| e.y[k * m + j] * volt(e.nodes[j])).sum() })
+            .collect();
         (vt, it)
     }
 

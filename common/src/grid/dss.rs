@@ -9,6 +9,7 @@
 //! - `Redirect`/`Compile` with paths relative to the current file (a
 //!   missing target is an error at the line that names it);
 //! - `Set k=v` (also `Set VoltageBases=[…]`), `Clear`;
+//! - `Open class.name [terminal]` and `Close …`, as the property `open=yes`/`no`;
 //! - values in `[…]`, `(…)`, `{…}`, `"…"` or `'…'`; a group holding reverse
 //!   Polish arithmetic, as OpenDSS allows, is evaluated;
 //! - positional values (`R1=1 1 1 1` sets r1, x1, r0 and x0) and abbreviated
@@ -191,6 +192,18 @@ impl Script {
                         };
                         self.options.push(Prop { key: key.clone(), value: t.text.clone(), at: at.clone() });
                     }
+                }
+                "open" | "close" => {
+                    // `Open Line.sw1 1`: OpenDSS opens a terminal; its buses stay, no current flows.
+                    let Some(target) = rest.first() else {
+                        return Err(parse_err(&at, format!("`{verb}` needs class.name")));
+                    };
+                    let (class, name) = split_target(&target.text, &at)?;
+                    let Some(&k) = state.index.get(&(class, name)) else {
+                        return Err(parse_err(&at, format!("`{verb} {}`: no such object", target.text)));
+                    };
+                    let value = if verb == "open" { "yes" } else { "no" };
+                    self.objects[k].props.push(Prop { key: "open".into(), value: value.into(), at: at.clone() });
                 }
                 "clear" | "clearall" => {
                     *self = Script::default();
@@ -1112,6 +1125,8 @@ mod tests {
         assert!(e.starts_with("t.dss:1:") && e.contains("1x"), "{e}");
         let e = parse("Edit Line.b r1=1\n").unwrap_err().to_string();
         assert!(e.contains("no such object"), "{e}");
+        let e = parse("New Line.a\nOpen Line.b 1\n").unwrap_err().to_string();
+        assert!(e.starts_with("t.dss:2:") && e.contains("Line.b`: no such object"), "{e}");
     }
 
     /// The 8500-node feeder's switches read `R1=1 1 1 1`: r1, then x1, r0

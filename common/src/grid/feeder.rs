@@ -61,6 +61,8 @@ pub struct Element {
     pub y: Vec<c64>,
     /// The bus of each terminal, for topology (lines and transformers have two).
     pub buses: Vec<usize>,
+    /// Opened by `Open class.name`: its buses stay, it carries nothing.
+    pub open: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -483,6 +485,7 @@ impl Feeder {
                         nodes: na.into_iter().chain(nb).collect(),
                         y,
                         buses: vec![ba, bb],
+                        open: false,
                     });
                 }
                 "transformer" => {
@@ -492,10 +495,12 @@ impl Feeder {
                         nodes: Vec::new(),
                         y: Vec::new(),
                         buses: Vec::new(),
+                        open: false,
                     });
                     transformers.push(t);
                 }
                 "load" => loads.extend(build_load(o, &mut b)?),
+                "generator" | "pvsystem" => loads.extend(build_injection(o, &mut b)?),
                 "capacitor" => {
                     let (element, cap) = build_capacitor(o, &mut b, elements.len())?;
                     elements.push(element);
@@ -507,6 +512,14 @@ impl Feeder {
                 other => {
                     let text = format!("{}: {other}.{} is not modelled (class `{other}` is skipped)", o.at, o.name);
                     b.note(other, text);
+                }
+            }
+            if let Some(p) = o.get("open").filter(|p| yes(p)) {
+                match elements.last_mut().filter(|e| e.name == format!("{}.{}", o.class, o.name)) {
+                    Some(e) => e.open = true,
+                    None => {
+                        return Err(err(&p.at, format!("`Open {}.{}`: only network elements open", o.class, o.name)));
+                    }
                 }
             }
         }
@@ -565,8 +578,8 @@ impl Feeder {
         let t = &self.transformers[k];
         let (nodes, y) = t.admittance();
         let buses = t.windings.iter().map(|w| w.bus).collect();
-        let element = Element { name: format!("transformer.{}", t.name), nodes, y, buses };
         let e = t.element;
+        let element = Element { name: format!("transformer.{}", t.name), nodes, y, buses, open: self.elements[e].open };
         self.elements[e] = element;
         self.invalidate_factors();
     }
@@ -594,6 +607,7 @@ impl Feeder {
         let mut links: Vec<(usize, usize)> = self
             .elements
             .iter()
+            .filter(|e| !e.open)
             .flat_map(|e| e.buses.iter().skip(1).map(|&b| (e.buses[0], b)))
             .filter(|(a, b)| a != b)
             .map(|(a, b)| (a.min(b), a.max(b)))
@@ -603,7 +617,8 @@ impl Feeder {
         links
     }
 
-    /// Whether the buses and their links form a tree (connected, no loops).
+    /// Whether the links close no loop (a tree, or a forest where open
+    /// switches leave dead buses).
     pub fn is_radial(&self) -> bool {
         let links = self.links();
         let mut parent: Vec<usize> = (0..self.buses.len()).collect();
@@ -621,7 +636,7 @@ impl Feeder {
             }
             parent[ra] = rc;
         }
-        links.len() + 1 == self.buses.len()
+        true
     }
 
     /// Complex power the source delivers into the feeder at node voltages
@@ -830,7 +845,7 @@ impl Feeder {
                 }
             }
         };
-        for e in &self.elements {
+        for e in self.elements.iter().filter(|e| !e.open) {
             stamp(&e.nodes, &e.y);
         }
         stamp(&self.source.nodes, &self.source.y);
@@ -915,31 +930,107 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
             format!("load.{}: needs 0 ≤ vlowpu < vminpu < vmaxpu, got {vlow}, {vmin}, {vmax}", o.name),
         ));
     }
-    let bus = o.get("bus1").ok_or_else(|| err(&o.at, format!("load.{}: no bus1", o.name)))?;
-    // One-phase delta loads sit between two phases; wye loads between phase and neutral.
-    let conductors = if delta && phases == 1 {
-        2
-    } else if delta {
-        phases
+    let spec = Terminal { phases, delta, kv, s: c64::new(kw, kvar) * 1e3, model, vmin, vmax, vlow, scaled };
+    spec.branches(o, b)
+}
+
+/// Where a load-like element draws its power, and how.
+struct Terminal {
+    phases: usize,
+    delta: bool,
+    kv: f64,
+    /// Total complex power drawn at rated voltage, VA (negative: injected).
+    s: c64,
+    model: LoadModel,
+    vmin: f64,
+    vmax: f64,
+    vlow: f64,
+    scaled: bool,
+}
+
+impl Terminal {
+    /// One branch per phase: wye between phase and neutral, delta between
+    /// phases; a one-phase delta element sits between its two nodes.
+    fn branches(&self, o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
+        let (phases, delta) = (self.phases, self.delta);
+        let bus = o.get("bus1").ok_or_else(|| err(&o.at, format!("{}.{}: no bus1", o.class, o.name)))?;
+        let conductors = if delta && phases == 1 {
+            2
+        } else if delta {
+            phases
+        } else {
+            phases + 1
+        };
+        let (_, nodes) = b.terminal(bus, conductors, phases)?;
+        let v_base = if phases == 1 || delta { self.kv * 1e3 } else { self.kv * 1e3 / SQRT3 };
+        let s = self.s / phases as f64;
+        let branches = (0..phases)
+            .map(|p| {
+                let (from, to) = if delta && phases == 1 {
+                    (nodes[0], nodes[1])
+                } else if delta {
+                    (nodes[p], nodes[(p + 1) % phases])
+                } else {
+                    (nodes[p], nodes[phases])
+                };
+                LoadBranch {
+                    name: format!("{}.{}", o.class, o.name),
+                    from,
+                    to,
+                    s,
+                    v_base,
+                    model: self.model,
+                    vmin: self.vmin,
+                    vmax: self.vmax,
+                    vlow: self.vlow,
+                    scaled: self.scaled,
+                }
+            })
+            .collect();
+        Ok(branches)
+    }
+}
+
+/// `Generator` (model 1) and `PVSystem` as fixed injections: constant
+/// power between OpenDSS's defaults vminpu 0.9 and vmaxpu 1.1, the
+/// matching impedance outside, never scaled by the load multiplier. A
+/// PVSystem gives `pmpp × irradiance × %pmpp/100`; its temperature and
+/// efficiency curves and inverter controls are not modelled (noted).
+fn build_injection(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
+    let phases = num(o, "phases", 3.0)? as usize;
+    let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
+    let kv = num(o, "kv", 12.47)?;
+    let (p, default_pf) = if o.class == "generator" {
+        (num(o, "kw", 1000.0)?, 0.88)
     } else {
-        phases + 1
+        for key in ["effcurve", "p-tcurve", "%cutin", "%cutout", "wattpriority", "pfpriority"] {
+            if let Some(p) = o.get(key) {
+                b.note(&format!("pvsystem {key}"), format!("{}: pvsystem `{key}=` is not modelled", p.at));
+            }
+        }
+        (num(o, "pmpp", 500.0)? * num(o, "irradiance", 1.0)? * num(o, "%pmpp", 100.0)? / 100.0, 1.0)
     };
-    let (_, nodes) = b.terminal(bus, conductors, phases)?;
-    let v_base = if phases == 1 || delta { kv * 1e3 } else { kv * 1e3 / SQRT3 };
-    let s = c64::new(kw, kvar) * 1e3 / phases as f64;
-    let branches = (0..phases)
-        .map(|p| {
-            let (from, to) = if delta && phases == 1 {
-                (nodes[0], nodes[1])
-            } else if delta {
-                (nodes[p], nodes[(p + 1) % phases])
-            } else {
-                (nodes[p], nodes[phases])
-            };
-            LoadBranch { name: format!("load.{}", o.name), from, to, s, v_base, model, vmin, vmax, vlow, scaled }
-        })
-        .collect();
-    Ok(branches)
+    if o.class == "generator" && num(o, "model", 1.0)? != 1.0 {
+        b.note("generator model", format!("{}: generator models other than 1 are solved as model 1", o.at));
+    }
+    let q = match o.get("kvar") {
+        Some(k) => dss::number(k)?,
+        None => {
+            let pf = num(o, "pf", default_pf)?;
+            if pf == 0.0 || pf.abs() > 1.0 {
+                return Err(err(&o.at, format!("{}.{}: pf={pf}, expected 0 < |pf| ≤ 1", o.class, o.name)));
+            }
+            p * (1.0 / (pf * pf) - 1.0).sqrt() * pf.signum()
+        }
+    };
+    let (vmin, vmax) = (num(o, "vminpu", 0.9)?, num(o, "vmaxpu", 1.1)?);
+    if !(0.0 < vmin && vmin < vmax) {
+        return Err(err(&o.at, format!("{}.{}: needs 0 < vminpu < vmaxpu", o.class, o.name)));
+    }
+    let s = -c64::new(p, q) * 1e3;
+    // vlow = 0: below vmin the current falls linearly to zero, an impedance matching at vmin.
+    let spec = Terminal { phases, delta, kv, s, model: LoadModel::ConstantPower, vmin, vmax, vlow: 0.0, scaled: false };
+    spec.branches(o, b)
 }
 
 /// A `Capacitor` to ground (wye) or between phases (delta), in `numsteps`
@@ -979,7 +1070,7 @@ fn build_capacitor(o: &Object, b: &mut Builder, element: usize) -> Result<(Eleme
     }
     let name = format!("capacitor.{}", o.name);
     let cap = Capacitor { name: o.name.clone(), element, y_full: yp.clone(), steps, closed };
-    Ok((Element { name, nodes, y: yp, buses: vec![bus_index] }, cap))
+    Ok((Element { name, nodes, y: yp, buses: vec![bus_index], open: false }, cap))
 }
 
 /// A `Reactor`: in series between `bus1` and `bus2` when `bus2` is given,
@@ -1034,7 +1125,7 @@ fn build_reactor(o: &Object, b: &mut Builder, omega: f64) -> Result<Element> {
         if delta {
             return Err(err(&o.at, format!("{what}: a delta shunt reactor is not modelled (wye, or give bus2)")));
         }
-        return Ok(Element { name: format!("reactor.{}", o.name), nodes: na, y: ys, buses: vec![ba] });
+        return Ok(Element { name: format!("reactor.{}", o.name), nodes: na, y: ys, buses: vec![ba], open: false });
     };
     let (bb, nb) = b.terminal(bus2, phases, phases)?;
     let n = phases;
@@ -1053,6 +1144,7 @@ fn build_reactor(o: &Object, b: &mut Builder, omega: f64) -> Result<Element> {
         nodes: na.into_iter().chain(nb).collect(),
         y,
         buses: vec![ba, bb],
+        open: false,
     })
 }
 
@@ -1085,6 +1177,23 @@ mod tests {
         assert_eq!(f.transformers.iter().filter(|t| t.windings.len() == 3).count(), 1177);
         assert_eq!((f.regulators.len(), f.capacitors.len(), f.capcontrols.len()), (12, 10, 9));
         assert!(f.is_radial());
+    }
+
+    /// `Open` leaves the far bus dead; `Close` afterwards restores it.
+    #[test]
+    fn open_and_close_switch_an_element() {
+        let head =
+            "New Circuit.c basekv=12.47 bus1=a\nNew Line.sw bus1=a bus2=b switch=yes\nNew Load.l bus1=b kw=100\n";
+        let v_b = |tail: &str| {
+            let s = Script::parse(&format!("{head}{tail}"), "t.dss", Path::new(".")).unwrap();
+            let mut f = Feeder::from_script(&s).unwrap();
+            let sol = f.solve().unwrap();
+            let b = f.nodes.iter().position(|&(bus, _)| f.buses[bus] == "b").unwrap();
+            (sol.vm_pu[b], f.links().len())
+        };
+        assert_eq!(v_b("Open Line.sw 1\n"), (0.0, 0));
+        let (closed, links) = v_b("Open Line.sw 1\nClose Line.sw 1\n");
+        assert!(closed > 0.99 && links == 1, "{closed}");
     }
 
     /// Malformed scripts fail with file:line and what was expected, never a panic.
