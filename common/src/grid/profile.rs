@@ -113,13 +113,33 @@ impl Profile {
 
     /// An OpenDSS `LoadShape`'s multipliers at 15-minute steps over a year
     /// (held from each point to the next, repeated).
+    /// The points come from `mult=[…]`, `mult=(file=x.csv)` or `csvfile=x.csv`
+    /// (one multiplier per line, or `hour,mult`: the last column is read),
+    /// the file relative to the script that names it.
     pub fn from_loadshape(o: &Object) -> Result<Self> {
-        let mult = o.get("mult").ok_or_else(|| Error::Parse {
+        let mult = o.get("mult").or_else(|| o.get("csvfile")).ok_or_else(|| Error::Parse {
             file: o.at.file.clone(),
             line: o.at.line,
-            reason: format!("loadshape.{}: no mult=[…] (files for mult are not read yet)", o.name),
+            reason: format!("loadshape.{}: no mult=[…], mult=(file=…) or csvfile=", o.name),
         })?;
-        let points = dss::numbers(mult)?;
+        let file = match (mult.key.as_str(), mult.value.split_once('=')) {
+            ("csvfile", _) => Some(mult.value.as_str()),
+            (_, Some((k, v))) if k.trim().eq_ignore_ascii_case("file") => Some(v),
+            _ => None,
+        };
+        let points = match file {
+            Some(name) => {
+                let dir = Path::new(&mult.at.file).parent().unwrap_or(Path::new("."));
+                Self::from_csv(&dir.join(name.trim()))
+                    .map_err(|e| Error::Parse {
+                        file: mult.at.file.clone(),
+                        line: mult.at.line,
+                        reason: format!("loadshape.{}: {e}", o.name),
+                    })?
+                    .values
+            }
+            None => dss::numbers(mult)?,
+        };
         let hours = match (o.get("interval"), o.get("minterval"), o.get("sinterval")) {
             (_, Some(p), _) => dss::number(p)? / 60.0,
             (_, _, Some(p)) => dss::number(p)? / 3600.0,
@@ -177,6 +197,17 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let f = dir.join("p.csv");
         std::fs::write(&f, "time,mult\n0,0.5\n15,0.7\n").unwrap();
+        // A LoadShape reading that file, by either spelling, relative to its script.
+        let script = dir.join("shape.dss");
+        for spec in ["mult=(file=p.csv)", "csvfile=p.csv"] {
+            std::fs::write(&script, format!("New LoadShape.s npts=2 interval=12 {spec}\n")).unwrap();
+            let s = dss::Script::load(&script).unwrap();
+            let shape = Profile::from_loadshape(&s.objects[0]).unwrap();
+            assert_eq!((shape.at(0), shape.at(48)), (0.5, 0.7), "{spec}");
+        }
+        std::fs::write(&script, "New LoadShape.s npts=2 interval=12 mult=(file=none.csv)\n").unwrap();
+        let e = Profile::from_loadshape(&dss::Script::load(&script).unwrap().objects[0]).unwrap_err().to_string();
+        assert!(e.contains("shape.dss:1:") && e.contains("none.csv"), "{e}");
         assert_eq!(Profile::from_csv(&f).unwrap().values, vec![0.5, 0.7]);
         std::fs::write(&f, "time,mult\n0,0.5\n15,x\n").unwrap();
         let e = Profile::from_csv(&f).unwrap_err().to_string();
