@@ -273,9 +273,9 @@ mod tests {
         assert!(tree_minimum(&net("case14.m")).is_none(), "case14 is meshed");
     }
 
-    /// The IEEE 8500 feeder at full size: the tree algorithm's placement
-    /// equals the integer program's count, the exact rank test finds it
-    /// observable, and it is locally minimal (drop any sampled PMU and some
+    /// The IEEE 8500 feeder at full size: a PMU at every bus observes it; the
+    /// tree algorithm's placement equals the integer program's count, the
+    /// exact rank test finds it observable, and it is locally minimal (drop any sampled PMU and some
     /// bus goes dark).
     #[test]
     fn ieee8500_placement_is_minimal_and_observable_by_rank() {
@@ -288,6 +288,8 @@ mod tests {
         let (seen, rank) = crate::grid::observe::numerical_with_rank(&n, &tree, false);
         assert_eq!(rank, n.len());
         assert!(seen.iter().all(|&s| s));
+        let every: Vec<usize> = (0..n.len()).collect();
+        assert_eq!(crate::grid::observe::numerical_with_rank(&n, &every, false).1, n.len(), "a full PMU set");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         for _ in 0..10 {
             let drop = rng.random_range(0..tree.len());
