@@ -18,9 +18,6 @@
 
 use std::collections::BTreeMap;
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
 use super::Network;
 
 /// Which buses are observed with PMUs at `pmus` (bus indices).
@@ -81,11 +78,16 @@ pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<boo
 /// [`numerical`] and the rank of H.
 pub fn numerical_with_rank(net: &Network, pmus: &[usize], zero_injection: bool) -> (Vec<bool>, usize) {
     let n = net.len();
-    // One weight per link, the same from both ends, from a fixed seed.
+    // One weight per link, the same from both ends: a fixed hash of the pair
+    // (SplitMix64's finaliser), uniform enough for Schwartz–Zippel, and far
+    // cheaper than seeding a generator per link.
     let weight = |a: usize, b: usize| -> u64 {
         let (lo, hi) = (a.min(b) as u64, a.max(b) as u64);
-        let mut rng = ChaCha8Rng::seed_from_u64(lo.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ hi);
-        rng.random_range(1..P)
+        let mut z = lo.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ hi.wrapping_add(0xD1B5_4A32_D192_ED03);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        1 + z % (P - 1)
     };
     let mut basis = Echelon::default();
     for &p in pmus {
@@ -116,11 +118,16 @@ pub fn numerical_with_rank(net: &Network, pmus: &[usize], zero_injection: bool) 
 const P: u64 = (1 << 61) - 1;
 
 fn add(a: u64, b: u64) -> u64 {
-    (a + b) % P
+    let s = a + b;
+    if s >= P { s - P } else { s }
 }
 
+/// a·b mod 2⁶¹ − 1 without a 128-bit division: 2⁶¹ ≡ 1, so the high bits
+/// fold onto the low ones.
 fn mul(a: u64, b: u64) -> u64 {
-    ((u128::from(a) * u128::from(b)) % u128::from(P)) as u64
+    let p = u128::from(a) * u128::from(b);
+    let folded = (p as u64 & P) + (p >> 61) as u64;
+    if folded >= P { folded - P } else { folded }
 }
 
 fn inverse(a: u64) -> u64 {
@@ -205,9 +212,25 @@ mod tests {
     use std::path::Path;
 
     use rand::seq::index::sample;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     use super::*;
     use crate::grid::matpower::Case;
+
+    /// The folded Mersenne arithmetic against plain 128-bit remainders.
+    #[test]
+    fn modular_arithmetic_matches_the_definition() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let edge = [0, 1, P - 1, P / 2, (1 << 60) + 3];
+        for k in 0..10_000 {
+            let (a, b) =
+                if k < 25 { (edge[k / 5], edge[k % 5]) } else { (rng.random_range(0..P), rng.random_range(0..P)) };
+            assert_eq!(u128::from(mul(a, b)), u128::from(a) * u128::from(b) % u128::from(P), "{a} · {b}");
+            assert_eq!(u128::from(add(a, b)), (u128::from(a) + u128::from(b)) % u128::from(P), "{a} + {b}");
+        }
+        assert_eq!(mul(inverse(12345), 12345), 1);
+    }
 
     fn names(n: usize) -> Vec<String> {
         (1..=n).map(|i| i.to_string()).collect()
