@@ -95,13 +95,16 @@ pub enum CapAction {
     Open,
 }
 
+/// The position in `items` of the one `o` names by `key` (`transformer=t1`),
+/// with `noun` in the error when there is none.
+fn named<T>(o: &Object, key: &str, items: &[T], name: impl Fn(&T) -> &str, noun: &str) -> Result<usize> {
+    let p = o.get(key).ok_or_else(|| err(&o.at, format!("{}.{}: no {key}=", o.class, o.name)))?;
+    let wanted = p.value.to_ascii_lowercase();
+    items.iter().position(|x| name(x) == wanted).ok_or_else(|| err(&p.at, format!("{key}={}: no such {noun}", p.value)))
+}
+
 pub(super) fn build_regulator(o: &Object, transformers: &[Transformer]) -> Result<Regulator> {
-    let t = o.get("transformer").ok_or_else(|| err(&o.at, format!("regcontrol.{}: no transformer=", o.name)))?;
-    let name = t.value.to_ascii_lowercase();
-    let transformer = transformers
-        .iter()
-        .position(|x| x.name == name)
-        .ok_or_else(|| err(&t.at, format!("transformer={}: no such transformer", t.value)))?;
+    let transformer = named(o, "transformer", transformers, |t| &t.name, "transformer")?;
     let winding = num(o, "winding", 1.0)? as usize;
     if !(1..=transformers[transformer].windings.len()).contains(&winding) {
         return Err(err(&o.at, format!("regcontrol.{}: winding={winding}", o.name)));
@@ -127,23 +130,13 @@ pub(super) fn build_regulator(o: &Object, transformers: &[Transformer]) -> Resul
 /// and 126 V).
 pub(super) fn build_capcontrol(o: &Object, elements: &[Element], capacitors: &[Capacitor]) -> Result<CapControl> {
     let what = format!("capcontrol.{}", o.name);
-    let cap = o.get("capacitor").ok_or_else(|| err(&o.at, format!("{what}: no capacitor=")))?;
-    let cap_name = cap.value.to_ascii_lowercase();
-    let capacitor = capacitors
-        .iter()
-        .position(|c| c.name == cap_name)
-        .ok_or_else(|| err(&cap.at, format!("capacitor={}: no such capacitor", cap.value)))?;
-    let el = o.get("element").ok_or_else(|| err(&o.at, format!("{what}: no element=")))?;
-    let el_name = el.value.to_ascii_lowercase();
-    let element = elements
-        .iter()
-        .position(|e| e.name == el_name)
-        .ok_or_else(|| err(&el.at, format!("element={}: no such element (class.name)", el.value)))?;
+    let capacitor = named(o, "capacitor", capacitors, |c| &c.name, "capacitor")?;
+    let element = named(o, "element", elements, |e| &e.name, "element (class.name)")?;
     let terminal = num(o, "terminal", 1.0)? as usize;
     if !(1..=elements[element].buses.len()).contains(&terminal) {
         return Err(err(
             &o.at,
-            format!("{what}: terminal={terminal}, {el_name} has {}", elements[element].buses.len()),
+            format!("{what}: terminal={terminal}, {} has {}", elements[element].name, elements[element].buses.len()),
         ));
     }
     let kind = match o.get("type").map(|p| p.value.to_ascii_lowercase()) {
