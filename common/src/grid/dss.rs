@@ -174,6 +174,13 @@ impl Script {
                         }
                         _ => unreachable!(),
                     };
+                    if verb == "new" && self.objects[k].class == "line" {
+                        // A line takes the earth model in force when it is created (OpenDSS's
+                        // DefaultEarthModel); a later `Set EarthModel` leaves it alone.
+                        if let Some(p) = self.option("earthmodel").cloned() {
+                            self.objects[k].props.push(Prop { key: "earthmodel".into(), ..p });
+                        }
+                    }
                     state.last = Some(k);
                     push_props(&mut self.objects[k], rest, &at);
                 }

@@ -28,6 +28,7 @@ use faer::sparse::{SparseColMat, Triplet};
 use super::control::{CapAction, build_capcontrol, build_regulator};
 pub use super::control::{CapControl, Capacitor, Regulator};
 use super::dss::{self, Object, Prop, Script, Span};
+use super::geometry;
 pub use super::transformer::{Transformer, Winding};
 use crate::{Error, Result};
 
@@ -302,7 +303,7 @@ pub(super) fn invert(n: usize, m: &[c64]) -> Option<Vec<c64>> {
 }
 
 /// Metres per length unit.
-fn unit_length(unit: &str, at: &Span) -> Result<Option<f64>> {
+pub(super) fn unit_length(unit: &str, at: &Span) -> Result<Option<f64>> {
     Ok(Some(match unit.to_ascii_lowercase().as_str() {
         "none" | "" => return Ok(None),
         "mi" => 1609.344,
@@ -382,6 +383,51 @@ fn per_length(obj: &Object, phases: usize, base: Option<&PerLength>) -> Result<P
     Ok(PerLength { phases: n, z, c: cap, unit })
 }
 
+/// The impedance a line takes from `geometry=` or `spacing=` + `wires=`,
+/// when that is the last way its impedance was given (OpenDSS lets a later
+/// `linecode=`, sequence or matrix value, or `switch=yes` replace it).
+fn line_geometry(
+    o: &Object,
+    geometries: &BTreeMap<String, geometry::Geometry>,
+    spacings: &BTreeMap<String, geometry::Spacing>,
+    wires: &BTreeMap<String, geometry::Wire>,
+    frequency: f64,
+) -> Result<Option<PerLength>> {
+    const OTHERS: [&str; 13] =
+        ["linecode", "r1", "x1", "r0", "x0", "c1", "c0", "b1", "b0", "rmatrix", "xmatrix", "cmatrix", "switch"];
+    let last =
+        |keys: &[&str]| o.props.iter().rposition(|p| keys.contains(&p.key.as_str()) && (p.key != "switch" || yes(p)));
+    let geometry_at = last(&["geometry", "spacing", "wires", "cncables", "tscables"]);
+    let other_at = last(&OTHERS);
+    let Some(at) = geometry_at.filter(|&g| other_at.is_none_or(|k| k < g)) else { return Ok(None) };
+    let p = &o.props[at];
+    let g = match p.key.as_str() {
+        "geometry" => geometries
+            .get(&p.value.to_ascii_lowercase())
+            .ok_or_else(|| err(&p.at, format!("geometry={}: no such LineGeometry", p.value)))?
+            .clone(),
+        "cncables" | "tscables" => {
+            return Err(err(&p.at, format!("line.{}: {} (cable constants) is not supported", o.name, p.key)));
+        }
+        _ => {
+            let (Some(s), Some(w)) = (o.get("spacing"), o.get("wires")) else {
+                return Err(err(&p.at, format!("line.{}: spacing= and wires= go together", o.name)));
+            };
+            let spacing = spacings
+                .get(&s.value.to_ascii_lowercase())
+                .ok_or_else(|| err(&s.at, format!("spacing={}: no such LineSpacing", s.value)))?;
+            geometry::from_spacing(spacing, w, wires)?
+        }
+    };
+    let rho = num(o, "rho", 100.0)?;
+    if rho <= 0.0 {
+        return Err(err(&o.at, format!("line.{}: rho must be > 0", o.name)));
+    }
+    let model = o.get("earthmodel").map_or(Ok(geometry::EarthModel::Deri), geometry::EarthModel::parse)?;
+    let (phases, z, c) = geometry::per_metre(&g, frequency, rho, model);
+    Ok(Some(PerLength { phases, z, c, unit: Some(1.0) }))
+}
+
 impl Feeder {
     pub fn load(path: &Path) -> Result<Self> {
         Self::from_script(&Script::load(path)?)
@@ -397,12 +443,41 @@ impl Feeder {
             notes: script.notes.clone(),
             noted: Default::default(),
         };
+        for p in &script.options {
+            let why = match p.key.as_str() {
+                "defaultbasefrequency"
+                | "voltagebases"
+                | "maxcontroliter"
+                | "controlmode"
+                | "loadmult"
+                | "earthmodel" => continue,
+                "maxiterations" | "tolerance" => "the solver always converges to 1e-8 within 100 iterations",
+                "mode" if p.value.eq_ignore_ascii_case("snapshot") => continue,
+                _ => "it is not modelled",
+            };
+            b.note(&format!("set {}", p.key), format!("{}: `Set {}={}` is ignored: {why}", p.at, p.key, p.value));
+        }
         let frequency = script.option("defaultbasefrequency").map_or(Ok(60.0), dss::number)?;
         let omega = 2.0 * std::f64::consts::PI * frequency;
         let mut codes: BTreeMap<String, PerLength> = BTreeMap::new();
         for o in objects.iter().filter(|o| o.class == "linecode") {
             codes.insert(o.name.clone(), per_length(o, 3, None)?);
         }
+        let wires = objects
+            .iter()
+            .filter(|o| o.class == "wiredata")
+            .map(|o| Ok((o.name.clone(), geometry::wire(o)?)))
+            .collect::<Result<BTreeMap<_, _>>>()?;
+        let spacings = objects
+            .iter()
+            .filter(|o| o.class == "linespacing")
+            .map(|o| Ok((o.name.clone(), geometry::spacing(o)?)))
+            .collect::<Result<BTreeMap<_, _>>>()?;
+        let geometries = objects
+            .iter()
+            .filter(|o| o.class == "linegeometry")
+            .map(|o| Ok((o.name.clone(), geometry::geometry(o, &wires, &spacings)?)))
+            .collect::<Result<BTreeMap<_, _>>>()?;
         let xfmr_codes: BTreeMap<String, Object> =
             objects.iter().filter(|o| o.class == "xfmrcode").map(|o| (o.name.clone(), o.clone())).collect();
         let (mut elements, mut loads, mut transformers, mut regulators) =
@@ -424,7 +499,7 @@ impl Feeder {
                     }
                     source = Some(build_source(o, &mut b)?);
                 }
-                "linecode" | "xfmrcode" => {}
+                "linecode" | "xfmrcode" | "wiredata" | "linespacing" | "linegeometry" => {}
                 "line" => {
                     let code = match o.get("linecode") {
                         Some(p) => Some(
@@ -434,14 +509,27 @@ impl Feeder {
                         ),
                         None => None,
                     };
-                    if code.is_none() && o.get("geometry").is_some() {
-                        let at = &o.get("geometry").map(|p| p.at.clone()).unwrap_or(o.at.clone());
-                        return Err(err(at, "Line geometry (WireData/LineGeometry) is not supported yet".into()));
-                    }
-                    let phases = o
-                        .get("phases")
-                        .map_or(Ok(code.map_or(3, |c| c.phases)), |p| dss::number(p).map(|v| v as usize))?;
-                    let data = per_length(o, phases, code)?;
+                    let from_geometry = line_geometry(o, &geometries, &spacings, &wires, frequency)?;
+                    let given = o.get("phases").map(|p| dss::number(p).map(|v| v as usize)).transpose()?;
+                    let phases = match &from_geometry {
+                        Some(g) => match given {
+                            Some(p) if p != g.phases => {
+                                return Err(err(
+                                    &o.at,
+                                    format!(
+                                        "line.{}: phases={p}, but its geometry has {} conductors",
+                                        o.name, g.phases
+                                    ),
+                                ));
+                            }
+                            _ => g.phases,
+                        },
+                        None => given.unwrap_or(code.map_or(3, |c| c.phases)),
+                    };
+                    let data = match from_geometry {
+                        Some(g) => g,
+                        None => per_length(o, phases, code)?,
+                    };
                     if data.phases != phases {
                         return Err(err(
                             &o.at,
