@@ -7,7 +7,10 @@
 //!   solution (what OpenDSS's `Solve` does the second time);
 //! - `<feeder>_observe`: the exact numerical observability check with the
 //!   minimum placement (with zero injection on IEEE 123, without on 8500,
-//!   where the zero-injection program is too slow; see the README).
+//!   where the zero-injection program is too slow; see the README);
+//! - `<feeder>_observe_kcl`: the same check with zero injection and a
+//!   seeded random third of the buses as PMUs, which leaves most of the
+//!   work to eliminating the KCL rows.
 //!
 //! `scripts/bench-power` runs this beside OpenDSS, PYPOWER and pandapower
 //! and reports ratios. Run alone: `cargo bench -p imsm-common --bench grid`.
@@ -20,6 +23,9 @@ use imsm_common::grid::feeder::Feeder;
 use imsm_common::grid::matpower::Case;
 use imsm_common::grid::ybus::Ybus;
 use imsm_common::grid::{Network, observe, pf, place};
+use rand::SeedableRng;
+use rand::seq::index::sample;
+use rand_chacha::ChaCha8Rng;
 
 fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -61,5 +67,9 @@ fn main() {
         let pmus = place::minimum(&net, zero_injection).expect("placement").pmus;
         let check = median_ms(reps, || drop(black_box(observe::numerical(&net, &pmus, zero_injection))));
         println!("{name}_observe={check:.4}");
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let third = sample(&mut rng, net.len(), net.len() / 3).into_vec();
+        let check = median_ms(reps, || drop(black_box(observe::numerical(&net, &third, true))));
+        println!("{name}_observe_kcl={check:.4}");
     }
 }

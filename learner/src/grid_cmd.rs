@@ -210,6 +210,13 @@ pub fn run(cmd: GridCommand) -> Result<()> {
         }
         GridCommand::Place { case, zero_injection } => {
             let net = network(&case)?;
+            if zero_injection && net.len() > 1000 {
+                // Measured: IEEE 8500 (4876 buses) does not finish in 10 minutes.
+                eprintln!(
+                    "note: {} buses with zero injection: the exact integer program may take many minutes",
+                    net.len()
+                );
+            }
             let p = place::minimum(&net, zero_injection)?;
             let buses: Vec<String> = p.pmus.iter().map(|&i| net.names[i].clone()).collect();
             println!("count: {}", p.pmus.len());

@@ -16,8 +16,6 @@
 //! measurements, i.e. when its unit vector lies in H's row space (no null
 //! vector of H moves it).
 
-use std::collections::BTreeMap;
-
 use super::Network;
 
 /// Which buses are observed with PMUs at `pmus` (bus indices).
@@ -63,14 +61,21 @@ pub fn is_observable(net: &Network, pmus: &[usize], zero_injection: bool) -> boo
 /// - with `zero_injection`, each zero-injection bus z adds Kirchhoff's
 ///   current law, row Σ_j y_zj·(e_z − e_j) = 0.
 ///
-/// A bus is observed when e_b lies in H's row space. The rank is computed
-/// exactly, by Gaussian elimination modulo the prime 2⁶¹ − 1 with seeded
-/// random link weights y, not in floating point: along a chain of k
-/// zero-injection buses H's smallest singular value shrinks like d^−k (d
-/// the degree), so on IEEE 123 a floating-point SVD cannot tell rank from
-/// round-off. H's rank is the same for all weights but a set of measure zero,
-/// and a random draw modulo a 61-bit prime misses it with probability below
-/// rows/2⁶¹ (Schwartz–Zippel).
+/// A bus is observed when e_b lies in H's row space. Scaling a row leaves
+/// the space alone, so a PMU's rows span exactly the unit vectors of its bus
+/// and neighbours, D; what is left is whether the KCL rows, restricted to the
+/// buses outside D, fix a bus there. That part is computed exactly, by
+/// sparse elimination modulo the prime 2⁶¹ − 1 with generic link weights y
+/// (a fixed hash), not in floating point: along a chain of k zero-injection
+/// buses H's smallest singular value shrinks like d^−k (d the degree), so on
+/// IEEE 123 a floating-point SVD cannot tell rank from round-off.
+///
+/// A bus outside D is unobserved when some null vector of the KCL rows moves
+/// it; one null vector with generic free values moves every such bus at
+/// once. Both generic choices fail only on a set of measure zero, which a
+/// draw modulo a 61-bit prime hits with probability below n/2⁶⁰
+/// (Schwartz–Zippel). `tests::dense_oracle` checks the whole against a
+/// dense elimination of the full weighted H.
 pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<bool> {
     numerical_with_rank(net, pmus, zero_injection).0
 }
@@ -78,40 +83,87 @@ pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<boo
 /// [`numerical`] and the rank of H.
 pub fn numerical_with_rank(net: &Network, pmus: &[usize], zero_injection: bool) -> (Vec<bool>, usize) {
     let n = net.len();
-    // One weight per link, the same from both ends: a fixed hash of the pair
-    // (SplitMix64's finaliser), uniform enough for Schwartz–Zippel, and far
-    // cheaper than seeding a generator per link.
-    let weight = |a: usize, b: usize| -> u64 {
-        let (lo, hi) = (a.min(b) as u64, a.max(b) as u64);
-        let mut z = lo.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ hi.wrapping_add(0xD1B5_4A32_D192_ED03);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        1 + z % (P - 1)
-    };
-    let mut basis = Echelon::default();
+    let mut seen = vec![false; n];
     for &p in pmus {
-        basis.insert(BTreeMap::from([(p, 1)]));
-        for &j in &net.adjacency[p] {
-            let y = weight(p, j);
-            basis.insert(BTreeMap::from([(p, y), (j, P - y)]));
+        seen[p] = true;
+        net.adjacency[p].iter().for_each(|&j| seen[j] = true);
+    }
+    let direct = seen.iter().filter(|&&s| s).count();
+    if !zero_injection || direct == n {
+        return (seen, direct);
+    }
+    // Columns: the buses outside D, leaves first, so that eliminating a
+    // radial feeder's KCL rows fills in little.
+    let mut col = vec![u32::MAX; n];
+    let mut bus_of = Vec::new();
+    for b in leaves_first(net) {
+        if !seen[b] {
+            col[b] = bus_of.len() as u32;
+            bus_of.push(b);
         }
     }
-    if zero_injection {
-        for z in (0..n).filter(|&z| net.zero_injection[z]) {
-            let mut row = BTreeMap::new();
-            let mut total = 0;
-            for &j in &net.adjacency[z] {
-                let y = weight(z, j);
-                total = add(total, y);
-                row.insert(j, P - y);
+    let mut basis = Echelon::new(bus_of.len());
+    let mut row = Vec::new();
+    for z in (0..n).filter(|&z| net.zero_injection[z]) {
+        row.clear();
+        let mut total = 0;
+        for &j in &net.adjacency[z] {
+            let y = weight(z, j);
+            total = add(total, y);
+            if !seen[j] {
+                row.push((col[j], P - y));
             }
-            row.insert(z, total);
-            basis.insert(row);
+        }
+        if !seen[z] && total != 0 {
+            row.push((col[z], total));
+        }
+        if !row.is_empty() {
+            row.sort_unstable_by_key(|e| e.0);
+            basis.insert(&mut row);
         }
     }
-    let seen = (0..n).map(|b| basis.reduce(BTreeMap::from([(b, 1)])).is_empty()).collect();
-    (seen, basis.rows.len())
+    let x = basis.null_vector();
+    for (k, &b) in bus_of.iter().enumerate() {
+        seen[b] = x[k] == 0;
+    }
+    (seen, direct + basis.rank())
+}
+
+/// A generic weight per link, the same from both ends: SplitMix64's
+/// finaliser of the pair, in 1..P.
+fn weight(a: usize, b: usize) -> u64 {
+    let (lo, hi) = (a.min(b) as u64, a.max(b) as u64);
+    1 + splitmix(lo.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ hi.wrapping_add(0xD1B5_4A32_D192_ED03)) % (P - 1)
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Buses in the order a tree is pruned, leaves first (which eliminates a
+/// tree without fill), then whatever loops remain, in index order.
+fn leaves_first(net: &Network) -> Vec<usize> {
+    let n = net.len();
+    let mut degree: Vec<usize> = net.adjacency.iter().map(Vec::len).collect();
+    let mut done = vec![false; n];
+    let mut order: Vec<usize> = (0..n).filter(|&b| degree[b] <= 1).collect();
+    order.iter().for_each(|&b| done[b] = true);
+    let mut next = 0;
+    while next < order.len() {
+        let b = order[next];
+        next += 1;
+        for &j in &net.adjacency[b] {
+            degree[j] = degree[j].saturating_sub(1);
+            if degree[j] <= 1 && !done[j] {
+                done[j] = true;
+                order.push(j);
+            }
+        }
+    }
+    order.extend((0..n).filter(|&b| !done[b]));
+    order
 }
 
 /// The Mersenne prime 2⁶¹ − 1.
@@ -120,6 +172,10 @@ const P: u64 = (1 << 61) - 1;
 fn add(a: u64, b: u64) -> u64 {
     let s = a + b;
     if s >= P { s - P } else { s }
+}
+
+fn sub(a: u64, b: u64) -> u64 {
+    if a >= b { a - b } else { a + P - b }
 }
 
 /// a·b mod 2⁶¹ − 1 without a 128-bit division: 2⁶¹ ≡ 1, so the high bits
@@ -143,40 +199,98 @@ fn inverse(a: u64) -> u64 {
     out
 }
 
-/// Rows in echelon form modulo P, keyed by their leading column, each
-/// scaled to lead with 1. Rows are sparse: H of a network is.
-#[derive(Debug, Default)]
+/// Sparse rows in row-echelon form modulo P over columns 0..m: each row is
+/// sorted by column, and its first (lead) column is no other row's. Rows
+/// are not scaled to lead with 1, which would cost an inverse each;
+/// elimination is fraction-free instead.
 struct Echelon {
-    rows: BTreeMap<usize, BTreeMap<usize, u64>>,
+    /// The row leading at each column, if any.
+    pivot: Vec<u32>,
+    /// Rows back to back, `start[k]..start[k + 1]` the k-th.
+    data: Vec<(u32, u64)>,
+    start: Vec<usize>,
+    scratch: Vec<(u32, u64)>,
 }
 
 impl Echelon {
-    /// `row` minus its components along the basis; empty when it is in the span.
-    fn reduce(&self, mut row: BTreeMap<usize, u64>) -> BTreeMap<usize, u64> {
-        let mut from = 0;
-        while let Some((&c, &v)) = row.range(from..).next() {
-            match self.rows.get(&c) {
-                Some(pivot) => {
-                    for (&k, &pv) in pivot {
-                        let e = row.entry(k).or_insert(0);
-                        *e = add(*e, P - mul(v, pv));
-                        if *e == 0 {
-                            row.remove(&k);
-                        }
-                    }
-                }
-                None => from = c + 1,
-            }
-        }
-        row
+    fn new(m: usize) -> Self {
+        Echelon { pivot: vec![u32::MAX; m], data: Vec::new(), start: vec![0], scratch: Vec::new() }
     }
 
-    fn insert(&mut self, row: BTreeMap<usize, u64>) {
-        let row = self.reduce(row);
-        let Some((&lead, &v)) = row.iter().find(|&(&c, _)| !self.rows.contains_key(&c)) else { return };
-        let scale = inverse(v);
-        let scaled: BTreeMap<usize, u64> = row.into_iter().map(|(k, x)| (k, mul(x, scale))).collect();
-        self.rows.insert(lead, scaled);
+    fn rank(&self) -> usize {
+        self.start.len() - 1
+    }
+
+    fn row(&self, k: u32) -> &[(u32, u64)] {
+        &self.data[self.start[k as usize]..self.start[k as usize + 1]]
+    }
+
+    /// Adds `row` (sorted, no zeros) to the basis unless it is in the span;
+    /// `row` is used up.
+    fn insert(&mut self, row: &mut Vec<(u32, u64)>) {
+        while let Some(&(c, v)) = row.first() {
+            let k = self.pivot[c as usize];
+            if k == u32::MAX {
+                self.pivot[c as usize] = self.rank() as u32;
+                self.data.extend_from_slice(row);
+                self.start.push(self.data.len());
+                return;
+            }
+            // row ← a·row − v·pivot, which cancels the lead.
+            let (s, e) = (self.start[k as usize], self.start[k as usize + 1]);
+            let a = self.data[s].1;
+            let (mut i, mut j) = (1, s + 1);
+            self.scratch.clear();
+            while i < row.len() || j < e {
+                let (ci, cj) = (row.get(i).map_or(u32::MAX, |x| x.0), if j < e { self.data[j].0 } else { u32::MAX });
+                let (c, val) = if ci < cj {
+                    i += 1;
+                    (ci, mul(a, row[i - 1].1))
+                } else if cj < ci {
+                    j += 1;
+                    (cj, sub(0, mul(v, self.data[j - 1].1)))
+                } else {
+                    i += 1;
+                    j += 1;
+                    (ci, sub(mul(a, row[i - 1].1), mul(v, self.data[j - 1].1)))
+                };
+                if val != 0 {
+                    self.scratch.push((c, val));
+                }
+            }
+            std::mem::swap(row, &mut self.scratch);
+        }
+    }
+
+    /// A null vector of the rows with generic (hashed, nonzero) values on
+    /// the free columns, by back substitution from the last column.
+    fn null_vector(&self) -> Vec<u64> {
+        let m = self.pivot.len();
+        // One Fermat inverse for all leads (Montgomery's batch trick).
+        let leads: Vec<u64> = (0..self.rank()).map(|k| self.data[self.start[k]].1).collect();
+        let mut prefix = Vec::with_capacity(leads.len());
+        let mut acc = 1;
+        for &l in &leads {
+            prefix.push(acc);
+            acc = mul(acc, l);
+        }
+        let mut inv_acc = inverse(acc);
+        let mut inv = vec![0; leads.len()];
+        for k in (0..leads.len()).rev() {
+            inv[k] = mul(inv_acc, prefix[k]);
+            inv_acc = mul(inv_acc, leads[k]);
+        }
+        let mut x = vec![0u64; m];
+        for c in (0..m).rev() {
+            let k = self.pivot[c];
+            x[c] = if k == u32::MAX {
+                1 + splitmix(c as u64 ^ 0x5DEE_CE66_D1CE_4E5B) % (P - 1)
+            } else {
+                let sum = self.row(k)[1..].iter().fold(0, |s, &(j, a)| add(s, mul(a, x[j as usize])));
+                mul(sub(0, sum), inv[k as usize])
+            };
+        }
+        x
     }
 }
 
@@ -230,6 +344,85 @@ mod tests {
             assert_eq!(u128::from(add(a, b)), (u128::from(a) + u128::from(b)) % u128::from(P), "{a} + {b}");
         }
         assert_eq!(mul(inverse(12345), 12345), 1);
+    }
+
+    /// The definition, densely and without the shortcuts: every row of H
+    /// weighted (a PMU's too), brought to reduced row-echelon form modulo P.
+    /// e_b is in the row space exactly when the row leading at b is e_b.
+    fn dense_oracle(net: &Network, pmus: &[usize], zero_injection: bool) -> (Vec<bool>, usize) {
+        let n = net.len();
+        let mut rows = Vec::new();
+        let unit = |b: usize| (0..n).map(|k| u64::from(k == b)).collect::<Vec<u64>>();
+        for &p in pmus {
+            rows.push(unit(p));
+            for &j in &net.adjacency[p] {
+                let mut r = vec![0; n];
+                (r[p], r[j]) = (weight(p, j), P - weight(p, j));
+                rows.push(r);
+            }
+        }
+        for z in (0..n).filter(|&z| zero_injection && net.zero_injection[z]) {
+            let mut r = vec![0; n];
+            for &j in &net.adjacency[z] {
+                r[z] = add(r[z], weight(z, j));
+                r[j] = P - weight(z, j);
+            }
+            rows.push(r);
+        }
+        let mut lead: Vec<Option<Vec<u64>>> = vec![None; n];
+        for mut r in rows {
+            for c in 0..n {
+                if let (f @ 1.., Some(pivot)) = (r[c], &lead[c]) {
+                    (0..n).for_each(|k| r[k] = sub(r[k], mul(f, pivot[k])));
+                }
+            }
+            let Some(c) = (0..n).find(|&c| r[c] != 0) else { continue };
+            let scale = inverse(r[c]);
+            r.iter_mut().for_each(|v| *v = mul(*v, scale));
+            for other in lead.iter_mut().flatten() {
+                let f = other[c];
+                (0..n).for_each(|k| other[k] = sub(other[k], mul(f, r[k])));
+            }
+            lead[c] = Some(r);
+        }
+        let seen = (0..n).map(|b| lead[b].as_ref() == Some(&unit(b))).collect();
+        (seen, lead.iter().flatten().count())
+    }
+
+    /// The sparse test (PMU neighbourhoods as unit rows, then the KCL rows
+    /// eliminated leaves first, read through one generic null vector)
+    /// against the dense definition, bus by bus and in rank, on placements
+    /// from a single PMU to every bus, meshed and radial.
+    #[test]
+    fn sparse_rank_test_equals_the_dense_definition() {
+        let ieee123 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
+        let feeder = Network::from_feeder(&crate::grid::feeder::Feeder::load(&ieee123).unwrap());
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for (file, net, draws) in [
+            ("case14.m", net("case14.m"), 60),
+            ("case_ieee30.m", net("case_ieee30.m"), 60),
+            ("IEEE 123", feeder, 40),
+            ("case300.m", net("case300.m"), 20),
+        ] {
+            let (mut partial, mut kcl_fixes) = (0, 0);
+            for draw in 0..draws {
+                let k =
+                    if draw % 2 == 0 { rng.random_range(1..=net.len() / 3) } else { rng.random_range(1..=net.len()) };
+                let pmus = sample(&mut rng, net.len(), k).into_vec();
+                for zi in [false, true] {
+                    let fast = numerical_with_rank(&net, &pmus, zi);
+                    assert_eq!(fast, dense_oracle(&net, &pmus, zi), "{file} draw {draw} zi {zi} pmus {pmus:?}");
+                    partial += usize::from(fast.0.iter().any(|&s| !s));
+                    kcl_fixes += usize::from(zi && fast.0 != observed(&net, &pmus, false));
+                }
+            }
+            // Both outcomes, and cases where KCL observes more than the PMUs reach.
+            println!("{file}: {partial} partial, {kcl_fixes} fixed by KCL");
+            assert!(
+                partial > draws / 4 && kcl_fixes > draws / 10,
+                "{file}: {partial} partial, {kcl_fixes} fixed by KCL"
+            );
+        }
     }
 
     fn names(n: usize) -> Vec<String> {

@@ -98,14 +98,13 @@ impl Transformer {
         c64::new(0.0, -self.ppm * 1e-6 * va_phase / (v * v) / 2.0)
     }
 
-    /// The primitive admittance over all windings' conductors (winding 1's,
-    /// then winding 2's, …), siemens, row-major.
-    pub fn admittance(&self) -> (Vec<Node>, Vec<c64>) {
+    /// The short-circuit impedances between winding 1 and each other
+    /// winding, with their mutual terms (OpenDSS's ZB), ohms on a one-volt
+    /// base, order windings − 1.
+    fn zb(&self) -> Vec<c64> {
         let nw = self.windings.len();
-        let phases = self.phases;
         // One-volt base: ohms per unit are per-unit values times 1/VA per phase.
-        let va_phase = self.windings[0].kva * 1e3 / phases as f64;
-        let zbase = 1.0 / va_phase;
+        let zbase = self.phases as f64 / (self.windings[0].kva * 1e3);
         let r = |i: usize| self.windings[i].r_percent / 100.0;
         let pair = |i: usize, j: usize| -> f64 {
             // Position of pair (i, j), i < j, in 12, 13, …, 1n, 23, … order.
@@ -125,8 +124,19 @@ impl Transformer {
                 zb[j * m + i] = v;
             }
         }
-        // Invertible whenever the reactances are positive; `from_script` checked them.
-        let yb = invert(m, &zb).unwrap_or_else(|| vec![czero(); m * m]);
+        zb
+    }
+
+    /// The primitive admittance over all windings' conductors (winding 1's,
+    /// then winding 2's, …), siemens, row-major.
+    pub fn admittance(&self) -> (Vec<Node>, Vec<c64>) {
+        let nw = self.windings.len();
+        let phases = self.phases;
+        let va_phase = self.windings[0].kva * 1e3 / phases as f64;
+        let zbase = 1.0 / va_phase;
+        let m = nw - 1;
+        // Invertible: `build` checked it.
+        let yb = invert(m, &self.zb()).unwrap_or_else(|| vec![czero(); m * m]);
         // Y_1V = Aᵀ·YB·A with A = [−1 | I].
         let mut y1 = vec![czero(); nw * nw];
         for i in 0..m {
@@ -378,7 +388,7 @@ pub(super) fn build(
         let hv_delta = if windings[0].kv >= windings[1].kv { windings[0].delta } else { windings[1].delta };
         if hv_delta != hv_leads_lv { -1 } else { 1 }
     };
-    Ok(Transformer {
+    let t = Transformer {
         name: o.name.clone(),
         phases,
         windings,
@@ -388,7 +398,14 @@ pub(super) fn build(
         ppm,
         element,
         delta_direction,
-    })
+    };
+    if invert(t.windings.len() - 1, &t.zb()).is_none() {
+        return Err(err(
+            &o.at,
+            format!("transformer.{}: its short-circuit impedances are singular (as when X12 + X13 = X23)", o.name),
+        ));
+    }
+    Ok(t)
 }
 
 #[cfg(test)]
@@ -448,6 +465,10 @@ mod tests {
             ("New Transformer.t windings=3 buses=[a b]\n", "winding 3 has no bus"),
             ("New Transformer.t xfmrcode=nope buses=[a b]\n", "xfmrcode=nope: no such XfmrCode"),
             ("New Transformer.t buses=[a b] xhl=0\n", "reactance 1 is 0"),
+            (
+                "New Transformer.t windings=3 buses=[a b c] %rs=[0 0 0] xhl=1 xht=1 xlt=4\n",
+                "short-circuit impedances are singular",
+            ),
             ("New Transformer.t buses=[a b] wdg=3\n", "wdg=3: this transformer has 2 windings"),
             ("New Transformer.t windings=3 buses=[a b c] xscarray=[1 2]\n", "xscarray: 2 values"),
             ("New Transformer.t buses=[a b] leadlag=sideways\n", "leadlag=sideways"),
