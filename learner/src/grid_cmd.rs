@@ -32,6 +32,12 @@ pub enum GridCommand {
         /// as OpenDSS's event log; feeders only.
         #[arg(long)]
         events: bool,
+        /// Write every element's conductor currents as CSV
+        /// (`element,conductor,i_re,i_im`, amperes into the element, conductors
+        /// numbered from 1 terminal by terminal as OpenDSS's
+        /// `CktElement.Currents`); feeders only.
+        #[arg(long, value_name = "FILE.csv")]
+        currents: Option<PathBuf>,
     },
     /// The minimum number of PMUs for full observability, where, and the
     /// proof of minimality (integer program at zero gap, or the tree algorithm).
@@ -134,7 +140,7 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
         }
-        GridCommand::Pf { case, voltages, load_mult, events } if is_dss(&case) => {
+        GridCommand::Pf { case, voltages, load_mult, events, currents } if is_dss(&case) => {
             let start = std::time::Instant::now();
             let mut f = feeder(&case)?;
             if let Some(m) = load_mult {
@@ -179,8 +185,20 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                 let rows = (0..f.nodes.len()).map(|n| (f.node_name(n), sol.vm_pu[n], sol.v[n].arg().to_degrees()));
                 write_voltages(&path, rows)?;
             }
+            if let Some(path) = currents {
+                let mut out = String::from("element,conductor,i_re,i_im\n");
+                for k in 0..f.elements.len() {
+                    for (c, i) in f.element_currents(k, &sol.v).iter().enumerate() {
+                        out += &format!("{},{},{:.12e},{:.12e}\n", f.elements[k].name, c + 1, i.re, i.im);
+                    }
+                }
+                std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
+            }
         }
-        GridCommand::Pf { case, voltages, load_mult, .. } => {
+        GridCommand::Pf { case, voltages, load_mult, currents, .. } => {
+            if currents.is_some() {
+                bail!("--currents applies to OpenDSS feeders");
+            }
             if load_mult.is_some() {
                 bail!("--load-mult applies to OpenDSS feeders; scale a MATPOWER case's Pd/Qd instead");
             }

@@ -5,6 +5,8 @@ OpenDSS master file, compared node by node with the voltages our
 Usage:
   opendss_pf.py MASTER.dss OURS.csv [--tol 0.005] [--set "maxiterations=20" ...]
                 [--taps "reg1=3 reg2=-1"]   (our final taps, as `grid pf` prints them)
+  opendss_pf.py MASTER.dss OURS.csv --currents OURS_I.csv [--itol 1e-5]
+                (also every line's conductor currents, from `grid pf --currents`)
   opendss_pf.py MASTER.dss --dump OUT.csv       (write OpenDSS's voltages)
 Exits non-zero, naming the worst node, when a relative magnitude difference
 exceeds --tol, or when --taps differ from OpenDSS's final tap positions.
@@ -53,6 +55,8 @@ def main():
     p.add_argument("--tol", type=float, default=0.005)
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--taps")
+    p.add_argument("--currents")
+    p.add_argument("--itol", type=float, default=1e-5)
     a = p.parse_args()
     names, pu, angles, taps, cold, iters, ctrl = solve(a.master, a.set)
     print(f"{a.master}: OpenDSS {len(set(n.split('.')[0] for n in names))} buses, {len(names)} nodes, "
@@ -87,6 +91,43 @@ def main():
         if mine != theirs:
             sys.exit(f"{a.master}: taps differ: ours {mine}, OpenDSS {theirs}")
         print(f"taps identical to OpenDSS's ({len(mine)} regulators)")
+    if a.currents:
+        compare_currents(a.master, a.currents, a.itol)
+
+
+def compare_currents(master, path, tol):
+    """Every line's conductor currents against OpenDSS's CktElement.Currents.
+    The error is relative to the line's largest current, or to a thousandth
+    of the feeder's largest line current where a line carries almost nothing."""
+    ours = {}
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            if r["element"].startswith("line."):
+                ours.setdefault(r["element"], []).append(complex(float(r["i_re"]), float(r["i_im"])))
+    ckt = DSS.ActiveCircuit
+    theirs = {}
+    for name in ckt.Lines.AllNames:
+        ckt.SetActiveElement(f"Line.{name}")
+        el = ckt.ActiveCktElement
+        if not el.Enabled:
+            continue
+        c = el.Currents
+        theirs[f"line.{name.lower()}"] = [complex(c[2 * k], c[2 * k + 1]) for k in range(len(c) // 2)]
+    if set(ours) != set(theirs):
+        sys.exit(f"{master}: line sets differ: {sorted(set(ours) ^ set(theirs))[:10]}")
+    floor = 1e-3 * max(abs(i) for cs in theirs.values() for i in cs)
+    worst, dev = None, 0.0
+    for name, ref in theirs.items():
+        mine = ours[name]
+        if len(mine) != len(ref):
+            sys.exit(f"{master}: {name} has {len(mine)} conductors, OpenDSS {len(ref)}")
+        scale = max(max(abs(i) for i in ref), floor)
+        d = max(abs(x - y) for x, y in zip(mine, ref)) / scale
+        if d > dev:
+            worst, dev = name, d
+    print(f"max line current |dI|/I {dev:.2e} at {worst} ({len(theirs)} lines)")
+    if dev > tol:
+        sys.exit(f"{master}: line currents differ from OpenDSS beyond {tol}")
 
 
 if __name__ == "__main__":

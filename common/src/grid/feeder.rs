@@ -741,6 +741,19 @@ impl Feeder {
             .sum()
     }
 
+    /// The current into element `k` at each of its conductors (amperes, in
+    /// [`Element::nodes`] order: OpenDSS's `CktElement.Currents`), from node
+    /// voltages `v`. An opened element carries nothing.
+    pub fn element_currents(&self, k: usize, v: &[c64]) -> Vec<c64> {
+        let e = &self.elements[k];
+        let m = e.nodes.len();
+        if e.open {
+            return vec![czero(); m];
+        }
+        let volt: Vec<c64> = e.nodes.iter().map(|n| n.map_or(czero(), |i| v[i])).collect();
+        (0..m).map(|a| (0..m).map(|b| e.y[a * m + b] * volt[b]).sum()).collect()
+    }
+
     /// `bus.phase`, as OpenDSS names nodes.
     pub fn node_name(&self, n: usize) -> String {
         let (bus, phase) = self.nodes[n];

@@ -21,6 +21,7 @@ use faer::c64;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use super::feeder::{Feeder, czero};
 use super::ybus::Ybus;
 use crate::{Error, Result};
 
@@ -73,12 +74,26 @@ pub enum Quantity {
     Flow,
 }
 
+/// A noise-free reading.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Truth {
+    pub quantity: Quantity,
+    /// Index into [`Ybus::branches`] (or a feeder's [`Feeder::elements`]),
+    /// for currents and flows.
+    pub branch: Option<usize>,
+    /// A feeder's node (one phase of the bus); `None` for a MATPOWER bus.
+    pub node: Option<usize>,
+    pub value: c64,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reading {
     pub quantity: Quantity,
     pub bus: usize,
-    /// Index into [`Ybus::branches`], for currents and flows.
+    /// Index into [`Ybus::branches`] (or [`Feeder::elements`]), for currents and flows.
     pub branch: Option<usize>,
+    /// A feeder's node; `None` for a MATPOWER bus.
+    pub node: Option<usize>,
     pub truth: c64,
     pub value: c64,
     /// The regular error's standard deviation for this reading, σ·|truth|.
@@ -109,43 +124,146 @@ impl Snapshot<'_> {
     }
 
     /// The true values a PMU at `bus` reads.
-    pub fn pmu(&self, bus: usize) -> Vec<(Quantity, Option<usize>, c64)> {
-        std::iter::once((Quantity::Voltage, None, self.v[bus]))
-            .chain(self.incident(bus).map(|k| (Quantity::Current, Some(k), self.current(k, bus))))
+    pub fn pmu(&self, bus: usize) -> Vec<Truth> {
+        std::iter::once(truth(Quantity::Voltage, None, None, self.v[bus]))
+            .chain(self.incident(bus).map(|k| truth(Quantity::Current, Some(k), None, self.current(k, bus))))
             .collect()
     }
 
     /// The true values SCADA at `bus` reads.
-    pub fn scada(&self, bus: usize) -> Vec<(Quantity, Option<usize>, c64)> {
+    pub fn scada(&self, bus: usize) -> Vec<Truth> {
         let injected: c64 = self.ybus.row(bus).map(|(j, y)| y * self.v[j]).sum();
         [
-            (Quantity::VoltageMagnitude, None, c64::new(self.v[bus].norm(), 0.0)),
-            (Quantity::Injection, None, self.v[bus] * injected.conj()),
+            truth(Quantity::VoltageMagnitude, None, None, c64::new(self.v[bus].norm(), 0.0)),
+            truth(Quantity::Injection, None, None, self.v[bus] * injected.conj()),
         ]
         .into_iter()
-        .chain(self.incident(bus).map(|k| (Quantity::Flow, Some(k), self.v[bus] * self.current(k, bus).conj())))
+        .chain(
+            self.incident(bus).map(|k| truth(Quantity::Flow, Some(k), None, self.v[bus] * self.current(k, bus).conj())),
+        )
         .collect()
     }
 
     /// Readings of PMUs at `pmus` and SCADA at `scada`, in that order, with
     /// noise drawn from `rng`.
     pub fn read(&self, pmus: &[usize], scada: &[usize], noise: &Noise, rng: &mut impl Rng) -> Vec<Reading> {
-        let truths = pmus
-            .iter()
-            .flat_map(|&b| self.pmu(b).into_iter().map(move |t| (b, t)))
-            .chain(scada.iter().flat_map(|&b| self.scada(b).into_iter().map(move |t| (b, t))));
-        truths.map(|(bus, (quantity, branch, truth))| noisy(quantity, bus, branch, truth, noise, rng)).collect()
+        read(pmus, scada, |b| self.pmu(b), |b| self.scada(b), noise, rng)
     }
 }
 
-fn noisy(
-    quantity: Quantity,
-    bus: usize,
-    branch: Option<usize>,
-    truth: c64,
+/// A solved three-phase feeder. Its readings are per node (one phase of a
+/// bus), in volts, amperes and volt-amperes; the noise is relative, so the
+/// units do not change it.
+/// - A PMU at a bus reads each node's voltage phasor, and for every element
+///   joining the bus to another (line, switch, transformer, series
+///   reactor) the current from each node into it.
+/// - SCADA reads each node's |V|, its injected power (the current into
+///   every element at the node, loads and the source excluded, which by
+///   Kirchhoff's law is what loads and sources inject), and each such
+///   element's power flow.
+#[derive(Clone, Copy, Debug)]
+pub struct FeederSnapshot<'a> {
+    pub feeder: &'a Feeder,
+    /// Node voltages, volts ([`super::feeder::FlowSolution::v`]).
+    pub v: &'a [c64],
+}
+
+impl FeederSnapshot<'_> {
+    /// The current into element `k` from each node of `bus` it touches,
+    /// its conductors on one node summed (a split-phase winding pair).
+    fn currents(&self, k: usize, bus: usize) -> Vec<(usize, c64)> {
+        let f = self.feeder;
+        let i = f.element_currents(k, self.v);
+        let mut out: Vec<(usize, c64)> = Vec::new();
+        for (node, current) in f.elements[k].nodes.iter().zip(i) {
+            let Some(n) = *node else { continue };
+            if f.nodes[n].0 != bus {
+                continue;
+            }
+            match out.iter_mut().find(|(m, _)| *m == n) {
+                Some((_, total)) => *total += current,
+                None => out.push((n, current)),
+            }
+        }
+        out.sort_by_key(|&(n, _)| n);
+        out
+    }
+
+    fn nodes(&self, bus: usize) -> impl Iterator<Item = usize> + '_ {
+        (0..self.feeder.nodes.len()).filter(move |&n| self.feeder.nodes[n].0 == bus)
+    }
+
+    /// Elements joining `bus` to another bus.
+    fn branches(&self, bus: usize) -> impl Iterator<Item = usize> + '_ {
+        self.feeder
+            .elements
+            .iter()
+            .enumerate()
+            .filter(move |(_, e)| e.buses.len() > 1 && e.buses.contains(&bus) && e.buses.iter().any(|&b| b != bus))
+            .map(|(k, _)| k)
+    }
+
+    pub fn pmu(&self, bus: usize) -> Vec<Truth> {
+        let voltages = self.nodes(bus).map(|n| truth(Quantity::Voltage, None, Some(n), self.v[n]));
+        let currents = self.branches(bus).flat_map(|k| {
+            self.currents(k, bus).into_iter().map(move |(n, i)| truth(Quantity::Current, Some(k), Some(n), i))
+        });
+        voltages.chain(currents).collect()
+    }
+
+    pub fn scada(&self, bus: usize) -> Vec<Truth> {
+        let f = self.feeder;
+        let mut out: Vec<Truth> = self
+            .nodes(bus)
+            .map(|n| truth(Quantity::VoltageMagnitude, None, Some(n), c64::new(self.v[n].norm(), 0.0)))
+            .collect();
+        let mut injected: Vec<(usize, c64)> = self.nodes(bus).map(|n| (n, czero())).collect();
+        for k in (0..f.elements.len()).filter(|&k| f.elements[k].buses.contains(&bus)) {
+            for (n, i) in self.currents(k, bus) {
+                if let Some((_, total)) = injected.iter_mut().find(|(m, _)| *m == n) {
+                    *total += i;
+                }
+            }
+        }
+        out.extend(injected.iter().map(|&(n, i)| truth(Quantity::Injection, None, Some(n), self.v[n] * i.conj())));
+        for k in self.branches(bus) {
+            out.extend(
+                self.currents(k, bus)
+                    .into_iter()
+                    .map(|(n, i)| truth(Quantity::Flow, Some(k), Some(n), self.v[n] * i.conj())),
+            );
+        }
+        out
+    }
+
+    /// Readings of PMUs at buses `pmus` and SCADA at buses `scada`, in that
+    /// order, with noise drawn from `rng`.
+    pub fn read(&self, pmus: &[usize], scada: &[usize], noise: &Noise, rng: &mut impl Rng) -> Vec<Reading> {
+        read(pmus, scada, |b| self.pmu(b), |b| self.scada(b), noise, rng)
+    }
+}
+
+fn truth(quantity: Quantity, branch: Option<usize>, node: Option<usize>, value: c64) -> Truth {
+    Truth { quantity, branch, node, value }
+}
+
+fn read(
+    pmus: &[usize],
+    scada: &[usize],
+    pmu: impl Fn(usize) -> Vec<Truth>,
+    meter: impl Fn(usize) -> Vec<Truth>,
     noise: &Noise,
     rng: &mut impl Rng,
-) -> Reading {
+) -> Vec<Reading> {
+    let truths = pmus
+        .iter()
+        .flat_map(|&b| pmu(b).into_iter().map(move |t| (b, t)))
+        .chain(scada.iter().flat_map(|&b| meter(b).into_iter().map(move |t| (b, t))));
+    truths.map(|(bus, t)| noisy(bus, t, noise, rng)).collect()
+}
+
+fn noisy(bus: usize, t: Truth, noise: &Noise, rng: &mut impl Rng) -> Reading {
+    let Truth { quantity, branch, node, value: truth } = t;
     let sigma = noise.sigma * truth.norm();
     // Draw every random number whatever the outcome, so that one reading's
     // outlier does not shift the stream for the rest.
@@ -158,7 +276,7 @@ fn noisy(
     } else {
         c64::new(a, b) * (sigma * k / std::f64::consts::SQRT_2)
     };
-    Reading { quantity, bus, branch, truth, value: truth + error, sigma, outlier }
+    Reading { quantity, bus, branch, node, truth, value: truth + error, sigma, outlier }
 }
 
 #[cfg(test)]
@@ -191,13 +309,13 @@ mod tests {
         for (b, bus) in case.buses.iter().enumerate() {
             let shunt = c64::new(bus.gs, bus.bs) / case.base_mva * v[b];
             let pmu = snap.pmu(b);
-            assert_eq!(pmu[0].2, v[b]);
-            let total: c64 = pmu[1..].iter().map(|r| r.2).sum::<c64>() + shunt;
+            assert_eq!(pmu[0].value, v[b]);
+            let total: c64 = pmu[1..].iter().map(|r| r.value).sum::<c64>() + shunt;
             assert!((total - injected[b]).norm() < 1e-12, "bus {}", bus.id);
             let scada = snap.scada(b);
             let pg: f64 = case.gens.iter().filter(|g| g.in_service && g.bus == bus.id).map(|g| g.pg).sum();
             if bus.kind == crate::grid::matpower::BusKind::Pq {
-                let s = scada[1].2 * case.base_mva;
+                let s = scada[1].value * case.base_mva;
                 assert!((s.re - (pg - bus.pd)).abs() < 1e-6 && (s.im + bus.qd).abs() < 1e-6, "bus {}: {s}", bus.id);
             }
         }
@@ -239,6 +357,40 @@ mod tests {
         assert_ne!(read(4), read(5));
         let exact = snap.read(&[1], &[], &Noise::exact(), &mut ChaCha8Rng::seed_from_u64(4));
         assert!(exact.iter().all(|r| r.value == r.truth));
+    }
+
+    /// Feeder readings on IEEE 123 against two other methods: the SCADA
+    /// injection at the source bus equals the power the Vsource delivers by
+    /// its own Thevenin equations, and at every zero-injection node the
+    /// currents into the elements cancel (Kirchhoff, as the solver solved
+    /// it). PMU currents are checked against OpenDSS's in
+    /// `scripts/test-power-reference`.
+    #[test]
+    fn feeder_readings_meet_the_source_and_kirchhoff() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
+        let mut f = Feeder::load(&path).unwrap();
+        let sol = f.solve().unwrap();
+        let snap = FeederSnapshot { feeder: &f, v: &sol.v };
+        let source = f.source_power(&sol.v);
+        let bus = f.buses.iter().position(|b| b == "150").unwrap();
+        let injected: c64 = snap.scada(bus).iter().filter(|t| t.quantity == Quantity::Injection).map(|t| t.value).sum();
+        assert!((injected - source).norm() < 1e-9 * source.norm(), "{injected} vs {source}");
+        let net = crate::grid::Network::from_feeder(&f);
+        let mut checked = 0;
+        for b in (0..f.buses.len()).filter(|&b| net.zero_injection[b]) {
+            for t in snap.scada(b).iter().filter(|t| t.quantity == Quantity::Injection) {
+                assert!(t.value.norm() < 1e-6 * source.norm(), "node {}: {}", f.node_name(t.node.unwrap()), t.value);
+                checked += 1;
+            }
+        }
+        assert!(checked > 50, "{checked} zero-injection nodes");
+        // A PMU reads each node's voltage and a current per node on each branch.
+        let pmu = snap.pmu(bus);
+        assert_eq!(pmu.iter().filter(|t| t.quantity == Quantity::Voltage).count(), 3);
+        assert!(pmu.iter().filter(|t| t.quantity == Quantity::Current).all(|t| t.node.is_some() && t.branch.is_some()));
+        let read = |seed| snap.read(&[bus], &[bus], &Noise::default(), &mut ChaCha8Rng::seed_from_u64(seed));
+        assert_eq!(read(3), read(3));
+        assert_ne!(read(3), read(4));
     }
 
     #[test]
