@@ -243,6 +243,188 @@ impl FeederSnapshot<'_> {
     }
 }
 
+/// The readings of PMUs at `pmus` and SCADA at `scada` as a real function h
+/// of the node voltages in rectangular coordinates, x = [Re V; Im V]
+/// (length 2 × nodes): each complex reading is two rows (real part, then
+/// imaginary), |V| one, in [`FeederSnapshot::read`]'s order. PMU rows are
+/// linear in x; SCADA's |V| and powers are not, and [`MeasurementModel::jacobian`]
+/// is their derivative at the snapshot's voltages, so that
+/// h(x) ≈ h(x0) + H·(x − x0) near the operating point.
+#[derive(Clone, Debug)]
+pub struct MeasurementModel {
+    /// (quantity, element, node) of each reading, in order.
+    readings: Vec<Truth>,
+    nodes: usize,
+}
+
+impl MeasurementModel {
+    pub fn new(snap: &FeederSnapshot<'_>, pmus: &[usize], scada: &[usize]) -> Self {
+        let readings =
+            pmus.iter().flat_map(|&b| snap.pmu(b)).chain(scada.iter().flat_map(|&b| snap.scada(b))).collect();
+        Self { readings, nodes: snap.feeder.nodes.len() }
+    }
+
+    /// Number of real rows of h.
+    pub fn len(&self) -> usize {
+        self.readings.iter().map(|t| if t.quantity == Quantity::VoltageMagnitude { 1 } else { 2 }).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.readings.is_empty()
+    }
+
+    /// h(x): the noise-free readings at voltages x.
+    pub fn eval(&self, feeder: &Feeder, x: &[f64]) -> Vec<f64> {
+        let v = phasors(x, self.nodes);
+        let snap = FeederSnapshot { feeder, v: &v };
+        let mut out = Vec::with_capacity(self.len());
+        for t in &self.readings {
+            let n = t.node.unwrap_or(0);
+            let value = match t.quantity {
+                Quantity::Voltage => v[n],
+                Quantity::VoltageMagnitude => {
+                    out.push(v[n].norm());
+                    continue;
+                }
+                Quantity::Current => current_at(&snap, t.branch.unwrap_or(0), n),
+                Quantity::Flow => v[n] * current_at(&snap, t.branch.unwrap_or(0), n).conj(),
+                Quantity::Injection => v[n] * injected_at(&snap, n).conj(),
+            };
+            out.extend([value.re, value.im]);
+        }
+        out
+    }
+
+    /// ∂h/∂x at voltages x, as (row, column, value) triplets.
+    pub fn jacobian(&self, feeder: &Feeder, x: &[f64]) -> Vec<(usize, usize, f64)> {
+        let n_nodes = self.nodes;
+        let v = phasors(x, n_nodes);
+        let snap = FeederSnapshot { feeder, v: &v };
+        let mut out = Vec::new();
+        let mut row = 0;
+        // d(a + jb) over x from complex derivatives dz/dV_m = y (z linear in V):
+        // d Re = Re y·dRe V − Im y·dIm V, d Im = Im y·dRe V + Re y·dIm V.
+        let linear = |out: &mut Vec<(usize, usize, f64)>, row: usize, terms: &[(usize, c64)], scale: c64| {
+            for &(m, y) in terms {
+                let y = y * scale;
+                out.extend([
+                    (row, m, y.re),
+                    (row, n_nodes + m, -y.im),
+                    (row + 1, m, y.im),
+                    (row + 1, n_nodes + m, y.re),
+                ]);
+            }
+        };
+        for t in &self.readings {
+            let n = t.node.unwrap_or(0);
+            match t.quantity {
+                Quantity::Voltage => {
+                    out.extend([(row, n, 1.0), (row + 1, n_nodes + n, 1.0)]);
+                }
+                Quantity::VoltageMagnitude => {
+                    let m = v[n].norm();
+                    if m > 0.0 {
+                        out.extend([(row, n, v[n].re / m), (row, n_nodes + n, v[n].im / m)]);
+                    }
+                    row += 1;
+                    continue;
+                }
+                Quantity::Current => {
+                    linear(&mut out, row, &admittance_row(feeder, t.branch.unwrap_or(0), n), c64::new(1.0, 0.0))
+                }
+                Quantity::Flow | Quantity::Injection => {
+                    let (i, terms) = match t.quantity {
+                        Quantity::Flow => {
+                            let k = t.branch.unwrap_or(0);
+                            (current_at(&snap, k, n), admittance_row(feeder, k, n))
+                        }
+                        _ => (injected_at(&snap, n), injection_row(feeder, n)),
+                    };
+                    // S = V·conj(I): dS = conj(I)·dV + V·conj(dI). With V = a + jb and
+                    // I = c + jd: P = ac + bd, Q = bc − ad.
+                    let (a, b, c, d) = (v[n].re, v[n].im, i.re, i.im);
+                    out.extend([(row, n, c), (row, n_nodes + n, d), (row + 1, n, -d), (row + 1, n_nodes + n, c)]);
+                    for &(m, y) in &terms {
+                        // dc = Re y·dRe V_m − Im y·dIm V_m, dd = Im y·dRe V_m + Re y·dIm V_m.
+                        let (dc_re, dc_im, dd_re, dd_im) = (y.re, -y.im, y.im, y.re);
+                        out.extend([
+                            (row, m, a * dc_re + b * dd_re),
+                            (row, n_nodes + m, a * dc_im + b * dd_im),
+                            (row + 1, m, b * dc_re - a * dd_re),
+                            (row + 1, n_nodes + m, b * dc_im - a * dd_im),
+                        ]);
+                    }
+                }
+            }
+            row += 2;
+        }
+        out
+    }
+
+    /// Hᵀ·r, for backpropagation through h.
+    pub fn vjp(jacobian: &[(usize, usize, f64)], r: &[f64], columns: usize) -> Vec<f64> {
+        let mut dx = vec![0.0; columns];
+        for &(i, j, a) in jacobian {
+            dx[j] += a * r[i];
+        }
+        dx
+    }
+}
+
+fn phasors(x: &[f64], n: usize) -> Vec<c64> {
+    (0..n).map(|k| c64::new(x[k], x[n + k])).collect()
+}
+
+/// The current into element `k` from node `n`.
+fn current_at(snap: &FeederSnapshot<'_>, k: usize, n: usize) -> c64 {
+    let bus = snap.feeder.nodes[n].0;
+    snap.currents(k, bus).into_iter().find(|&(m, _)| m == n).map_or(czero(), |(_, i)| i)
+}
+
+/// The current into every element at node `n`.
+fn injected_at(snap: &FeederSnapshot<'_>, n: usize) -> c64 {
+    let bus = snap.feeder.nodes[n].0;
+    (0..snap.feeder.elements.len())
+        .filter(|&k| snap.feeder.elements[k].buses.contains(&bus))
+        .map(|k| current_at(snap, k, n))
+        .sum()
+}
+
+/// ∂I/∂V_m of the current into element `k` from node `n`: the element's
+/// admittance summed over its conductors on n (rows) and on m (columns).
+fn admittance_row(feeder: &Feeder, k: usize, n: usize) -> Vec<(usize, c64)> {
+    let e = &feeder.elements[k];
+    let mut out: Vec<(usize, c64)> = Vec::new();
+    if e.open {
+        return out;
+    }
+    let size = e.nodes.len();
+    for a in (0..size).filter(|&a| e.nodes[a] == Some(n)) {
+        for b in 0..size {
+            let Some(m) = e.nodes[b] else { continue };
+            match out.iter_mut().find(|(j, _)| *j == m) {
+                Some((_, y)) => *y += e.y[a * size + b],
+                None => out.push((m, e.y[a * size + b])),
+            }
+        }
+    }
+    out
+}
+
+fn injection_row(feeder: &Feeder, n: usize) -> Vec<(usize, c64)> {
+    let bus = feeder.nodes[n].0;
+    let mut out: Vec<(usize, c64)> = Vec::new();
+    for k in (0..feeder.elements.len()).filter(|&k| feeder.elements[k].buses.contains(&bus)) {
+        for (m, y) in admittance_row(feeder, k, n) {
+            match out.iter_mut().find(|(j, _)| *j == m) {
+                Some((_, total)) => *total += y,
+                None => out.push((m, y)),
+            }
+        }
+    }
+    out
+}
+
 fn truth(quantity: Quantity, branch: Option<usize>, node: Option<usize>, value: c64) -> Truth {
     Truth { quantity, branch, node, value }
 }
@@ -391,6 +573,64 @@ mod tests {
         let read = |seed| snap.read(&[bus], &[bus], &Noise::default(), &mut ChaCha8Rng::seed_from_u64(seed));
         assert_eq!(read(3), read(3));
         assert_ne!(read(3), read(4));
+    }
+
+    /// h at the snapshot reproduces the noise-free readings; its Jacobian
+    /// matches central differences entry by entry; and the VJP matches the
+    /// directional derivative of r·h. On IEEE 123 with PMUs and SCADA at the
+    /// source, a regulator, a capacitor and a load bus.
+    #[test]
+    fn measurement_model_matches_readings_and_finite_differences() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
+        let mut f = Feeder::load(&path).unwrap();
+        let sol = f.solve().unwrap();
+        let snap = FeederSnapshot { feeder: &f, v: &sol.v };
+        let bus = |name: &str| f.buses.iter().position(|b| b == name).unwrap();
+        let (pmus, scada) = ([bus("150"), bus("9"), bus("83")], [bus("150r"), bus("83"), bus("48"), bus("11")]);
+        let model = MeasurementModel::new(&snap, &pmus, &scada);
+        let n = f.nodes.len();
+        let x0: Vec<f64> = sol.v.iter().map(|v| v.re).chain(sol.v.iter().map(|v| v.im)).collect();
+        let h0 = model.eval(&f, &x0);
+        let exact = snap.read(&pmus, &scada, &Noise::exact(), &mut ChaCha8Rng::seed_from_u64(1));
+        let flat: Vec<f64> = exact
+            .iter()
+            .flat_map(|r| {
+                if r.quantity == Quantity::VoltageMagnitude { vec![r.value.re] } else { vec![r.value.re, r.value.im] }
+            })
+            .collect();
+        assert_eq!(h0.len(), model.len());
+        assert!(h0.iter().zip(&flat).all(|(a, b)| (a - b).abs() <= 1e-9 * b.abs().max(1.0)));
+        let triplets = model.jacobian(&f, &x0);
+        let mut jac = vec![0.0; model.len() * 2 * n];
+        for &(i, j, a) in &triplets {
+            jac[i * 2 * n + j] += a;
+        }
+        let eps = 1e-3;
+        let row_scale: Vec<f64> = (0..model.len())
+            .map(|i| jac[i * 2 * n..(i + 1) * 2 * n].iter().fold(0.0f64, |m, a| m.max(a.abs())))
+            .collect();
+        for j in 0..2 * n {
+            let (mut up, mut down) = (x0.clone(), x0.clone());
+            up[j] += eps;
+            down[j] -= eps;
+            let (hu, hd) = (model.eval(&f, &up), model.eval(&f, &down));
+            for i in 0..model.len() {
+                let fd = (hu[i] - hd[i]) / (2.0 * eps);
+                let got = jac[i * 2 * n + j];
+                assert!((fd - got).abs() <= 1e-6 * row_scale[i].max(1e-12), "row {i} column {j}: {got} vs {fd}");
+            }
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let r: Vec<f64> = (0..model.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let u: Vec<f64> = (0..2 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let dx = MeasurementModel::vjp(&triplets, &r, 2 * n);
+        let along = |t: f64| {
+            let x: Vec<f64> = x0.iter().zip(&u).map(|(a, b)| a + t * b).collect();
+            model.eval(&f, &x).iter().zip(&r).map(|(h, r)| h * r).sum::<f64>()
+        };
+        let fd = (along(eps) - along(-eps)) / (2.0 * eps);
+        let got: f64 = dx.iter().zip(&u).map(|(a, b)| a * b).sum();
+        assert!((fd - got).abs() <= 1e-7 * fd.abs(), "{got} vs {fd}");
     }
 
     #[test]
