@@ -212,20 +212,13 @@ impl FeederSnapshot<'_> {
     }
 
     pub fn scada(&self, bus: usize) -> Vec<Truth> {
-        let f = self.feeder;
         let mut out: Vec<Truth> = self
             .nodes(bus)
             .map(|n| truth(Quantity::VoltageMagnitude, None, Some(n), c64::new(self.v[n].norm(), 0.0)))
             .collect();
-        let mut injected: Vec<(usize, c64)> = self.nodes(bus).map(|n| (n, czero())).collect();
-        for k in (0..f.elements.len()).filter(|&k| f.elements[k].buses.contains(&bus)) {
-            for (n, i) in self.currents(k, bus) {
-                if let Some((_, total)) = injected.iter_mut().find(|(m, _)| *m == n) {
-                    *total += i;
-                }
-            }
-        }
-        out.extend(injected.iter().map(|&(n, i)| truth(Quantity::Injection, None, Some(n), self.v[n] * i.conj())));
+        out.extend(
+            self.nodes(bus).map(|n| truth(Quantity::Injection, None, Some(n), self.v[n] * injected_at(self, n).conj())),
+        );
         for k in self.branches(bus) {
             out.extend(
                 self.currents(k, bus)
@@ -541,6 +534,13 @@ mod tests {
         assert!(exact.iter().all(|r| r.value == r.truth));
     }
 
+    fn ieee123() -> (Feeder, crate::grid::feeder::FlowSolution) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
+        let mut f = Feeder::load(&path).unwrap();
+        let sol = f.solve().unwrap();
+        (f, sol)
+    }
+
     /// Feeder readings on IEEE 123 against two other methods: the SCADA
     /// injection at the source bus equals the power the Vsource delivers by
     /// its own Thevenin equations, and at every zero-injection node the
@@ -549,9 +549,7 @@ mod tests {
     /// `scripts/test-power-reference`.
     #[test]
     fn feeder_readings_meet_the_source_and_kirchhoff() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
-        let mut f = Feeder::load(&path).unwrap();
-        let sol = f.solve().unwrap();
+        let (f, sol) = ieee123();
         let snap = FeederSnapshot { feeder: &f, v: &sol.v };
         let source = f.source_power(&sol.v);
         let bus = f.buses.iter().position(|b| b == "150").unwrap();
@@ -581,9 +579,7 @@ mod tests {
     /// source, a regulator, a capacitor and a load bus.
     #[test]
     fn measurement_model_matches_readings_and_finite_differences() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus/IEEE123Master.dss");
-        let mut f = Feeder::load(&path).unwrap();
-        let sol = f.solve().unwrap();
+        let (f, sol) = ieee123();
         let snap = FeederSnapshot { feeder: &f, v: &sol.v };
         let bus = |name: &str| f.buses.iter().position(|b| b == name).unwrap();
         let (pmus, scada) = ([bus("150"), bus("9"), bus("83")], [bus("150r"), bus("83"), bus("48"), bus("11")]);
