@@ -172,7 +172,7 @@ impl TrainConfig {
         self.adam.validate()?;
         self.policy.validate()?;
         self.intrinsic.validate()?;
-        if self.intrinsic.method == intrinsic::Method::Imsm && self.env.physics().is_none() {
+        if self.intrinsic.method == intrinsic::Method::Imsm && !self.env.has_physics() {
             return Err(Error::config(
                 "intrinsic.method",
                 format!("imsm needs an environment with physics; `{}` has none", self.env.id()),

@@ -12,7 +12,7 @@ pub struct ConfigArgs {
     /// Run configuration (TOML); flags below override its fields.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Environment: `cartpole`, `deep_sea:N` or `threat:N`.
+    /// Environment: `cartpole`, `deep_sea:N`, `threat:N` or `power:CASE[@COVERAGE]` (`power:ieee123@0.6`).
     #[arg(long)]
     pub env: Option<String>,
     #[arg(long)]

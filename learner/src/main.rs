@@ -8,6 +8,7 @@ mod grid_cmd;
 mod ingest;
 mod ledger;
 mod membership;
+mod power_cmd;
 mod render;
 mod router_cmd;
 mod serve;
@@ -33,9 +34,9 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Distributed learner: trajectories in over Zenoh, weights out.
     Run(Box<serve::RunArgs>),
-    /// Threat field: success rate of a planner or a trained policy over seeded episodes.
+    /// Threat field or power network: success rate of a planner or a trained policy over seeded episodes.
     Eval(threat_cmd::EvalArgs),
-    /// Threat field: draw one episode (true field, belief, path) as a PNG.
+    /// Draw one episode as a PNG: the threat field (field, belief, path) or the power network (observability, sensors, attack).
     Render(threat_cmd::RenderArgs),
     /// Power networks (MATPOWER cases): size, PMU placement, observability.
     #[command(subcommand)]

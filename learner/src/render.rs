@@ -20,7 +20,7 @@ use plotters::style::{FontStyle, register_font};
 
 const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
-fn font(size: u32) -> Result<TextStyle<'static>> {
+pub(crate) fn font(size: u32) -> Result<TextStyle<'static>> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| register_font("sans-serif", FontStyle::Normal, FONT).is_ok());
     if !ok {

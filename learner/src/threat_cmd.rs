@@ -50,7 +50,7 @@ pub struct RenderArgs {
 
 /// A trained actor–critic as a planner: it samples from its policy.
 #[derive(Debug)]
-struct PolicyPlanner {
+pub(crate) struct PolicyPlanner {
     agent: ActorCritic,
     rng: ChaCha8Rng,
     cache: AcCache<f32>,
@@ -64,16 +64,24 @@ impl Planner for PolicyPlanner {
         "checkpoint"
     }
     fn act(&mut self, env: &ThreatEnv) -> usize {
-        self.obs.resize(env.layout().len(), 0.0);
-        env.write_obs(&mut self.obs);
-        self.agent.act(&self.obs, 1, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
-        self.actions[0] as usize
+        let mut obs = std::mem::take(&mut self.obs);
+        obs.resize(env.layout().len(), 0.0);
+        env.write_obs(&mut obs);
+        let a = self.act_on(&obs);
+        self.obs = obs;
+        a
     }
 }
 
 impl PolicyPlanner {
+    /// An action sampled from the policy at `obs`.
+    pub(crate) fn act_on(&mut self, obs: &[f32]) -> usize {
+        self.agent.act(obs, 1, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
+        self.actions[0] as usize
+    }
+
     /// The policy in `blob`, shaped by the config it was trained with, run on `cfg`'s env.
-    fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
+    pub(crate) fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
         let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
         let mut agent = ActorCritic::new(obs_dim, n_actions, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0));
         agent.load_blob(blob).context("the checkpoint's policy does not fit this environment")?;
@@ -88,8 +96,10 @@ impl PolicyPlanner {
     }
 }
 
-/// The threat config and the policy that `a` names.
-fn setup(a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
+/// The run config that `a` names, and the checkpoint's config and policy if it names one.
+type Checkpoint = (TrainConfig, imsm_common::wire::Blob);
+
+fn resolve(a: &PolicyArgs) -> Result<(TrainConfig, Option<Checkpoint>)> {
     let ck = a.checkpoint.as_deref().map(load_checkpoint).transpose()?;
     let base = ck.as_ref().map(|(cfg, _)| cfg.clone()).or_else(|| {
         // Without a config file or --env, default to the threat field.
@@ -98,12 +108,17 @@ fn setup(a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
     });
     let cfg = a.cfg.apply(base)?;
     a.cfg.validate(&cfg)?;
+    Ok((cfg, ck))
+}
+
+/// The threat config and the policy that `a` names.
+fn setup(cfg: TrainConfig, ck: Option<Checkpoint>, policy: &str) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
     let EnvConfig::Threat(threat) = &cfg.env else {
-        bail!("`eval` and `render` run the threat environment; got `{}`", cfg.env.id())
+        bail!("`eval` and `render` run the threat and power environments; got `{}`", cfg.env.id())
     };
     let policy: Box<dyn Planner> = match ck {
         Some((ck_cfg, blob)) => Box::new(PolicyPlanner::new(&cfg, &ck_cfg, &blob)?),
-        None => planner::by_name(&a.policy, cfg.seed)?,
+        None => planner::by_name(policy, cfg.seed)?,
     };
     Ok((threat.clone(), cfg.seed, policy))
 }
@@ -120,7 +135,11 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be > 0");
     }
-    let (cfg, seed, mut policy) = setup(&a.policy)?;
+    let (cfg, ck) = resolve(&a.policy)?;
+    if let EnvConfig::Power(p) = &cfg.env {
+        return crate::power_cmd::eval(&cfg, p, &a.policy.policy, ck, a.episodes);
+    }
+    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy.policy)?;
     let e = planner::evaluate(&cfg, policy.as_mut(), a.episodes, seed)?;
     tracing::info!(
         policy = policy.name(),
@@ -159,7 +178,11 @@ fn play(env: &mut ThreatEnv, policy: &mut dyn Planner, seed: u64) -> f64 {
 }
 
 pub fn render(a: RenderArgs) -> Result<()> {
-    let (cfg, seed, mut policy) = setup(&a.policy)?;
+    let (cfg, ck) = resolve(&a.policy)?;
+    if let EnvConfig::Power(p) = &cfg.env {
+        return crate::power_cmd::render(&cfg, p, &a.policy.policy, ck, &a.out);
+    }
+    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy.policy)?;
     let mut env = ThreatEnv::new(cfg)?;
     let ret = play(&mut env, policy.as_mut(), seed);
     let title = format!("{}, seed {seed}", policy_title(policy.name()));
@@ -186,7 +209,7 @@ fn policy_title(name: &str) -> String {
 }
 
 /// 95% Wilson score interval for `k` successes in `n` trials.
-fn wilson(k: usize, n: usize) -> (f64, f64) {
+pub(crate) fn wilson(k: usize, n: usize) -> (f64, f64) {
     let (n, z) = (n as f64, 1.96_f64);
     let p = k as f64 / n;
     let d = 1.0 + z * z / n;

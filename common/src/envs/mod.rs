@@ -2,6 +2,7 @@
 
 pub mod cartpole;
 pub mod deep_sea;
+pub mod power;
 pub mod threat;
 
 use serde::{Deserialize, Serialize};
@@ -11,6 +12,7 @@ use crate::{Error, Result};
 
 pub use cartpole::CartPole;
 pub use deep_sea::DeepSea;
+pub use power::{PowerConfig, PowerEnv};
 pub use threat::{ThreatConfig, ThreatEnv};
 
 /// What a finished episode of an environment can look like: reported
@@ -42,6 +44,8 @@ pub enum EnvConfig {
     },
     /// A UAV's sensor over an unknown threat field; see [`threat`].
     Threat(ThreatConfig),
+    /// Observability restoration in a power network; see [`power`].
+    Power(PowerConfig),
 }
 
 impl EnvConfig {
@@ -64,10 +68,20 @@ impl EnvConfig {
                     .map_err(|_| Error::config("env", format!("bad threat grid size in `{s}`")))?;
                 Ok(EnvConfig::Threat(ThreatConfig::with_size(size)))
             }
+            // `power:<case>[@<coverage>]`, e.g. `power:ieee123@0.6`.
+            ("power", a) => {
+                let (case, coverage) = match a.unwrap_or("ieee123").rsplit_once('@') {
+                    Some((c, cov)) => {
+                        (c, cov.parse().map_err(|_| Error::config("env", format!("bad coverage `{cov}` in `{s}`")))?)
+                    }
+                    None => (a.unwrap_or("ieee123"), 1.0),
+                };
+                Ok(EnvConfig::Power(PowerConfig { coverage, ..PowerConfig::with_case(case) }))
+            }
             _ => Err(Error::Unknown {
                 kind: "environment",
                 name: s.into(),
-                known: "cartpole, deep_sea[:N], threat[:N]".into(),
+                known: "cartpole, deep_sea[:N], threat[:N], power[:CASE[@COVERAGE]]".into(),
             }),
         }
     }
@@ -76,6 +90,7 @@ impl EnvConfig {
         match self {
             EnvConfig::DeepSea { size, .. } if *size < 2 => Err(Error::config("env.size", "Deep Sea needs size >= 2")),
             EnvConfig::Threat(t) => t.validate(),
+            EnvConfig::Power(p) => p.validate(),
             _ => Ok(()),
         }
     }
@@ -86,6 +101,7 @@ impl EnvConfig {
             EnvConfig::Cartpole => "cartpole".into(),
             EnvConfig::DeepSea { size, .. } => format!("deep_sea:{size}"),
             EnvConfig::Threat(t) => format!("threat:{}", t.size),
+            EnvConfig::Power(p) => format!("power:{}@{}", p.case, p.coverage),
         }
     }
 
@@ -99,6 +115,7 @@ impl EnvConfig {
                 Box::new(DeepSea::new(*size, mapping_seed.unwrap_or(run_seed)))
             }
             EnvConfig::Threat(t) => Box::new(ThreatEnv::new(t.clone())?),
+            EnvConfig::Power(p) => Box::new(PowerEnv::new(p.clone())?),
         })
     }
 
@@ -118,16 +135,28 @@ impl EnvConfig {
             EnvConfig::Threat(t) => {
                 EpisodeLimits { max_len: t.max_steps() as u32, min_return: 0.0, max_return: threat::MAX_EPISODE_GAIN }
             }
+            // Buses recovered or lost, at most every bus, less what was spent.
+            EnvConfig::Power(p) => EpisodeLimits {
+                max_len: p.max_steps as u32,
+                min_return: -(power::MAX_BUSES as f64) - p.budget - 1e-3,
+                max_return: power::MAX_BUSES as f64,
+            },
         }
     }
 
+    /// Whether the environment offers a physical model.
+    pub fn has_physics(&self) -> bool {
+        !matches!(self, EnvConfig::Cartpole)
+    }
+
     /// The environment's physical model, for IMSM's decoder, if it has one.
-    pub fn physics(&self) -> Option<Box<dyn Physics>> {
-        match self {
+    pub fn physics(&self) -> Result<Option<Box<dyn Physics>>> {
+        Ok(match self {
             EnvConfig::Cartpole => None,
             EnvConfig::DeepSea { size, .. } => Some(Box::new(deep_sea::DeepSeaPhysics { size: *size })),
             EnvConfig::Threat(t) => Some(Box::new(threat::ThreatPhysics::new(t))),
-        }
+            EnvConfig::Power(p) => Some(Box::new(power::PowerPhysics::new(p)?)),
+        })
     }
 
     /// `n` instances, as a vectorised runner takes them.

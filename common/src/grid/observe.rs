@@ -21,11 +21,11 @@ use super::Network;
 /// Which buses are observed with PMUs at `pmus` (bus indices).
 /// `zero_injection` chooses whether rule 2 applies.
 pub fn observed(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<bool> {
-    let mut seen = vec![false; net.len()];
-    for &p in pmus {
-        seen[p] = true;
-        net.adjacency[p].iter().for_each(|&j| seen[j] = true);
-    }
+    observed_from(net, direct(net, pmus), zero_injection)
+}
+
+/// [`observed`] from the directly measured buses `seen` (see [`numerical_from`]).
+pub fn observed_from(net: &Network, mut seen: Vec<bool>, zero_injection: bool) -> Vec<bool> {
     if zero_injection {
         propagate(net, &mut seen);
     }
@@ -82,12 +82,24 @@ pub fn numerical(net: &Network, pmus: &[usize], zero_injection: bool) -> Vec<boo
 
 /// [`numerical`] and the rank of H.
 pub fn numerical_with_rank(net: &Network, pmus: &[usize], zero_injection: bool) -> (Vec<bool>, usize) {
-    let n = net.len();
-    let mut seen = vec![false; n];
+    numerical_from(net, direct(net, pmus), zero_injection)
+}
+
+/// The buses PMUs at `pmus` measure directly: their own and their neighbours'.
+pub fn direct(net: &Network, pmus: &[usize]) -> Vec<bool> {
+    let mut seen = vec![false; net.len()];
     for &p in pmus {
         seen[p] = true;
         net.adjacency[p].iter().for_each(|&j| seen[j] = true);
     }
+    seen
+}
+
+/// [`numerical_with_rank`] from the directly measured buses `seen` (the
+/// unit rows of H), which lets a sensor measure less than a full PMU: one
+/// that reports only its bus voltage adds e_p and no neighbours.
+pub fn numerical_from(net: &Network, mut seen: Vec<bool>, zero_injection: bool) -> (Vec<bool>, usize) {
+    let n = net.len();
     let direct = seen.iter().filter(|&&s| s).count();
     if !zero_injection || direct == n {
         return (seen, direct);

@@ -73,7 +73,9 @@ pub fn minimum(net: &Network, zero_injection: bool) -> Result<Placement> {
 pub fn integer_program(net: &Network, zero_injection: bool) -> Result<Placement> {
     let n = net.len();
     let everywhere = vec![true; n];
-    let mut cuts: Vec<Vec<usize>> = (0..n).filter_map(|v| dark_set(net, v, &everywhere, zero_injection)).collect();
+    let pmu_cut = |w: Vec<usize>| closed_neighbourhood(net, &w);
+    let mut cuts: Vec<Vec<usize>> =
+        (0..n).filter_map(|v| dark_set(net, v, &everywhere, zero_injection)).map(pmu_cut).collect();
     for solves in 1.. {
         let pmus = solve_cover(n, &cuts)?;
         let seen = observed(net, &pmus, zero_injection);
@@ -83,7 +85,7 @@ pub fn integer_program(net: &Network, zero_injection: bool) -> Result<Placement>
         }
         let dark: Vec<bool> = seen.iter().map(|s| !s).collect();
         let before = cuts.len();
-        cuts.extend((0..n).filter(|&v| dark[v]).filter_map(|v| dark_set(net, v, &dark, zero_injection)));
+        cuts.extend((0..n).filter(|&v| dark[v]).filter_map(|v| dark_set(net, v, &dark, zero_injection)).map(pmu_cut));
         cuts.sort_unstable();
         cuts.dedup();
         if cuts.len() == before {
@@ -95,11 +97,12 @@ pub fn integer_program(net: &Network, zero_injection: bool) -> Result<Placement>
 
 /// A set W ∋ `seed`, within `allowed`, that no zero-injection group (a
 /// zero-injection bus and its neighbours) meets in exactly one bus. Nothing
-/// outside W can then reveal W, so every observable placement has a PMU in
-/// N[W]: the returned cut, sorted. Grown greedily from the seed; `None` if
-/// a group cannot be completed inside `allowed` (a bus that is its own
-/// zero-injection group, say). Inside a placement's unobserved set the
-/// growth always succeeds, because that set's complement is closed.
+/// outside W can then reveal W, so every observable placement measures a
+/// bus of W directly: for PMUs, has one in N[W]. Returns W, grown greedily
+/// from the seed; `None` if a group cannot be completed inside `allowed` (a
+/// bus that is its own zero-injection group, say). Inside a placement's
+/// unobserved set the growth always succeeds, because that set's complement
+/// is closed.
 fn dark_set(net: &Network, seed: usize, allowed: &[bool], zero_injection: bool) -> Option<Vec<usize>> {
     let group = |z: usize| std::iter::once(z).chain(net.adjacency[z].iter().copied());
     let mut inside = vec![false; net.len()];
@@ -118,24 +121,83 @@ fn dark_set(net: &Network, seed: usize, allowed: &[bool], zero_injection: bool) 
             break;
         }
     }
-    let mut cut: Vec<usize> = members.iter().flat_map(|&b| group(b)).collect();
-    cut.sort_unstable();
-    cut.dedup();
-    Some(cut)
+    Some(members)
 }
 
-/// min Σx subject to Σ_{i∈C} x_i ≥ 1 for every C in `cuts`, x binary.
-fn solve_cover(n: usize, cuts: &[Vec<usize>]) -> Result<Vec<usize>> {
+/// N[W]: the buses of `w` and their neighbours, sorted.
+fn closed_neighbourhood(net: &Network, w: &[usize]) -> Vec<usize> {
+    let mut cut: Vec<usize> =
+        w.iter().flat_map(|&b| std::iter::once(b).chain(net.adjacency[b].iter().copied())).collect();
+    cut.sort_unstable();
+    cut.dedup();
+    cut
+}
+
+/// One way to add measurements: the buses it measures directly (a PMU's
+/// closed neighbourhood, or one bus for a voltage-only sensor) and its cost.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Repair {
+    pub covers: Vec<usize>,
+    pub cost: f64,
+}
+
+/// The cheapest set of `options` (indices, ascending) that, added to the
+/// directly measured buses `fixed`, makes the network observable under the
+/// rules, by the same lazily cut integer program as [`integer_program`],
+/// weighted. A cut says "some chosen option measures a bus of W directly",
+/// W a dark set that nothing outside it can reveal. Cuts that no option can meet are
+/// dropped, so where the options cannot make the network observable the
+/// result is the cheapest set that observes whatever they can.
+pub fn cheapest_repair(net: &Network, zero_injection: bool, fixed: &[bool], options: &[Repair]) -> Result<Vec<usize>> {
+    let n = net.len();
+    let mut meets: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (r, o) in options.iter().enumerate() {
+        o.covers.iter().for_each(|&b| meets[b].push(r));
+    }
+    // W becomes a cut over the options that measure one of its buses.
+    let option_cut = |buses: Vec<usize>| -> Option<Vec<usize>> {
+        let mut c: Vec<usize> = buses.iter().flat_map(|&b| meets[b].iter().copied()).collect();
+        c.sort_unstable();
+        c.dedup();
+        (!c.is_empty()).then_some(c)
+    };
+    let mut cuts: Vec<Vec<usize>> = Vec::new();
+    let mut chosen: Vec<usize> = Vec::new();
+    loop {
+        let mut seen = fixed.to_vec();
+        chosen.iter().flat_map(|&r| &options[r].covers).for_each(|&b| seen[b] = true);
+        let dark: Vec<bool> = super::observe::observed_from(net, seen, zero_injection).iter().map(|s| !s).collect();
+        let before = cuts.len();
+        cuts.extend(
+            (0..n).filter(|&v| dark[v]).filter_map(|v| dark_set(net, v, &dark, zero_injection)).filter_map(option_cut),
+        );
+        cuts.sort_unstable();
+        cuts.dedup();
+        if cuts.len() == before {
+            return Ok(chosen);
+        }
+        let costs: Vec<f64> = options.iter().map(|o| o.cost).collect();
+        chosen = solve_weighted_cover(&costs, &cuts)?;
+    }
+}
+
+/// min Σ c_i x_i subject to Σ_{i∈C} x_i ≥ 1 for every C in `cuts`, x binary.
+fn solve_weighted_cover(costs: &[f64], cuts: &[Vec<usize>]) -> Result<Vec<usize>> {
     let mut vars = ProblemVariables::new();
-    let x: Vec<Variable> = (0..n).map(|_| vars.add(variable().binary())).collect();
-    let objective: Expression = x.iter().sum();
+    let x: Vec<Variable> = costs.iter().map(|_| vars.add(variable().binary())).collect();
+    let objective: Expression = x.iter().zip(costs).map(|(&v, &c)| c * v).sum();
     let mut model = vars.minimise(objective).using(microlp);
     for cut in cuts {
         let covered: Expression = cut.iter().map(|&i| x[i]).sum();
         model = model.with(covered.geq(1.0));
     }
     let solution = model.solve().map_err(|e| Error::config("placement", format!("integer program: {e}")))?;
-    Ok((0..n).filter(|&i| solution.value(x[i]) > 0.5).collect())
+    Ok((0..costs.len()).filter(|&i| solution.value(x[i]) > 0.5).collect())
+}
+
+/// min Σx subject to Σ_{i∈C} x_i ≥ 1 for every C in `cuts`, x binary.
+fn solve_cover(n: usize, cuts: &[Vec<usize>]) -> Result<Vec<usize>> {
+    solve_weighted_cover(&vec![1.0; n], cuts)
 }
 
 /// A minimum dominating set of a tree, or `None` when the network is not a

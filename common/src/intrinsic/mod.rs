@@ -221,7 +221,7 @@ pub fn build(
             Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::learned(cfg, obs_dim), obs_dim, n_actions, seed))
         }
         Method::Imsm => {
-            let physics = env.physics().ok_or_else(|| {
+            let physics = env.physics()?.ok_or_else(|| {
                 Error::config(
                     "intrinsic.method",
                     format!("imsm needs an environment with physics; `{}` has none", env.id()),

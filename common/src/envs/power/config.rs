@@ -1,0 +1,219 @@
+//! The power environment's configuration, as written in a run's `[env]`
+//! table (`name = "power"`), with the checks that make a bad file fail early.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+pub use crate::envs::threat::RewardMode;
+use crate::{Error, Result};
+
+/// Relative weights of the ways a compromised sensor fails.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AttackMix {
+    /// The sensor sends nothing (a denial of service on the device).
+    pub silence: f64,
+    /// The sensor sends false phasors; the bad-data detector flags its frame.
+    pub false_data: f64,
+    /// Its current transformers read false; the whole frame is flagged, as
+    /// IEEE C37.118 has one data-valid bit per frame. Re-enabling does not
+    /// mend hardware; reporting voltage only does.
+    pub ct_fault: f64,
+}
+
+impl Default for AttackMix {
+    fn default() -> Self {
+        Self { silence: 1.0, false_data: 1.0, ct_fault: 1.0 }
+    }
+}
+
+/// What each episode knocks out.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AttackConfig {
+    /// k: sensors compromised per episode.
+    pub sensors: usize,
+    pub mix: AttackMix,
+    /// Probability that one communication channel is jammed as well,
+    /// silencing every sensor on it.
+    pub jam: f64,
+    /// Probability of a line outage as well: a branch whose loss leaves the
+    /// network connected (none on a radial feeder).
+    pub line_outage: f64,
+}
+
+impl Default for AttackConfig {
+    fn default() -> Self {
+        Self { sensors: 3, mix: AttackMix::default(), jam: 0.2, line_outage: 0.3 }
+    }
+}
+
+/// The cost of each reconfiguration.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Costs {
+    /// Reset and re-authenticate a sensor.
+    pub reenable: f64,
+    /// Move a sensor to another channel.
+    pub channel: f64,
+    /// Switch a sensor between reporting voltage and currents, and voltage only.
+    pub mode: f64,
+    /// Relocate a sensor to another bus: a crew visit.
+    pub relocate: f64,
+}
+
+/// In units of one bus's observability, which the reward counts: a
+/// re-enable is worth a fifth of a bus, so that restoring a bus pays for
+/// the actions it takes. At 1 a repair that recovers one bus nets nothing,
+/// and ending every episode at once is optimal (measured: training settles
+/// there within 13 k steps).
+impl Default for Costs {
+    fn default() -> Self {
+        Self { reenable: 0.2, channel: 0.1, mode: 0.05, relocate: 0.5 }
+    }
+}
+
+/// Every knob of the environment.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PowerConfig {
+    /// `ieee123`, `ieee8500`, or a path to a MATPOWER `.m` or OpenDSS `.dss` file.
+    pub case: String,
+    /// The fraction of buses in the operator's system basis (see the module
+    /// notes): in (0, 1].
+    pub coverage: f64,
+    /// Seeds the order in which the covered region grows from the source.
+    pub coverage_seed: u64,
+    /// The buses that carry PMUs, by name; empty (the default) places a
+    /// minimum set without zero injection, so that every bus is measured directly.
+    pub sensors: Vec<String>,
+    /// Whether zero-injection buses count for observability (Kirchhoff's law).
+    pub zero_injection: bool,
+    /// Communication channels the sensors are spread over.
+    pub channels: usize,
+    pub attack: AttackConfig,
+    pub costs: Costs,
+    /// The most an episode may spend; a dearer action is refused.
+    pub budget: f64,
+    pub max_steps: usize,
+    /// Relocation targets offered per sensor: the nearest free buses.
+    pub relocations: usize,
+    /// At most this many sensors are shown and acted on, alarms first, then
+    /// by how many buses only they observe.
+    pub candidates: usize,
+    pub reward: RewardMode,
+    /// Relative σ of a reading's Gaussian error.
+    pub noise_std: f64,
+    pub outlier_prob: f64,
+    pub outlier_scale: [f64; 2],
+    /// Power-flow snapshots precomputed from the load profile, spread evenly
+    /// over its year; each episode draws one.
+    pub snapshots: usize,
+    /// Seeds the synthetic load profile.
+    pub profile_seed: u64,
+}
+
+impl Default for PowerConfig {
+    fn default() -> Self {
+        Self {
+            case: "ieee123".into(),
+            coverage: 1.0,
+            coverage_seed: 0,
+            sensors: Vec::new(),
+            zero_injection: true,
+            channels: 4,
+            attack: AttackConfig::default(),
+            costs: Costs::default(),
+            budget: 2.0,
+            max_steps: 16,
+            relocations: 2,
+            candidates: 64,
+            reward: RewardMode::Sparse,
+            noise_std: 0.02,
+            outlier_prob: 0.02,
+            outlier_scale: [5.0, 10.0],
+            snapshots: 24,
+            profile_seed: 0,
+        }
+    }
+}
+
+impl PowerConfig {
+    pub fn with_case(case: &str) -> Self {
+        Self { case: case.into(), ..Self::default() }
+    }
+
+    /// The file `case` names: the bundled feeders by name, else a path.
+    pub fn case_path(&self) -> PathBuf {
+        let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data");
+        match self.case.as_str() {
+            "ieee123" => data.join("opendss/123Bus/IEEE123Master.dss"),
+            "ieee8500" => data.join("opendss/8500-Node/Master.dss"),
+            other => match other.strip_prefix("case") {
+                // `case14`, `case_ieee30`, …: a bundled MATPOWER case by name.
+                Some(_) if !other.contains(['/', '.']) => data.join(format!("matpower/{other}.m")),
+                _ => PathBuf::from(other),
+            },
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let f = |field: &str, reason: String| Err(Error::config(format!("env.{field}"), reason));
+        if !(self.coverage > 0.0 && self.coverage <= 1.0) {
+            return f("coverage", format!("must be in (0, 1], got {}", self.coverage));
+        }
+        if self.channels == 0 || self.channels > 64 {
+            return f("channels", format!("must be in 1..=64, got {}", self.channels));
+        }
+        if self.max_steps == 0 || self.max_steps > 100_000 {
+            return f("max_steps", format!("must be in 1..=100000, got {}", self.max_steps));
+        }
+        if self.candidates == 0 || self.candidates > 4096 {
+            return f("candidates", format!("must be in 1..=4096, got {}", self.candidates));
+        }
+        if self.relocations > 16 {
+            return f("relocations", format!("must be at most 16, got {}", self.relocations));
+        }
+        if !(1..=4096).contains(&self.snapshots) {
+            return f("snapshots", format!("must be in 1..=4096, got {}", self.snapshots));
+        }
+        if !(self.budget >= 0.0 && self.budget.is_finite()) {
+            return f("budget", format!("must be finite and >= 0, got {}", self.budget));
+        }
+        let c = self.costs;
+        for (v, name) in [(c.reenable, "reenable"), (c.channel, "channel"), (c.mode, "mode"), (c.relocate, "relocate")]
+        {
+            if !(v >= 0.0 && v.is_finite()) {
+                return f(&format!("costs.{name}"), format!("must be finite and >= 0, got {v}"));
+            }
+        }
+        let a = self.attack;
+        for (v, name) in [(a.jam, "jam"), (a.line_outage, "line_outage")] {
+            if !(0.0..=1.0).contains(&v) {
+                return f(&format!("attack.{name}"), format!("a probability in [0, 1], got {v}"));
+            }
+        }
+        let m = a.mix;
+        if [m.silence, m.false_data, m.ct_fault].iter().any(|w| !(*w >= 0.0 && w.is_finite())) {
+            return f("attack.mix", "weights must be finite and >= 0".into());
+        }
+        if a.sensors > 0 && m.silence + m.false_data + m.ct_fault <= 0.0 {
+            return f("attack.mix", "at least one kind needs a positive weight".into());
+        }
+        if a.sensors == 0 && a.jam == 0.0 && a.line_outage == 0.0 {
+            return f("attack", "nothing is attacked: set sensors > 0, jam > 0 or line_outage > 0".into());
+        }
+        if !(self.noise_std >= 0.0 && self.noise_std.is_finite()) {
+            return f("noise_std", format!("must be finite and >= 0, got {}", self.noise_std));
+        }
+        if !(0.0..=1.0).contains(&self.outlier_prob) {
+            return f("outlier_prob", format!("must be in [0, 1], got {}", self.outlier_prob));
+        }
+        let [lo, hi] = self.outlier_scale;
+        if !(lo.is_finite() && hi.is_finite() && 1.0 <= lo && lo <= hi) {
+            return f("outlier_scale", format!("must be [lo, hi] with 1 <= lo <= hi, got [{lo}, {hi}]"));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,745 @@
+//! Observability restoration in a power network: the second domain of IMSM.
+//!
+//! A network carries PMUs at a minimum placement ([`grid::Grid::deployment`]:
+//! every bus is measured directly, before zero injection adds redundancy).
+//! Each episode draws a power-flow snapshot from a load profile, then an
+//! attack: k sensors silenced, sending false data, or with false current
+//! transformers; with some probability a channel jammed and a line out.
+//! The agent reconfigures sensors, each action with a cost, within a budget
+//! and a step limit, until the network is observable again.
+//!
+//! **Coverage.** A fraction `coverage` of the buses, a connected region
+//! grown breadth-first from the source, forms the operator's *system
+//! basis*: the network model (buses, lines, which buses are zero-injection)
+//! and the measurements it receives. Outside it the network and its sensors
+//! are real (attacks reach them, commands reach them, their status
+//! telemetry arrives), but their readings are not available, and
+//! Baseline 1's model does not contain them. So Baseline 1 plans on an
+//! incomplete basis: it cannot see a failure outside its region, and at its
+//! region's edge it applies Kirchhoff's law to zero-injection buses whose
+//! outside branches it does not know. The learned agent has no model at
+//! all; the same observation at every coverage, less the missing readings.
+//! Success is judged on the whole, true network.
+//!
+//! **Actions**, on a work list of at most `candidates` sensors (alarms
+//! first, then by how many buses only they measure, so the list fits IEEE
+//! 8500's 1747 sensors into a fixed size), each verb with its cost:
+//! re-enable, next channel, toggle voltage-only, relocate to one of the
+//! `relocations` nearest free buses; and one `finish` action. An action
+//! dearer than the budget left is refused and only uses a step.
+//!
+//! **Observation** ([`ObsLayout`]): per work-list slot, whether it holds a
+//! sensor, its bus, silent and flagged telemetry, its channel (one-hot),
+//! its mode, whether its bus is covered, its relocation targets, and its
+//! readings in per unit (re, im per phasor, zero where none arrives), with
+//! relative N(0, σ²) noise and outliers; then the budget and steps left.
+//!
+//! **Reward.** Sparse (the default): at the end, the buses observable then
+//! minus those observable after the attack, minus the cost spent. Dense:
+//! each step's change in observable buses minus its cost. **Success**: the
+//! whole network numerically observable ([`crate::grid::observe::numerical_from`])
+//! when the episode ends.
+
+pub mod baseline;
+pub mod config;
+pub mod grid;
+#[cfg(test)]
+mod tests;
+
+use std::sync::Arc;
+
+use faer::c64;
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::env::{Env, Physics, Space, Step};
+use crate::grid::Network;
+use crate::grid::observe::numerical_from;
+use crate::{Error, Result};
+pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
+pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
+use grid::Grid;
+
+/// The largest network an episode's return is bounded by (the learner
+/// rejects episodes outside the bound).
+pub const MAX_BUSES: usize = 1_000_000;
+
+/// Verbs before the relocations, per slot.
+const REENABLE: usize = 0;
+const CHANNEL: usize = 1;
+const MODE: usize = 2;
+const RELOCATE: usize = 3;
+
+/// The hidden state of a sensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Fault {
+    None,
+    Silenced,
+    FalseData,
+    CtFault,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Sensor {
+    pub site: usize,
+    pub fault: Fault,
+    pub channel: usize,
+    /// Reports voltage and currents; otherwise voltage only.
+    pub full: bool,
+    /// The complex factor false data multiplies readings by.
+    pub distortion: (f64, f64),
+}
+
+/// One episode's attack or contingency.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Attack {
+    pub snapshot: usize,
+    /// Index into [`Grid::outages`].
+    pub outage: Option<usize>,
+    pub jammed: Option<usize>,
+    /// (sensor, fault, distortion).
+    pub faults: Vec<(usize, Fault, (f64, f64))>,
+}
+
+/// Where each part of the observation sits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ObsLayout {
+    pub slots: usize,
+    pub channels: usize,
+    pub relocations: usize,
+    /// Phasors per slot.
+    pub rows: usize,
+}
+
+impl ObsLayout {
+    pub const PRESENT: usize = 0;
+    pub const SITE: usize = 1;
+    pub const SILENT: usize = 2;
+    pub const FLAGGED: usize = 3;
+    pub const CHANNEL: usize = 4;
+    pub fn full(&self) -> usize {
+        Self::CHANNEL + self.channels
+    }
+    pub fn covered(&self) -> usize {
+        self.full() + 1
+    }
+    pub fn targets(&self) -> usize {
+        self.covered() + 1
+    }
+    pub fn readings(&self) -> usize {
+        self.targets() + self.relocations
+    }
+    pub fn block(&self) -> usize {
+        self.readings() + 2 * self.rows
+    }
+    pub fn len(&self) -> usize {
+        self.slots * self.block() + 2
+    }
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+    pub fn verbs(&self) -> usize {
+        RELOCATE + self.relocations
+    }
+    pub fn actions(&self) -> usize {
+        self.slots * self.verbs() + 1
+    }
+}
+
+/// A bus index as an observation value in (0, 1]; 0 means none.
+fn site_code(bus: usize, n: usize) -> f32 {
+    (bus + 1) as f32 / n as f32
+}
+
+fn site_of(code: f32, n: usize) -> Option<usize> {
+    let k = (code * n as f32).round() as i64 - 1;
+    (k >= 0 && (k as usize) < n).then_some(k as usize)
+}
+
+/// Everything an episode changes, so that a resume continues bit for bit.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct State {
+    rng: ChaCha8Rng,
+    sensors: Vec<Sensor>,
+    attack: Attack,
+    spent: f64,
+    steps: usize,
+    base_count: usize,
+    count: usize,
+    done: bool,
+    /// Seeds this step's reading noise.
+    noise_seed: u64,
+}
+
+pub struct PowerEnv {
+    cfg: PowerConfig,
+    grid: Arc<Grid>,
+    layout: ObsLayout,
+    state: State,
+    /// The topology after the attack's outage.
+    net: Network,
+    /// Per-unit states of the episode's snapshot.
+    z: Vec<c64>,
+    observed: Vec<bool>,
+    /// Sensor indices in work-list order.
+    list: Vec<usize>,
+    physics: PowerPhysics,
+}
+
+impl std::fmt::Debug for PowerEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PowerEnv").field("grid", &self.grid).field("steps", &self.state.steps).finish_non_exhaustive()
+    }
+}
+
+impl PowerEnv {
+    pub fn new(cfg: PowerConfig) -> Result<Self> {
+        cfg.validate()?;
+        let grid = grid::shared(&cfg)?;
+        if cfg.attack.line_outage > 0.0 && grid.outages.is_empty() {
+            tracing::debug!(case = %cfg.case, "no branch can go out without islanding buses: line outages are off");
+        }
+        let layout = ObsLayout {
+            slots: cfg.candidates.min(grid.deployment.len()),
+            channels: cfg.channels,
+            relocations: cfg.relocations,
+            rows: grid.max_rows,
+        };
+        let sensors = grid
+            .deployment
+            .iter()
+            .enumerate()
+            .map(|(i, &site)| Sensor {
+                site,
+                fault: Fault::None,
+                channel: i % cfg.channels,
+                full: true,
+                distortion: (1.0, 0.0),
+            })
+            .collect();
+        let state = State {
+            rng: ChaCha8Rng::seed_from_u64(0),
+            sensors,
+            attack: Attack { snapshot: 0, outage: None, jammed: None, faults: Vec::new() },
+            spent: 0.0,
+            steps: 0,
+            base_count: 0,
+            count: 0,
+            done: true,
+            noise_seed: 0,
+        };
+        let net = grid.net.clone();
+        let n = grid.net.len();
+        let physics = PowerPhysics { grid: grid.clone(), layout };
+        let mut env =
+            Self { cfg, grid, layout, state, net, z: Vec::new(), observed: vec![false; n], list: Vec::new(), physics };
+        env.rebuild()?;
+        Ok(env)
+    }
+
+    pub fn layout(&self) -> ObsLayout {
+        self.layout
+    }
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+    pub fn config(&self) -> &PowerConfig {
+        &self.cfg
+    }
+    pub fn sensors(&self) -> &[Sensor] {
+        &self.state.sensors
+    }
+    pub fn attack(&self) -> &Attack {
+        &self.state.attack
+    }
+    /// The network's topology this episode (after any outage).
+    pub fn network(&self) -> &Network {
+        &self.net
+    }
+    pub fn observed(&self) -> &[bool] {
+        &self.observed
+    }
+    pub fn budget_left(&self) -> f64 {
+        self.cfg.budget - self.state.spent
+    }
+    pub fn spent(&self) -> f64 {
+        self.state.spent
+    }
+    /// Observable buses right after the attack.
+    pub fn base_count(&self) -> usize {
+        self.state.base_count
+    }
+    /// Sensor indices in work-list order: slot j acts on `work_list()[j]`.
+    pub fn work_list(&self) -> &[usize] {
+        &self.list
+    }
+
+    /// The initial deployment with the attack applied, as the operator finds it.
+    fn initial_sensors(&self, attack: &Attack) -> Vec<Sensor> {
+        let mut s: Vec<Sensor> = self
+            .grid
+            .deployment
+            .iter()
+            .enumerate()
+            .map(|(i, &site)| Sensor {
+                site,
+                fault: Fault::None,
+                channel: i % self.cfg.channels,
+                full: true,
+                distortion: (1.0, 0.0),
+            })
+            .collect();
+        for &(k, fault, d) in &attack.faults {
+            s[k].fault = fault;
+            s[k].distortion = d;
+        }
+        s
+    }
+
+    /// The sensor's telemetry: it sends nothing.
+    pub fn silent(&self, s: &Sensor) -> bool {
+        s.fault == Fault::Silenced || self.state.attack.jammed == Some(s.channel)
+    }
+
+    /// The bad-data detector flags its frame.
+    pub fn flagged(&self, s: &Sensor) -> bool {
+        !self.silent(s) && (s.fault == Fault::FalseData || (s.fault == Fault::CtFault && s.full))
+    }
+
+    /// Buses measured directly by the sensors whose data is good.
+    fn direct(&self) -> Vec<bool> {
+        let mut seen = vec![false; self.net.len()];
+        for s in self.state.sensors.iter().filter(|s| !self.silent(s) && !self.flagged(s)) {
+            seen[s.site] = true;
+            if s.full {
+                self.net.adjacency[s.site].iter().for_each(|&j| seen[j] = true);
+            }
+        }
+        seen
+    }
+
+    fn observe(&mut self) {
+        self.observed = numerical_from(&self.net, self.direct(), self.cfg.zero_injection).0;
+        self.state.count = self.observed.iter().filter(|&&o| o).count();
+    }
+
+    /// Recomputes what follows from the state: topology, voltages, observability, work list.
+    fn rebuild(&mut self) -> Result<()> {
+        let a = &self.state.attack;
+        self.net = self.grid.net.clone();
+        if let Some(k) = a.outage {
+            let (p, q) = *self.grid.outages.get(k).ok_or_else(|| Error::State(format!("outage {k} out of range")))?;
+            self.net.adjacency[p].retain(|&j| j != q);
+            self.net.adjacency[q].retain(|&j| j != p);
+        }
+        if a.snapshot >= self.grid.snapshots.len() || a.jammed.is_some_and(|c| c >= self.cfg.channels) {
+            return Err(Error::State("the attack does not fit this scenario".into()));
+        }
+        let v = self.grid.voltages(a.snapshot, a.outage)?;
+        self.z = self.grid.per_unit(&v);
+        self.observe();
+        self.rank();
+        Ok(())
+    }
+
+    /// The work list: alarms first, then sensors that alone measure more buses.
+    fn rank(&mut self) {
+        let n = self.grid.net.len();
+        let mut times = vec![0u32; n];
+        let near = |site: usize| std::iter::once(site).chain(self.grid.net.adjacency[site].iter().copied());
+        for s in &self.state.sensors {
+            near(s.site).for_each(|b| times[b] += 1);
+        }
+        let mut keyed: Vec<(bool, usize, usize)> = self
+            .state
+            .sensors
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let alarm = self.silent(s) || self.flagged(s);
+                (!alarm, usize::MAX - near(s.site).filter(|&b| times[b] == 1).count(), i)
+            })
+            .collect();
+        keyed.sort_unstable();
+        self.list = keyed.into_iter().take(self.layout.slots).map(|k| k.2).collect();
+    }
+
+    /// The nearest buses without a sensor, by hops then index, at most `relocations`.
+    pub fn targets(&self, sensor: usize) -> Vec<usize> {
+        let want = self.cfg.relocations;
+        let adj = &self.grid.net.adjacency;
+        let taken: std::collections::HashSet<usize> = self.state.sensors.iter().map(|s| s.site).collect();
+        let start = self.state.sensors[sensor].site;
+        let (mut out, mut layer, mut seen) = (Vec::new(), vec![start], std::collections::HashSet::from([start]));
+        while out.len() < want && !layer.is_empty() && seen.len() < 4096 {
+            let mut next: Vec<usize> =
+                layer.iter().flat_map(|&b| adj[b].iter().copied()).filter(|j| seen.insert(*j)).collect();
+            next.sort_unstable();
+            out.extend(next.iter().copied().filter(|b| !taken.contains(b)).take(want - out.len()));
+            layer = next;
+        }
+        out
+    }
+
+    /// Samples the episode's attack until it leaves the network unobservable
+    /// (32 tries; the last draw stands if none does).
+    fn sample_attack(&mut self) -> Result<Attack> {
+        let (cfg, grid) = (self.cfg.clone(), self.grid.clone());
+        let mut last = None;
+        for _ in 0..32 {
+            let rng = &mut self.state.rng;
+            let snapshot = rng.random_range(0..grid.snapshots.len());
+            let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
+                .then(|| rng.random_range(0..grid.outages.len()));
+            let jammed = rng.random_bool(cfg.attack.jam).then(|| rng.random_range(0..cfg.channels));
+            let k = cfg.attack.sensors.min(grid.deployment.len());
+            let m = cfg.attack.mix;
+            let mut faults: Vec<(usize, Fault, (f64, f64))> = sample(rng, grid.deployment.len(), k)
+                .into_iter()
+                .map(|i| {
+                    let u = rng.random::<f64>() * (m.silence + m.false_data + m.ct_fault);
+                    let fault = if u < m.silence {
+                        Fault::Silenced
+                    } else if u < m.silence + m.false_data {
+                        Fault::FalseData
+                    } else {
+                        Fault::CtFault
+                    };
+                    // False data is plausible, within ±30% and ±0.3 rad;
+                    // a false CT can be anything.
+                    let (mag, ang) = match fault {
+                        Fault::CtFault => (rng.random_range(0.2..3.0), rng.random_range(-3.1..3.1)),
+                        _ => (rng.random_range(0.7..1.3), rng.random_range(-0.3..0.3)),
+                    };
+                    (i, fault, (mag * f64::cos(ang), mag * f64::sin(ang)))
+                })
+                .collect();
+            faults.sort_by_key(|f| f.0);
+            let attack = Attack { snapshot, outage, jammed, faults };
+            self.apply(attack.clone())?;
+            if self.state.count < self.net.len() {
+                return Ok(attack);
+            }
+            last = Some(attack);
+        }
+        Ok(last.expect("32 tries"))
+    }
+
+    /// Starts an episode under `attack`.
+    fn apply(&mut self, attack: Attack) -> Result<()> {
+        if attack.faults.iter().any(|f| f.0 >= self.grid.deployment.len()) {
+            return Err(Error::State("a fault names a sensor that does not exist".into()));
+        }
+        self.state.sensors = self.initial_sensors(&attack);
+        self.state.attack = attack;
+        self.state.spent = 0.0;
+        self.state.steps = 0;
+        self.state.done = false;
+        self.state.noise_seed = self.state.rng.random();
+        self.rebuild()?;
+        self.state.base_count = self.state.count;
+        Ok(())
+    }
+
+    /// Starts an episode under a given attack, for hand-built scenarios.
+    pub fn reset_to(&mut self, attack: Attack, obs: &mut [f32]) -> Result<()> {
+        self.apply(attack)?;
+        self.write_obs(obs);
+        Ok(())
+    }
+
+    /// The cost of verb `verb` (see [`ObsLayout::verbs`]).
+    pub fn cost(&self, verb: usize) -> f64 {
+        let c = self.cfg.costs;
+        match verb {
+            REENABLE => c.reenable,
+            CHANNEL => c.channel,
+            MODE => c.mode,
+            _ => c.relocate,
+        }
+    }
+
+    /// The action index of `verb` on work-list slot `slot`.
+    pub fn action(&self, slot: usize, verb: usize) -> usize {
+        slot * self.layout.verbs() + verb
+    }
+    pub fn finish_action(&self) -> usize {
+        self.layout.actions() - 1
+    }
+    pub const fn reenable_verb() -> usize {
+        REENABLE
+    }
+    pub const fn channel_verb() -> usize {
+        CHANNEL
+    }
+    pub const fn mode_verb() -> usize {
+        MODE
+    }
+    /// Relocation to the sensor's `t`-th target.
+    pub const fn relocate_verb(t: usize) -> usize {
+        RELOCATE + t
+    }
+
+    /// Applies `verb` to sensor `k`; false if refused.
+    fn act(&mut self, k: usize, verb: usize) -> bool {
+        let cost = self.cost(verb);
+        if cost > self.budget_left() + 1e-9 {
+            return false;
+        }
+        let targets = if verb >= RELOCATE { self.targets(k) } else { Vec::new() };
+        let channels = self.cfg.channels;
+        let s = &mut self.state.sensors[k];
+        match verb {
+            REENABLE if matches!(s.fault, Fault::Silenced | Fault::FalseData) => s.fault = Fault::None,
+            CHANNEL => s.channel = (s.channel + 1) % channels,
+            MODE => s.full = !s.full,
+            v if v >= RELOCATE => match targets.get(v - RELOCATE) {
+                // The crew installs it sound, in full mode.
+                Some(&t) => {
+                    s.site = t;
+                    s.fault = Fault::None;
+                    s.full = true;
+                }
+                None => return false,
+            },
+            _ => {}
+        }
+        self.state.spent += cost;
+        true
+    }
+
+    /// Writes the observation of the current state.
+    pub fn write_obs(&self, obs: &mut [f32]) {
+        let l = self.layout;
+        let n = self.grid.net.len();
+        obs.fill(0.0);
+        let mut rng = NoiseRng(ChaCha8Rng::seed_from_u64(self.state.noise_seed));
+        for (j, &k) in self.list.iter().enumerate() {
+            let b = &mut obs[j * l.block()..(j + 1) * l.block()];
+            let s = &self.state.sensors[k];
+            let (silent, flagged, covered) = (self.silent(s), self.flagged(s), self.grid.covered[s.site]);
+            b[ObsLayout::PRESENT] = 1.0;
+            b[ObsLayout::SITE] = site_code(s.site, n);
+            b[ObsLayout::SILENT] = f32::from(u8::from(silent));
+            b[ObsLayout::FLAGGED] = f32::from(u8::from(flagged));
+            b[ObsLayout::CHANNEL + s.channel] = 1.0;
+            b[l.full()] = f32::from(u8::from(s.full));
+            b[l.covered()] = f32::from(u8::from(covered));
+            for (t, bus) in self.targets(k).into_iter().enumerate() {
+                b[l.targets() + t] = site_code(bus, n);
+            }
+            if silent || !covered {
+                continue;
+            }
+            let rows = &self.grid.rows[s.site];
+            let count = if s.full { rows.rows.len() } else { rows.voltages };
+            let out = self.state.attack.outage.map(|o| self.grid.outages[o]);
+            for (r, row) in rows.rows.iter().take(count).enumerate() {
+                let mut t: c64 = match (row.towards, out) {
+                    (Some(q), Some((a, c))) if (a, c) == (s.site.min(q), s.site.max(q)) => c64::new(0.0, 0.0),
+                    _ => row.coeffs.iter().map(|&(i, c)| c * self.z[i as usize]).sum(),
+                };
+                let d = c64::new(s.distortion.0, s.distortion.1);
+                if s.fault == Fault::FalseData || (s.fault == Fault::CtFault && r >= rows.voltages) {
+                    t *= d;
+                }
+                let v = t + rng.error(t.norm(), &self.cfg);
+                b[l.readings() + 2 * r] = v.re as f32;
+                b[l.readings() + 2 * r + 1] = v.im as f32;
+            }
+        }
+        let tail = l.slots * l.block();
+        obs[tail] = (self.budget_left() / self.cfg.budget.max(1e-9)) as f32;
+        obs[tail + 1] = 1.0 - self.state.steps as f32 / self.cfg.max_steps as f32;
+    }
+}
+
+/// Reading noise, from a seed the environment's RNG draws each step, so
+/// that writing an observation twice gives the same one.
+struct NoiseRng(ChaCha8Rng);
+
+impl NoiseRng {
+    /// Relative circular Gaussian error of total σ·|t|, an outlier's scaled.
+    fn error(&mut self, magnitude: f64, cfg: &PowerConfig) -> c64 {
+        let (a, b): (f64, f64) = (self.0.sample(StandardNormal), self.0.sample(StandardNormal));
+        let mut s = cfg.noise_std * magnitude / std::f64::consts::SQRT_2;
+        if self.0.random_bool(cfg.outlier_prob) {
+            s *= self.0.random_range(cfg.outlier_scale[0]..=cfg.outlier_scale[1]);
+        }
+        c64::new(a * s, b * s)
+    }
+}
+
+impl Env for PowerEnv {
+    fn observation_space(&self) -> Space {
+        let len = self.layout.len();
+        Space::Box { low: vec![f32::NEG_INFINITY; len], high: vec![f32::INFINITY; len] }
+    }
+
+    fn action_space(&self) -> Space {
+        Space::Discrete(self.layout.actions())
+    }
+
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) {
+        if let Some(s) = seed {
+            self.state.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        // The grid was built and solved when the environment was made, so
+        // sampling cannot fail short of an outage whose power flow diverges.
+        let attack = self.sample_attack().expect("a scenario that solved at construction");
+        self.apply(attack).expect("a sampled attack fits");
+        self.write_obs(obs);
+    }
+
+    fn step(&mut self, action: usize, obs: &mut [f32]) -> Step {
+        let (verbs, before) = (self.layout.verbs(), self.state.count);
+        self.state.steps += 1;
+        let finish = action >= self.finish_action();
+        let spent = self.state.spent;
+        if !finish && let Some(&k) = self.list.get(action / verbs) {
+            self.act(k, action % verbs);
+        }
+        let cost = self.state.spent - spent;
+        self.observe();
+        self.rank();
+        self.state.noise_seed = self.state.rng.random();
+        let terminated = finish || self.state.count == self.net.len();
+        let truncated = !terminated && self.state.steps >= self.cfg.max_steps;
+        self.state.done = terminated || truncated;
+        let reward = match self.cfg.reward {
+            RewardMode::Dense => self.state.count as f64 - before as f64 - cost,
+            RewardMode::Sparse if self.state.done => {
+                self.state.count as f64 - self.state.base_count as f64 - self.state.spent
+            }
+            RewardMode::Sparse => 0.0,
+        };
+        self.write_obs(obs);
+        Step { reward: reward as f32, terminated, truncated }
+    }
+
+    fn success(&self) -> bool {
+        self.state.done && self.state.count == self.net.len()
+    }
+
+    fn physics(&self) -> Option<&dyn Physics> {
+        Some(&self.physics)
+    }
+
+    fn save_state(&self) -> Vec<u8> {
+        crate::env::snapshot(&self.state)
+    }
+
+    fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
+        let state: State = crate::env::restore(bytes)?;
+        if state.sensors.len() != self.grid.deployment.len()
+            || state.sensors.iter().any(|s| s.site >= self.grid.net.len() || s.channel >= self.cfg.channels)
+        {
+            return Err(Error::State("the saved sensors do not fit this network".into()));
+        }
+        self.state = state;
+        self.rebuild()
+    }
+}
+
+/// The measurement model as IMSM sees it. z: the per-unit voltage of every
+/// state (bus, or feeder node) in rectangular coordinates, [Re z; Im z].
+/// φ: the readings of the work-list slots, as the observation carries them.
+/// g(z): each present, covered, non-silent slot's rows of H at its bus
+/// (voltage rows, and current rows from the network's admittances when the
+/// sensor reports currents), zero elsewhere. PMU rows are linear in the
+/// voltages, so g is exact at every operating point, not only the
+/// snapshot's; what it does not know is the attack: an open line, false
+/// data, a false CT, which is what surprise measures.
+#[derive(Clone, Debug)]
+pub struct PowerPhysics {
+    grid: Arc<Grid>,
+    layout: ObsLayout,
+}
+
+impl PowerPhysics {
+    pub fn new(cfg: &PowerConfig) -> Result<Self> {
+        Ok(PowerEnv::new(cfg.clone())?.physics)
+    }
+
+    /// The rows slot `j` of `obs` reads, if any.
+    fn slot_rows(&self, obs: &[f32], j: usize) -> Option<&[grid::Row]> {
+        let l = self.layout;
+        let b = &obs[j * l.block()..(j + 1) * l.block()];
+        if b[ObsLayout::PRESENT] < 0.5 || b[ObsLayout::SILENT] > 0.5 || b[l.covered()] < 0.5 {
+            return None;
+        }
+        let site = site_of(b[ObsLayout::SITE], self.grid.net.len())?;
+        let rows = &self.grid.rows[site];
+        let count = if b[l.full()] > 0.5 { rows.rows.len() } else { rows.voltages };
+        Some(&rows.rows[..count])
+    }
+}
+
+impl Physics for PowerPhysics {
+    fn feature_dim(&self) -> usize {
+        self.layout.slots * 2 * self.layout.rows
+    }
+
+    fn latent_dim(&self) -> usize {
+        2 * self.grid.states
+    }
+
+    fn features(&self, obs: &[f32], phi: &mut [f32]) {
+        let (l, w) = (self.layout, 2 * self.layout.rows);
+        for j in 0..l.slots {
+            let start = j * l.block() + l.readings();
+            phi[j * w..(j + 1) * w].copy_from_slice(&obs[start..start + w]);
+        }
+    }
+
+    fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]) {
+        let (m, w) = (self.grid.states, 2 * self.layout.rows);
+        phi.fill(0.0);
+        for j in 0..self.layout.slots {
+            let Some(rows) = self.slot_rows(obs, j) else { continue };
+            for (r, row) in rows.iter().enumerate() {
+                let v: c64 = row.coeffs.iter().map(|&(i, c)| c * c64::new(z[i as usize], z[m + i as usize])).sum();
+                phi[j * w + 2 * r] = v.re;
+                phi[j * w + 2 * r + 1] = v.im;
+            }
+        }
+    }
+
+    fn jacobian(&self, obs: &[f32], _z: &[f64], jac: &mut [f64]) {
+        let (m, w, d) = (self.grid.states, 2 * self.layout.rows, self.latent_dim());
+        jac.fill(0.0);
+        for j in 0..self.layout.slots {
+            let Some(rows) = self.slot_rows(obs, j) else { continue };
+            for (r, row) in rows.iter().enumerate() {
+                let (re, im) = ((j * w + 2 * r) * d, (j * w + 2 * r + 1) * d);
+                for &(i, c) in &row.coeffs {
+                    let i = i as usize;
+                    // (a + ib)(x + iy) = (ax − by) + i(bx + ay)
+                    jac[re + i] += c.re;
+                    jac[re + m + i] -= c.im;
+                    jac[im + i] += c.im;
+                    jac[im + m + i] += c.re;
+                }
+            }
+        }
+    }
+
+    fn vjp(&self, obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
+        let (m, w) = (self.grid.states, 2 * self.layout.rows);
+        dz.fill(0.0);
+        for j in 0..self.layout.slots {
+            let Some(rows) = self.slot_rows(obs, j) else { continue };
+            for (k, row) in rows.iter().enumerate() {
+                let (gr, gi) = (r[j * w + 2 * k], r[j * w + 2 * k + 1]);
+                for &(i, c) in &row.coeffs {
+                    let i = i as usize;
+                    dz[i] += c.re * gr + c.im * gi;
+                    dz[m + i] += -c.im * gr + c.re * gi;
+                }
+            }
+        }
+    }
+}

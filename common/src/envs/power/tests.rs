@@ -1,0 +1,181 @@
+use super::*;
+use crate::env::Env;
+
+fn case14() -> PowerConfig {
+    PowerConfig {
+        attack: AttackConfig { line_outage: 0.0, jam: 0.0, ..AttackConfig::default() },
+        sensors: ["2", "6", "7", "9"].map(String::from).to_vec(),
+        ..PowerConfig::with_case("case14")
+    }
+}
+
+fn bus(env: &PowerEnv, name: &str) -> usize {
+    env.grid().net.index_of(name).unwrap()
+}
+
+/// IEEE 14 with PMUs at buses 2, 6, 7 and 9: N[2] = {1..5}, N[6] = {5, 6,
+/// 11, 12, 13}, N[7] = {4, 7, 8, 9}, N[9] = {4, 7, 9, 10, 14}, which cover
+/// every bus once or more. Silencing 6 and 9 leaves {1..5, 7, 8, 9}
+/// observed; bus 7's zero injection adds nothing, since its group {4, 7, 8,
+/// 9} is all observed. Re-enabling 6 alone leaves 10 and 14 dark,
+/// re-enabling 9 alone leaves 6, 11, 12, 13; a relocation costs 0.5, more
+/// than a re-enable's 0.2, and reaches only one of the two dark regions;
+/// a channel switch does not revive a silenced sensor. So the optimum is
+/// to re-enable both, cost 0.4, recovering 6 buses: sparse reward 5.6.
+#[test]
+fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_hand_computed() {
+    let mut env = PowerEnv::new(case14()).unwrap();
+    let sites: Vec<String> = env.sensors().iter().map(|s| env.grid().net.names[s.site].clone()).collect();
+    assert_eq!(sites, ["2", "6", "7", "9"]);
+    let k6 = env.sensors().iter().position(|s| s.site == bus(&env, "6")).unwrap();
+    let k9 = env.sensors().iter().position(|s| s.site == bus(&env, "9")).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    let attack = Attack {
+        snapshot: 0,
+        outage: None,
+        jammed: None,
+        faults: vec![(k6, Fault::Silenced, (1.0, 0.0)), (k9, Fault::Silenced, (1.0, 0.0))],
+    };
+    env.reset_to(attack, &mut obs).unwrap();
+    assert_eq!(env.base_count(), 8);
+    let dark: Vec<&str> = (0..14).filter(|&b| !env.observed()[b]).map(|b| env.grid().net.names[b].as_str()).collect();
+    assert_eq!(dark, ["6", "10", "11", "12", "13", "14"]);
+
+    let mut b1 = Baseline1::new();
+    b1.reset(&env);
+    let (mut ret, mut steps) = (0.0, 0);
+    loop {
+        let s = env.step(b1.act(&env), &mut obs);
+        ret += f64::from(s.reward);
+        steps += 1;
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    assert!(env.success());
+    assert_eq!(steps, 2, "two re-enables and the network is observable");
+    assert!((env.spent() - 0.4).abs() < 1e-12, "{}", env.spent());
+    assert!((ret - 5.6).abs() < 1e-6, "{ret}");
+}
+
+#[test]
+fn a_seeded_episode_is_bit_for_bit_repeatable_and_resumes_from_saved_state() {
+    let run = |env: &mut PowerEnv, seed: u64, actions: &[usize]| -> Vec<Vec<f32>> {
+        let mut obs = vec![0.0; env.layout().len()];
+        env.reset(Some(seed), &mut obs);
+        let mut out = vec![obs.clone()];
+        for &a in actions {
+            env.step(a % env.layout().actions(), &mut obs);
+            out.push(obs.clone());
+        }
+        out
+    };
+    let cfg = PowerConfig { attack: AttackConfig { line_outage: 1.0, ..AttackConfig::default() }, ..case14() };
+    let actions = [3, 1, 7, 0, 12, 5];
+    let (mut a, mut b) = (PowerEnv::new(cfg.clone()).unwrap(), PowerEnv::new(cfg.clone()).unwrap());
+    assert_eq!(run(&mut a, 7, &actions), run(&mut b, 7, &actions));
+    assert_ne!(run(&mut a, 7, &actions), run(&mut b, 8, &actions));
+
+    let mut obs = vec![0.0; a.layout().len()];
+    a.reset(Some(11), &mut obs);
+    a.step(2, &mut obs);
+    let saved = a.save_state();
+    let mut after_a = Vec::new();
+    for &x in &actions {
+        after_a.push((a.step(x, &mut obs), obs.clone()));
+    }
+    let mut c = PowerEnv::new(cfg).unwrap();
+    c.load_state(&saved).unwrap();
+    let mut after_c = Vec::new();
+    for &x in &actions {
+        after_c.push((c.step(x, &mut obs), obs.clone()));
+    }
+    assert_eq!(after_a, after_c);
+    assert!(c.load_state(&saved[..saved.len() - 3]).is_err());
+}
+
+#[test]
+fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite_differences() {
+    for case in ["case14", "ieee123"] {
+        let cfg = PowerConfig {
+            noise_std: 0.0,
+            outlier_prob: 0.0,
+            attack: AttackConfig {
+                sensors: 1,
+                mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
+                jam: 0.0,
+                line_outage: 0.0,
+            },
+            ..PowerConfig::with_case(case)
+        };
+        let mut env = PowerEnv::new(cfg).unwrap();
+        let mut obs = vec![0.0; env.layout().len()];
+        env.reset(Some(3), &mut obs);
+        let ph = env.physics().unwrap();
+        let (f, d) = (ph.feature_dim(), ph.latent_dim());
+        let mut phi = vec![0.0f32; f];
+        ph.features(&obs, &mut phi);
+        let z: Vec<f64> = env.z.iter().map(|c| c.re).chain(env.z.iter().map(|c| c.im)).collect();
+        let mut g = vec![0.0; f];
+        ph.decode(&obs, &z, &mut g);
+        let scale = phi.iter().map(|p| p.abs()).fold(0.0f32, f32::max);
+        assert!(scale > 0.5, "{case}: readings present");
+        // Per unit: a voltage reads near 1, whatever the feeder's kV.
+        let l = env.layout();
+        for j in 0..l.slots {
+            let b = &obs[j * l.block()..(j + 1) * l.block()];
+            let (re, im) = (b[l.readings()], b[l.readings() + 1]);
+            if b[ObsLayout::SILENT] < 0.5 {
+                let m = re.hypot(im);
+                assert!((0.85..1.15).contains(&m), "{case}: slot {j} reads |V| = {m} pu");
+            }
+        }
+        for (k, (&p, &q)) in phi.iter().zip(&g).enumerate() {
+            assert!((f64::from(p) - q).abs() < 1e-5 * f64::from(scale), "{case}: reading {k}: {p} vs g(z_true) {q}");
+        }
+        // H is the network's, not a selection: current rows mix buses.
+        let mut jac = vec![0.0; f * d];
+        ph.jacobian(&obs, &z, &mut jac);
+        let mixing = jac.chunks(d).filter(|row| row.iter().filter(|&&v| v != 0.0).count() > 2).count();
+        assert!(mixing > 0, "{case}: no current row couples several states");
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let dir: Vec<f64> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let h = 1e-6;
+        let (zp, zm): (Vec<f64>, Vec<f64>) = z.iter().zip(&dir).map(|(&a, &e)| (a + h * e, a - h * e)).unzip();
+        let (mut gp, mut gm) = (vec![0.0; f], vec![0.0; f]);
+        ph.decode(&obs, &zp, &mut gp);
+        ph.decode(&obs, &zm, &mut gm);
+        for r in 0..f {
+            let fd = (gp[r] - gm[r]) / (2.0 * h);
+            let jd: f64 = jac[r * d..(r + 1) * d].iter().zip(&dir).map(|(a, b)| a * b).sum();
+            assert!((fd - jd).abs() < 1e-6 * (1.0 + jd.abs()), "{case}: row {r}: FD {fd} vs J·e {jd}");
+        }
+        let w: Vec<f64> = (0..f).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut dz = vec![0.0; d];
+        ph.vjp(&obs, &z, &w, &mut dz);
+        let lhs: f64 = dz.iter().zip(&dir).map(|(a, b)| a * b).sum();
+        let rhs: f64 = (0..f).map(|r| w[r] * (gp[r] - gm[r]) / (2.0 * h)).sum();
+        assert!((lhs - rhs).abs() < 1e-6 * (1.0 + rhs.abs()), "{case}: VJP {lhs} vs FD {rhs}");
+    }
+}
+
+#[test]
+fn malformed_configs_name_the_field() {
+    for (toml, field) in [
+        ("case = \"case14\"\ncoverage = 1.5", "env.coverage"),
+        ("case = \"case14\"\nbudget = -1.0", "env.budget"),
+        ("case = \"case14\"\n[costs]\nrelocate = nan", "env.costs.relocate"),
+        ("case = \"case14\"\n[attack]\njam = 2.0", "env.attack.jam"),
+        ("case = \"case14\"\nchannels = 0", "env.channels"),
+        ("case = \"case14\"\nsensors = [\"2\", \"99\"]", "env.sensors"),
+    ] {
+        let cfg: PowerConfig = toml::from_str(toml).unwrap();
+        let e = PowerEnv::new(cfg).unwrap_err().to_string();
+        assert!(e.contains(field), "{toml}: {e}");
+    }
+    let e = PowerEnv::new(PowerConfig::with_case("no/such/feeder.dss")).unwrap_err().to_string();
+    assert!(e.contains("no/such/feeder.dss"), "{e}");
+    let e = PowerEnv::new(PowerConfig::with_case("ieee123.txt")).unwrap_err().to_string();
+    assert!(e.contains("env.case"), "{e}");
+    assert!(toml::from_str::<PowerConfig>("case = \"case14\"\nbudjet = 3").unwrap_err().to_string().contains("budjet"));
+}

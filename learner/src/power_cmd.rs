@@ -1,0 +1,240 @@
+//! `learner eval` and `learner render` on the power environment: Baseline 1,
+//! random reconfiguration, or a trained policy from a checkpoint.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow, bail};
+use imsm_common::env::Env;
+use imsm_common::envs::power::{self, Baseline1, Operator, PowerConfig, PowerEnv, RandomOperator, Sensor};
+use imsm_common::train::TrainConfig;
+use plotters::prelude::*;
+
+use crate::render::font;
+use crate::threat_cmd::{PolicyPlanner, wilson};
+
+/// A trained policy acting on the power environment's observation.
+struct Trained(PolicyPlanner, Vec<f32>);
+
+impl Operator for Trained {
+    fn name(&self) -> &'static str {
+        "checkpoint"
+    }
+    fn act(&mut self, env: &PowerEnv) -> usize {
+        self.1.resize(env.layout().len(), 0.0);
+        env.write_obs(&mut self.1);
+        self.0.act_on(&self.1)
+    }
+}
+
+fn operator(
+    cfg: &TrainConfig,
+    name: &str,
+    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+) -> Result<Box<dyn Operator>> {
+    Ok(match (ck, name) {
+        (Some((ck_cfg, blob)), _) => Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?, Vec::new())),
+        (None, "baseline1") => Box::new(Baseline1::new()),
+        (None, "random") => Box::new(RandomOperator::new(cfg.seed)),
+        (None, other) => bail!("unknown policy `{other}` for the power environment (known: baseline1, random)"),
+    })
+}
+
+pub fn eval(
+    cfg: &TrainConfig,
+    p: &PowerConfig,
+    policy: &str,
+    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+    episodes: usize,
+) -> Result<()> {
+    let mut op = operator(cfg, policy, ck)?;
+    let env = PowerEnv::new(p.clone())?;
+    let (l, sensors, buses) = (env.layout(), env.sensors().len(), env.grid().net.len());
+    drop(env);
+    let e = power::evaluate(p, op.as_mut(), episodes, cfg.seed)?;
+    let wins = (e.success_rate * episodes as f64).round() as usize;
+    let (lo, hi) = wilson(wins, episodes);
+    tracing::info!(
+        policy = op.name(),
+        case = %p.case,
+        coverage = p.coverage,
+        episodes,
+        success_rate = format_args!("{:.3}", e.success_rate),
+        mean_return = format_args!("{:.3}", e.mean_return),
+        "evaluated"
+    );
+    println!(
+        "{}",
+        serde_json::json!({
+            "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
+            "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
+            "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered,
+            "buses": buses, "sensors": sensors, "obs_dim": l.len(), "actions": l.actions(),
+        })
+    );
+    Ok(())
+}
+
+/// What a panel draws: which buses are observed, where sensors are.
+struct Frame {
+    observed: Vec<bool>,
+    sensors: Vec<(Sensor, bool, bool)>,
+}
+
+fn frame(env: &PowerEnv) -> Frame {
+    let sensors = env.sensors().iter().map(|s| (s.clone(), env.silent(s), env.flagged(s))).collect();
+    Frame { observed: env.observed().to_vec(), sensors }
+}
+
+pub fn render(
+    cfg: &TrainConfig,
+    p: &PowerConfig,
+    policy: &str,
+    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+    out: &Path,
+) -> Result<()> {
+    let mut op = operator(cfg, policy, ck)?;
+    let mut env = PowerEnv::new(p.clone())?;
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(cfg.seed), &mut obs);
+    op.reset(&env);
+    let before = frame(&env);
+    let mut ret = 0.0;
+    loop {
+        let s = env.step(op.act(&env), &mut obs);
+        ret += f64::from(s.reward);
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    let after = frame(&env);
+    let title = format!("{} on {} (coverage {}), seed {}", op.name(), p.case, p.coverage, cfg.seed);
+    draw(&env, &p.case_path(), &title, [("After the attack", &before), ("After the policy", &after)], out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    let a = env.attack();
+    println!(
+        "{}",
+        serde_json::json!({
+            "out": out, "policy": op.name(), "seed": cfg.seed, "success": env.success(), "return": ret,
+            "spent": env.spent(), "faults": a.faults.len(), "jammed_channel": a.jammed,
+            "line_outage": a.outage.map(|k| {
+                let (x, y) = env.grid().outages[k];
+                format!("{}-{}", env.grid().net.names[x], env.grid().net.names[y])
+            }),
+        })
+    );
+    Ok(())
+}
+
+/// Bus coordinates from a `*coords*` file beside the case (`bus x y`,
+/// comma- or space-separated; `!` and `//` start comments), if one exists.
+fn file_coords(case: &Path) -> HashMap<String, (f64, f64)> {
+    let mut out = HashMap::new();
+    let Some(dir) = case.parent() else { return out };
+    let Ok(entries) = std::fs::read_dir(dir) else { return out };
+    for e in entries.flatten() {
+        if !e.file_name().to_string_lossy().to_ascii_lowercase().contains("coord") {
+            continue;
+        }
+        let Ok(text) = std::fs::read_to_string(e.path()) else { continue };
+        for line in text.lines() {
+            let line = line.split("!").next().unwrap_or("").split("//").next().unwrap_or("");
+            let f: Vec<&str> = line.split(|c: char| c == ',' || c.is_whitespace()).filter(|s| !s.is_empty()).collect();
+            if let [name, x, y, ..] = f[..]
+                && let (Ok(x), Ok(y)) = (x.parse(), y.parse())
+            {
+                out.insert(name.to_ascii_lowercase(), (x, y));
+            }
+        }
+    }
+    out
+}
+
+/// Each bus's position: from the file's coordinates where every bus has
+/// one, else by breadth-first depth from the source (x) and order (y).
+fn layout(env: &PowerEnv, case: &Path) -> Vec<(f64, f64)> {
+    let g = env.grid();
+    let coords = file_coords(case);
+    let named: Vec<Option<(f64, f64)>> =
+        g.net.names.iter().map(|b| coords.get(&b.to_ascii_lowercase()).copied()).collect();
+    let have = named.iter().filter(|c| c.is_some()).count();
+    if have * 10 >= g.net.len() * 9 {
+        // A few buses (regulator outputs, open points) lack coordinates: put
+        // each beside a neighbour that has them.
+        return (0..g.net.len())
+            .map(|b| named[b].or_else(|| g.net.adjacency[b].iter().find_map(|&j| named[j])).unwrap_or((0.0, 0.0)))
+            .collect();
+    }
+    let n = g.net.len();
+    let mut depth = vec![usize::MAX; n];
+    let mut rank = vec![0usize; n];
+    let mut per_depth: Vec<usize> = Vec::new();
+    let mut queue = std::collections::VecDeque::from([g.source_bus]);
+    depth[g.source_bus] = 0;
+    while let Some(b) = queue.pop_front() {
+        if per_depth.len() <= depth[b] {
+            per_depth.push(0);
+        }
+        rank[b] = per_depth[depth[b]];
+        per_depth[depth[b]] += 1;
+        for &j in &g.net.adjacency[b] {
+            if depth[j] == usize::MAX {
+                depth[j] = depth[b] + 1;
+                queue.push_back(j);
+            }
+        }
+    }
+    (0..n).map(|b| (depth[b].min(per_depth.len()) as f64, -(rank[b] as f64))).collect()
+}
+
+fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], out: &Path) -> Result<()> {
+    let g = env.grid();
+    let pos = layout(env, case);
+    let (w, h, pad, top) = (640_i32, 640_i32, 24_i32, 72_i32);
+    let root = BitMapBackend::new(out, ((2 * w + 3 * pad) as u32, (top + h + 96) as u32)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
+    root.fill(&WHITE).map_err(e)?;
+    let (big, label, small) = (font(20)?, font(15)?, font(13)?);
+    root.draw_text(title, &big, (pad, 10)).map_err(e)?;
+    let (x0, x1) = pos.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (y0, y1) = pos.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let at = |k: i32, b: usize| {
+        let (x, y) = pos[b];
+        let fx = if x1 > x0 { (x - x0) / (x1 - x0) } else { 0.5 };
+        let fy = if y1 > y0 { (y1 - y) / (y1 - y0) } else { 0.5 };
+        (pad + k * (w + pad) + 8 + (fx * f64::from(w - 16)) as i32, top + 8 + (fy * f64::from(h - 16)) as i32)
+    };
+    let outage = env.attack().outage.map(|k| g.outages[k]);
+    let radius = if g.net.len() > 1000 { 1 } else { 4 };
+    for (k, (name, f)) in panels.iter().enumerate() {
+        let k = k as i32;
+        root.draw_text(name, &label, (pad + k * (w + pad), top - 24)).map_err(e)?;
+        for a in 0..g.net.len() {
+            for &b in g.net.adjacency[a].iter().filter(|&&b| b > a) {
+                let style =
+                    if outage == Some((a, b)) { RED.stroke_width(3) } else { RGBColor(170, 170, 170).stroke_width(1) };
+                root.draw(&PathElement::new(vec![at(k, a), at(k, b)], style)).map_err(e)?;
+            }
+        }
+        for b in 0..g.net.len() {
+            let c = if f.observed[b] { RGBColor(40, 160, 70) } else { RGBColor(210, 40, 40) };
+            root.draw(&Circle::new(at(k, b), radius, c.filled())).map_err(e)?;
+        }
+        for (s, silent, flagged) in &f.sensors {
+            let (x, y) = at(k, s.site);
+            let c = if *silent {
+                BLACK
+            } else if *flagged {
+                RGBColor(240, 150, 0)
+            } else {
+                RGBColor(30, 90, 220)
+            };
+            let r = radius + 3;
+            root.draw(&Rectangle::new([(x - r, y - r), (x + r, y + r)], c.stroke_width(2))).map_err(e)?;
+        }
+    }
+    let legend = "buses: green observed, red unobserved  |  sensors (squares): blue good, orange flagged, black silent  |  red line: outage";
+    root.draw_text(legend, &small, (pad, top + h + 16)).map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}

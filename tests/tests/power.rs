@@ -1,0 +1,106 @@
+//! The power environment through the trainer, and through the real learner
+//! and actor processes with every intrinsic module.
+
+use std::time::Duration;
+
+use imsm_common::envs::EnvConfig;
+use imsm_common::envs::power::{self, Baseline1, PowerConfig, RandomOperator, RewardMode};
+use imsm_common::train::{TrainConfig, train};
+use imsm_tests::{Proc, scratch};
+
+/// IEEE 123 at coverage 1.0 with the dense reward, which the trainer learns
+/// in 300 k steps; with the sparse default it settles on ending episodes
+/// early (README, "Power-system environment").
+fn ieee123_dense() -> PowerConfig {
+    PowerConfig { reward: RewardMode::Dense, ..PowerConfig::with_case("ieee123") }
+}
+
+#[test]
+fn a_trained_agent_restores_ieee123_more_often_than_random_reconfiguration() {
+    let env = ieee123_dense();
+    let random = power::evaluate(&env, &mut RandomOperator::new(9), 400, 5000).unwrap();
+    assert!(random.success_rate < 0.05, "random reconfiguration succeeds {}", random.success_rate);
+    for seed in [1, 2] {
+        let cfg =
+            TrainConfig { seed, env: EnvConfig::Power(env.clone()), total_steps: 300_000, ..TrainConfig::default() };
+        let s = train(&cfg, |_, _| {}).unwrap();
+        let last: Vec<_> = s.episodes.iter().rev().take(1000).collect();
+        let success = last.iter().filter(|e| e.success).count() as f64 / last.len() as f64;
+        assert!(
+            success > random.success_rate + 0.2,
+            "seed {seed}: success {success} over the last 1000 episodes vs random {}",
+            random.success_rate
+        );
+    }
+}
+
+/// Baseline 1 with the whole system basis restores most episodes; random
+/// reconfiguration almost none. (At coverage 0.6 its rate is measured and
+/// reported by `scripts/report-power`, not asserted.)
+#[test]
+fn baseline1_with_the_full_system_basis_beats_random_reconfiguration() {
+    let env = PowerConfig::with_case("ieee123");
+    let b1 = power::evaluate(&env, &mut Baseline1::new(), 200, 1).unwrap();
+    let random = power::evaluate(&env, &mut RandomOperator::new(1), 200, 1).unwrap();
+    assert!(b1.success_rate > random.success_rate + 0.5, "Baseline 1 {b1:?} vs random {random:?}");
+}
+
+#[test]
+fn the_power_environment_trains_through_the_learner_and_an_actor_with_every_intrinsic_module() {
+    for method in ["none", "icm", "rnd", "lbs", "imsm"] {
+        let dir = scratch(&format!("power-{method}"));
+        let (m, ck) = imsm_tests::sync_run_with_one_actor(
+            &dir,
+            &format!("power-{method}"),
+            &format!(
+                "num_envs = 4\nrollout_len = 16\n[env]\nname = \"power\"\ncase = \"ieee123\"\n\
+                 [intrinsic]\nmethod = \"{method}\"\n"
+            ),
+            6,
+        );
+        let ups = imsm_tests::updates(&m);
+        assert_eq!(ups.len(), 6, "{method}");
+        let ck = imsm_common::checkpoint::load(&ck).unwrap();
+        assert_eq!(ck.version, 6, "{method}");
+        if method != "none" {
+            // The actor scored with the module and the learner trained it.
+            let ji: Vec<f64> = ups.iter().filter_map(|u| u["intrinsic_mean"].as_f64()).collect();
+            assert!(!ji.is_empty() && ji.iter().all(|v| v.is_finite()), "{method}: {ji:?}");
+            assert!(ck.optimisers.contains_key("intrinsic"), "{method}: the learner has no optimiser for the module");
+        }
+    }
+}
+
+#[test]
+fn eval_prints_the_success_rate_and_render_draws_the_feeder() {
+    let dir = scratch("power-cli");
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["eval", "--env", "power:ieee123@0.6", "--policy", "baseline1", "--episodes", "5", "--seed", "3"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rate = v["success_rate"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&rate) && v["episodes"] == 5 && v["coverage"] == 0.6, "{v}");
+
+    let png = dir.join("feeder.png");
+    let mut r = Proc::spawn(
+        &dir,
+        "render",
+        "learner",
+        &["render", "--env", "power:ieee123", "--policy", "baseline1", "--seed", "3", "--out", png.to_str().unwrap()],
+    );
+    assert!(r.wait_timeout(Duration::from_secs(60)).expect("render finished").success(), "{}", r.log());
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[env]\nname = \"power\"\ncase = \"ieee123\"\ncoverage = 0\n").unwrap();
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["eval", "--config", bad.to_str().unwrap(), "--policy", "random"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("bad.toml") && err.contains("env.coverage"), "{err}");
+}
