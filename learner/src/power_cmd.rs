@@ -50,8 +50,9 @@ pub fn eval(
     let mut op = operator(cfg, policy, ck)?;
     let env = PowerEnv::new(p.clone())?;
     let (l, sensors, buses) = (env.layout(), env.sensors().len(), env.grid().net.len());
-    drop(env);
+    // `env` stays alive so that `evaluate` shares its grid rather than rebuilding it.
     let e = power::evaluate(p, op.as_mut(), episodes, cfg.seed)?;
+    drop(env);
     let wins = (e.success_rate * episodes as f64).round() as usize;
     let (lo, hi) = wilson(wins, episodes);
     tracing::info!(

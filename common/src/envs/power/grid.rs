@@ -224,14 +224,33 @@ impl Grid {
                 rows[b].rows.extend(at.into_iter().map(|(_, coeffs)| Row { coeffs, towards }));
             }
         }
+        let nominal = f.solve()?.v;
         let multipliers = multipliers(cfg);
         let mut snapshots = Vec::with_capacity(cfg.snapshots);
+        let mut held = 0;
         for &m in &multipliers {
-            f.set_load_multiplier(m)?;
-            snapshots.push(Arc::new(f.solve()?.v));
+            let mut g = f.clone();
+            g.set_load_multiplier(m)?;
+            let v = match g.solve() {
+                Ok(s) => s.v,
+                // Where the controls hunt (IEEE 8500's below about 0.6 of
+                // its load; OpenDSS exceeds its control iterations there
+                // too), hold them at their nominal settings, as an operator
+                // would lock them.
+                Err(Error::NoConvergence { .. }) => {
+                    held += 1;
+                    let mut g = f.clone();
+                    g.controls_off = true;
+                    g.set_load_multiplier(m)?;
+                    g.solve()?.v
+                }
+                Err(e) => return Err(e),
+            };
+            snapshots.push(Arc::new(v));
         }
-        f.set_load_multiplier(1.0)?;
-        let nominal = f.solve()?.v;
+        if held > 0 {
+            tracing::info!(feeder = %f.name, held, of = multipliers.len(), "snapshots solved with controls held at their nominal settings");
+        }
         let source_bus = f.source.nodes.iter().flatten().next().map_or(0, |&n| bus_of_state[n]);
         let mut g = Self {
             name: f.name.clone(),

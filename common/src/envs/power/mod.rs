@@ -179,8 +179,10 @@ pub struct PowerEnv {
     grid: Arc<Grid>,
     layout: ObsLayout,
     state: State,
-    /// The topology after the attack's outage.
+    /// The topology after the attack's outage...
     net: Network,
+    /// ...which this is, once built (cloning IEEE 8500's topology per try is not free).
+    net_outage: Option<Option<usize>>,
     /// Per-unit states of the episode's snapshot.
     z: Vec<c64>,
     observed: Vec<bool>,
@@ -234,8 +236,18 @@ impl PowerEnv {
         let net = grid.net.clone();
         let n = grid.net.len();
         let physics = PowerPhysics { grid: grid.clone(), layout };
-        let mut env =
-            Self { cfg, grid, layout, state, net, z: Vec::new(), observed: vec![false; n], list: Vec::new(), physics };
+        let mut env = Self {
+            cfg,
+            grid,
+            layout,
+            state,
+            net,
+            net_outage: None,
+            z: Vec::new(),
+            observed: vec![false; n],
+            list: Vec::new(),
+            physics,
+        };
         env.rebuild()?;
         Ok(env)
     }
@@ -310,7 +322,7 @@ impl PowerEnv {
     }
 
     /// Buses measured directly by the sensors whose data is good.
-    fn direct(&self) -> Vec<bool> {
+    pub fn direct(&self) -> Vec<bool> {
         let mut seen = vec![false; self.net.len()];
         for s in self.state.sensors.iter().filter(|s| !self.silent(s) && !self.flagged(s)) {
             seen[s.site] = true;
@@ -329,11 +341,16 @@ impl PowerEnv {
     /// Recomputes what follows from the state: topology, voltages, observability, work list.
     fn rebuild(&mut self) -> Result<()> {
         let a = &self.state.attack;
-        self.net = self.grid.net.clone();
-        if let Some(k) = a.outage {
-            let (p, q) = *self.grid.outages.get(k).ok_or_else(|| Error::State(format!("outage {k} out of range")))?;
-            self.net.adjacency[p].retain(|&j| j != q);
-            self.net.adjacency[q].retain(|&j| j != p);
+        if self.net_outage != Some(a.outage) {
+            let mut net = self.grid.net.clone();
+            if let Some(k) = a.outage {
+                let (p, q) =
+                    *self.grid.outages.get(k).ok_or_else(|| Error::State(format!("outage {k} out of range")))?;
+                net.adjacency[p].retain(|&j| j != q);
+                net.adjacency[q].retain(|&j| j != p);
+            }
+            self.net = net;
+            self.net_outage = Some(a.outage);
         }
         if a.snapshot >= self.grid.snapshots.len() || a.jammed.is_some_and(|c| c >= self.cfg.channels) {
             return Err(Error::State("the attack does not fit this scenario".into()));
@@ -367,18 +384,28 @@ impl PowerEnv {
         self.list = keyed.into_iter().take(self.layout.slots).map(|k| k.2).collect();
     }
 
+    /// Which buses carry a sensor.
+    fn occupied(&self) -> Vec<bool> {
+        let mut taken = vec![false; self.grid.net.len()];
+        self.state.sensors.iter().for_each(|s| taken[s.site] = true);
+        taken
+    }
+
     /// The nearest buses without a sensor, by hops then index, at most `relocations`.
     pub fn targets(&self, sensor: usize) -> Vec<usize> {
+        self.targets_given(sensor, &self.occupied())
+    }
+
+    fn targets_given(&self, sensor: usize, taken: &[bool]) -> Vec<usize> {
         let want = self.cfg.relocations;
         let adj = &self.grid.net.adjacency;
-        let taken: std::collections::HashSet<usize> = self.state.sensors.iter().map(|s| s.site).collect();
         let start = self.state.sensors[sensor].site;
         let (mut out, mut layer, mut seen) = (Vec::new(), vec![start], std::collections::HashSet::from([start]));
         while out.len() < want && !layer.is_empty() && seen.len() < 4096 {
             let mut next: Vec<usize> =
                 layer.iter().flat_map(|&b| adj[b].iter().copied()).filter(|j| seen.insert(*j)).collect();
             next.sort_unstable();
-            out.extend(next.iter().copied().filter(|b| !taken.contains(b)).take(want - out.len()));
+            out.extend(next.iter().copied().filter(|&b| !taken[b]).take(want - out.len()));
             layer = next;
         }
         out
@@ -517,6 +544,7 @@ impl PowerEnv {
         let n = self.grid.net.len();
         obs.fill(0.0);
         let mut rng = NoiseRng(ChaCha8Rng::seed_from_u64(self.state.noise_seed));
+        let taken = if l.relocations > 0 { self.occupied() } else { Vec::new() };
         for (j, &k) in self.list.iter().enumerate() {
             let b = &mut obs[j * l.block()..(j + 1) * l.block()];
             let s = &self.state.sensors[k];
@@ -528,7 +556,7 @@ impl PowerEnv {
             b[ObsLayout::CHANNEL + s.channel] = 1.0;
             b[l.full()] = f32::from(u8::from(s.full));
             b[l.covered()] = f32::from(u8::from(covered));
-            for (t, bus) in self.targets(k).into_iter().enumerate() {
+            for (t, bus) in self.targets_given(k, &taken).into_iter().enumerate() {
                 b[l.targets() + t] = site_code(bus, n);
             }
             if silent || !covered {
