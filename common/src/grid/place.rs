@@ -280,6 +280,55 @@ mod tests {
     use super::*;
     use crate::grid::matpower::Case;
 
+    /// The cheapest repair equals exhaustive search over every subset of
+    /// options, on IEEE 14 and 30 with zero injection, random working
+    /// sensors and random options (PMUs and voltage-only sensors, random costs).
+    #[test]
+    fn cheapest_repair_equals_exhaustive_search() {
+        use rand::{Rng, SeedableRng};
+        use rand_chacha::ChaCha8Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut checked = 0;
+        for (file, zi) in [("case14.m", true), ("case14.m", false), ("case_ieee30.m", true)] {
+            let net = net(file);
+            let n = net.len();
+            let nbhd = |b: usize| closed_neighbourhood(&net, &[b]);
+            for _ in 0..40 {
+                let mut fixed = vec![false; n];
+                for _ in 0..rng.random_range(1..5) {
+                    nbhd(rng.random_range(0..n)).into_iter().for_each(|b| fixed[b] = true);
+                }
+                let options: Vec<Repair> = (0..rng.random_range(6..14))
+                    .map(|_| {
+                        let b = rng.random_range(0..n);
+                        let covers = if rng.random_bool(0.7) { nbhd(b) } else { vec![b] };
+                        Repair { covers, cost: f64::from(rng.random_range(1..8u8)) * 0.25 }
+                    })
+                    .collect();
+                let observes = |pick: &[usize]| {
+                    let mut seen = fixed.clone();
+                    pick.iter().flat_map(|&r| &options[r].covers).for_each(|&b| seen[b] = true);
+                    super::super::observe::observed_from(&net, seen, zi).iter().all(|&s| s)
+                };
+                let all: Vec<usize> = (0..options.len()).collect();
+                if !observes(&all) {
+                    continue;
+                }
+                let best = (0u32..1 << options.len())
+                    .map(|mask| (0..options.len()).filter(|&r| mask >> r & 1 == 1).collect::<Vec<_>>())
+                    .filter(|p| observes(p))
+                    .map(|p| p.iter().map(|&r| options[r].cost).sum::<f64>())
+                    .fold(f64::INFINITY, f64::min);
+                let got = cheapest_repair(&net, zi, &fixed, &options).unwrap();
+                assert!(observes(&got), "{file}: the repair leaves buses dark");
+                let cost: f64 = got.iter().map(|&r| options[r].cost).sum();
+                assert!((cost - best).abs() < 1e-9, "{file}: cost {cost}, exhaustive {best}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 30, "only {checked} feasible instances");
+    }
+
     fn names(n: usize) -> Vec<String> {
         (1..=n).map(|i| i.to_string()).collect()
     }

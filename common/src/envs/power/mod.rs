@@ -149,6 +149,18 @@ impl ObsLayout {
     }
 }
 
+/// The deployment, sound, in full mode, spread over the channels in turn.
+fn deployed(grid: &Grid, channels: usize) -> Vec<Sensor> {
+    let sound = |(i, &site): (usize, &usize)| Sensor {
+        site,
+        fault: Fault::None,
+        channel: i % channels,
+        full: true,
+        distortion: (1.0, 0.0),
+    };
+    grid.deployment.iter().enumerate().map(sound).collect()
+}
+
 /// A bus index as an observation value in (0, 1]; 0 means none.
 fn site_code(bus: usize, n: usize) -> f32 {
     (bus + 1) as f32 / n as f32
@@ -210,18 +222,7 @@ impl PowerEnv {
             relocations: cfg.relocations,
             rows: grid.max_rows,
         };
-        let sensors = grid
-            .deployment
-            .iter()
-            .enumerate()
-            .map(|(i, &site)| Sensor {
-                site,
-                fault: Fault::None,
-                channel: i % cfg.channels,
-                full: true,
-                distortion: (1.0, 0.0),
-            })
-            .collect();
+        let sensors = deployed(&grid, cfg.channels);
         let state = State {
             rng: ChaCha8Rng::seed_from_u64(0),
             sensors,
@@ -291,19 +292,7 @@ impl PowerEnv {
 
     /// The initial deployment with the attack applied, as the operator finds it.
     fn initial_sensors(&self, attack: &Attack) -> Vec<Sensor> {
-        let mut s: Vec<Sensor> = self
-            .grid
-            .deployment
-            .iter()
-            .enumerate()
-            .map(|(i, &site)| Sensor {
-                site,
-                fault: Fault::None,
-                channel: i % self.cfg.channels,
-                full: true,
-                distortion: (1.0, 0.0),
-            })
-            .collect();
+        let mut s = deployed(&self.grid, self.cfg.channels);
         for &(k, fault, d) in &attack.faults {
             s[k].fault = fault;
             s[k].distortion = d;
