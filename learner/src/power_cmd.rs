@@ -219,7 +219,9 @@ fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], o
         }
         for b in 0..g.net.len() {
             let c = if f.observed[b] { RGBColor(40, 160, 70) } else { RGBColor(210, 40, 40) };
-            root.draw(&Circle::new(at(k, b), radius, c.filled())).map_err(e)?;
+            // Hollow: outside the operator's system basis.
+            let style = if g.covered[b] { c.filled() } else { c.stroke_width(1) };
+            root.draw(&Circle::new(at(k, b), radius, style)).map_err(e)?;
         }
         for (s, silent, flagged) in &f.sensors {
             let (x, y) = at(k, s.site);
@@ -234,7 +236,7 @@ fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], o
             root.draw(&Rectangle::new([(x - r, y - r), (x + r, y + r)], c.stroke_width(2))).map_err(e)?;
         }
     }
-    let legend = "buses: green observed, red unobserved  |  sensors (squares): blue good, orange flagged, black silent  |  red line: outage";
+    let legend = "buses: green observed, red unobserved, hollow outside the system basis  |  sensors (squares): blue good, orange flagged, black silent  |  red line: outage";
     root.draw_text(legend, &small, (pad, top + h + 16)).map_err(e)?;
     root.present().map_err(e)?;
     Ok(())

@@ -9,8 +9,9 @@ use imsm_common::train::{TrainConfig, train};
 use imsm_tests::{Proc, scratch};
 
 /// IEEE 123 at coverage 1.0 with the dense reward, which the trainer learns
-/// in 300 k steps; with the sparse default it settles on ending episodes
-/// early (README, "Power-system environment").
+/// in 300 k steps with an entropy weight of 0.01: over seeds 1–10, success
+/// 0.22–0.48 over the last 1000 episodes (at the default 0.001, 3 of 10
+/// seeds collapse onto `finish`; README, "Power-system environment").
 fn ieee123_dense() -> PowerConfig {
     PowerConfig { reward: RewardMode::Dense, ..PowerConfig::with_case("ieee123") }
 }
@@ -21,8 +22,9 @@ fn a_trained_agent_restores_ieee123_more_often_than_random_reconfiguration() {
     let random = power::evaluate(&env, &mut RandomOperator::new(9), 400, 5000).unwrap();
     assert!(random.success_rate < 0.05, "random reconfiguration succeeds {}", random.success_rate);
     for seed in [1, 2] {
-        let cfg =
+        let mut cfg =
             TrainConfig { seed, env: EnvConfig::Power(env.clone()), total_steps: 300_000, ..TrainConfig::default() };
+        cfg.loss.ent_coef = 0.01;
         let s = train(&cfg, |_, _| {}).unwrap();
         let last: Vec<_> = s.episodes.iter().rev().take(1000).collect();
         let success = last.iter().filter(|e| e.success).count() as f64 / last.len() as f64;
@@ -103,4 +105,13 @@ fn eval_prints_the_success_rate_and_render_draws_the_feeder() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("bad.toml") && err.contains("env.coverage"), "{err}");
+}
+
+/// The example config lists every environment field at its default.
+#[test]
+fn configs_power_toml_is_the_default_environment() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/power.toml");
+    let cfg: TrainConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    cfg.validate().unwrap();
+    assert_eq!(cfg.env, EnvConfig::Power(PowerConfig::default()));
 }
