@@ -434,8 +434,12 @@ impl PowerEnv {
                 })
                 .collect();
             faults.sort_by_key(|f| f.0);
-            let attack = Attack { snapshot, outage, jammed, faults };
-            self.apply(attack.clone())?;
+            let mut attack = Attack { snapshot, outage, jammed, faults };
+            if self.apply(attack.clone()).is_err() {
+                // An outage whose power flow diverges: keep the rest of the attack.
+                attack.outage = None;
+                self.apply(attack.clone())?;
+            }
             if self.state.count < self.net.len() {
                 return Ok(attack);
             }
@@ -604,8 +608,8 @@ impl Env for PowerEnv {
         if let Some(s) = seed {
             self.state.rng = ChaCha8Rng::seed_from_u64(s);
         }
-        // The grid was built and solved when the environment was made, so
-        // sampling cannot fail short of an outage whose power flow diverges.
+        // The grid's snapshots were solved when the environment was made,
+        // and an outage that diverges is dropped, so sampling cannot fail.
         let attack = self.sample_attack().expect("a scenario that solved at construction");
         self.apply(attack).expect("a sampled attack fits");
         self.write_obs(obs);
