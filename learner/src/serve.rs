@@ -109,9 +109,9 @@ fn check_resumable(stored: &TrainConfig, cfg: &TrainConfig, has_actor_states: bo
         ("intrinsic.method", s.method != c.method, format!("{:?} -> {:?}", s.method, c.method)),
         (
             "intrinsic (network shape)",
-            (&s.hidden, s.latent_dim, s.rnd_dim, s.icm_feature_dim, s.residual)
-                != (&c.hidden, c.latent_dim, c.rnd_dim, c.icm_feature_dim, c.residual),
-            "hidden, latent_dim, rnd_dim, icm_feature_dim or residual".into(),
+            (&s.hidden, s.latent_dim, s.rnd_dim, s.icm_feature_dim, s.residual, s.learn_sigma)
+                != (&c.hidden, c.latent_dim, c.rnd_dim, c.icm_feature_dim, c.residual, c.learn_sigma),
+            "hidden, latent_dim, rnd_dim, icm_feature_dim, residual or learn_sigma".into(),
         ),
         (
             "num_envs",

@@ -26,13 +26,13 @@ fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
     eps.iter().filter(|e| e.success).count() as f64 / eps.len() as f64
 }
 
-/// Measured over seeds 1–12 at N = 20 (README, "Intrinsic modules"): no
-/// intrinsic reward solves 0 of 12, RND 12 of 12, IMSM 4 of 12 (seeds 1, 3, 6
-/// and 12). So the test asserts what holds across seeds, not a lucky one:
-/// none fails on seeds 1–4, RND solves seeds 1 and 2, and IMSM solves at least
-/// one of seeds 1–4. An IMSM that gives no useful reward scores like none.
+/// Measured over seeds 1–20 at N = 20 (README, "Intrinsic modules"): no
+/// intrinsic reward solves 0 of 20, RND 20 of 20, IMSM 14 of 20 (3 of seeds
+/// 1–4: 0.00, 0.77, 0.75, 0.50). So the test asserts what holds across
+/// seeds: none fails on seeds 1–4, RND solves seeds 1 and 2, and IMSM at
+/// least 2 of seeds 1–4. An IMSM that gives no useful reward scores like none.
 #[test]
-fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd_and_sometimes_imsm() {
+fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd_and_imsm() {
     for seed in 1..=4 {
         let none = good_fraction(Method::None, 20, seed);
         assert!(none < 0.1, "no intrinsic reward, seed {seed}: {none} good episodes");
@@ -42,7 +42,7 @@ fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd_and_someti
         assert!(rnd >= 0.1, "RND, seed {seed}: only {rnd} good episodes");
     }
     let imsm: Vec<f64> = (1..=4).map(|seed| good_fraction(Method::Imsm, 20, seed)).collect();
-    assert!(imsm.iter().any(|&g| g >= 0.1), "IMSM solved none of seeds 1-4: {imsm:?}");
+    assert!(imsm.iter().filter(|&&g| g >= 0.1).count() >= 2, "IMSM solved fewer than 2 of seeds 1-4: {imsm:?}");
 }
 
 #[test]
@@ -105,7 +105,9 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
 
 mod noisy_tv {
     use imsm_common::env::Env;
+    use imsm_common::envs::EnvConfig;
     use imsm_common::envs::threat::{NoisyTv, RewardMode, ThreatConfig, ThreatEnv};
+    use imsm_common::intrinsic::imsm::{Decoder, Imsm};
     use imsm_common::intrinsic::{self, IntrinsicConfig, Method};
     use imsm_common::rl::Rollout;
 
@@ -142,59 +144,90 @@ mod noisy_tv {
         r
     }
 
-    fn measure(method: Method, sigma_phi: f64) -> (f64, f64) {
-        let cfg = ThreatConfig {
-            size: 16,
-            threats: 1,
-            reward: RewardMode::Dense,
-            horizon: 100.0,
-            noisy_tv: Some(NoisyTv { x: 12, y: 8, radius: 2.0, std: 1.0 }),
-            ..ThreatConfig::default()
-        };
-        let mut env = ThreatEnv::new(cfg).unwrap();
+    const TV: NoisyTv = NoisyTv { x: 12, y: 8, radius: 2.0, std: 1.0 };
+
+    /// Trains `module` on 400 sweeps over the TV; returns its mean J_i on
+    /// the TV early (sweeps 5–24) and late (the last 20).
+    fn measure(module: &mut dyn intrinsic::IntrinsicModule, env: &mut ThreatEnv) -> (f64, f64) {
         let mut obs = vec![0.0; env.layout().len()];
         env.reset(Some(3), &mut obs);
-        let icfg = IntrinsicConfig { method, sigma_phi, ..IntrinsicConfig::default() };
-        let env_cfg = imsm_common::envs::EnvConfig::Threat(env.config().clone());
-        let mut m = intrinsic::build(&icfg, &env_cfg, obs.len(), 4, 1).unwrap();
         let mut mean_tv = Vec::new();
         for k in 0..400 {
-            let mut r = sweep(&mut env, &mut obs, 64, (12, 8), k * 64);
-            intrinsic::score(m.as_mut(), &mut r);
+            let mut r = sweep(env, &mut obs, 64, (12, 8), k * 64);
+            intrinsic::score(module, &mut r);
             mean_tv.push(r.intrinsic[16..].iter().map(|&v| v as f64).sum::<f64>() / 48.0);
-            m.update(&r);
+            module.update(&r);
         }
         let early = mean_tv[5..25].iter().sum::<f64>() / 20.0;
         let late = mean_tv[380..].iter().sum::<f64>() / 20.0;
         (early, late)
     }
 
+    fn setup() -> (ThreatEnv, EnvConfig) {
+        let cfg = ThreatConfig {
+            size: 16,
+            threats: 1,
+            reward: RewardMode::Dense,
+            horizon: 100.0,
+            noisy_tv: Some(TV),
+            ..ThreatConfig::default()
+        };
+        let env = ThreatEnv::new(cfg).unwrap();
+        let env_cfg = EnvConfig::Threat(env.config().clone());
+        (env, env_cfg)
+    }
+
+    /// IMSM with the env's physics, built directly so the test can read its σ_φ.
+    fn imsm(icfg: &IntrinsicConfig, env_cfg: &EnvConfig, obs_dim: usize) -> Imsm<f32> {
+        Imsm::new(icfg, Decoder::Physics(env_cfg.physics().unwrap().unwrap()), obs_dim, 4, 1)
+    }
+
     /// The noisy TV: cells whose readings are pure N(0, τ²) noise, τ = 1.
     /// The UAV sweeps over it while each module trains on what it sees.
     ///
     /// Measured, and asserted with margins:
-    /// - ICM's curiosity decays there. Its inverse-model features ignore
-    ///   what the action does not change.
-    /// - IMSM's surprise does **not** decay when σ_φ is below the noise. The
+    /// - ICM's curiosity decays there (11.0 -> 1.44 nats): its inverse-model
+    ///   features ignore what the action does not change.
+    /// - IMSM with a **fixed** σ_φ = 0.1 (the ablation) does not decay: the
     ///   posterior learns to encode each noisy reading, which the prior
-    ///   cannot predict, so KL[q‖p] rises towards the mutual information
-    ///   of the model, ½·ln(τ²/σ_φ²) per noisy reading. With σ_φ = τ that
-    ///   limit is 0 and the surprise stays small.
-    ///
-    /// This is the opposite of the direction the issue expected for
-    /// IMSM at the default σ_φ = 0.1.
+    ///   cannot predict, so KL[q‖p] rises towards the model's mutual
+    ///   information, ½·ln(τ²/σ_φ²) per noisy reading (0.31 -> 23 nats).
+    /// - IMSM at its **default**, a learned σ_φ per cell, never starts to
+    ///   encode the noise: 0.15 -> 0.37 nats, 1.6% of the ablation's, and the
+    ///   same when σ_φ starts at 0.1 (0.14 -> 0.35). σ_φ on the TV's cells
+    ///   settles near τ, and on the real cells beside it far below.
     #[test]
-    fn on_a_noisy_tv_icm_decays_and_imsm_tends_to_the_mutual_information() {
-        let (icm_early, icm_late) = measure(Method::Icm, 0.1);
+    fn on_a_noisy_tv_icm_decays_and_imsm_with_a_learned_sigma_stays_quiet() {
+        let (mut env, env_cfg) = setup();
+        let d = IntrinsicConfig::default();
+        let obs_dim = env.layout().len();
+
+        let mut icm =
+            intrinsic::build(&IntrinsicConfig { method: Method::Icm, ..d.clone() }, &env_cfg, obs_dim, 4, 1).unwrap();
+        let (icm_early, icm_late) = measure(icm.as_mut(), &mut env);
         assert!(icm_late < 0.3 * icm_early, "ICM: {icm_early} -> {icm_late}");
 
-        let (early, late) = measure(Method::Imsm, 0.1);
+        let fixed = IntrinsicConfig { method: Method::Imsm, learn_sigma: false, sigma_phi: 0.1, ..d.clone() };
+        let (early, fixed_late) = measure(&mut imsm(&fixed, &env_cfg, obs_dim), &mut env);
         // 13 footprint readings; at most all of them on the TV.
         let limit = 13.0 * 0.5 * (1.0f64 / 0.01).ln();
-        assert!(late > 10.0 * early, "IMSM σφ=0.1: {early} -> {late}");
-        assert!(late > 0.3 * limit && late < 1.2 * limit, "IMSM σφ=0.1: late {late} vs limit {limit}");
+        assert!(fixed_late > 10.0 * early, "IMSM, fixed σφ=0.1: {early} -> {fixed_late}");
+        assert!(fixed_late > 0.3 * limit && fixed_late < 1.2 * limit, "fixed σφ: late {fixed_late} vs limit {limit}");
 
-        let (_, matched) = measure(Method::Imsm, 1.0);
-        assert!(matched < 0.05 * late, "IMSM σφ=τ: {matched} vs {late} at σφ=0.1");
+        for sigma_phi in [d.sigma_phi, 0.1] {
+            let icfg = IntrinsicConfig { method: Method::Imsm, sigma_phi, ..d.clone() };
+            let mut m = imsm(&icfg, &env_cfg, obs_dim);
+            let (early, late) = measure(&mut m, &mut env);
+            assert!(late < 0.05 * fixed_late, "learned σφ from {sigma_phi}: {early} -> {late}, fixed {fixed_late}");
+            // Per cell: the TV's (within 2 of (12, 8)) and real cells beside it that the sweep reads.
+            let sigma = m.sigma();
+            let dist = |c: usize| (((c % 16) as f64 - 12.0).powi(2) + ((c / 16) as f64 - 8.0).powi(2)).sqrt();
+            let tv: Vec<f64> = (0..256).filter(|&c| dist(c) <= 2.0).map(|c| sigma[c]).collect();
+            let real: Vec<f64> =
+                [(9, 8), (15, 8), (10, 7), (14, 7), (10, 9), (14, 9)].map(|(x, y)| sigma[y * 16 + x]).into();
+            // τ = 1 on the TV; the sensor's own noise, 0.2, elsewhere.
+            assert!(tv.iter().all(|s| (0.7..1.4).contains(s)), "σφ on the TV from {sigma_phi}: {tv:?}");
+            assert!(real.iter().all(|s| (0.15..0.35).contains(s)), "σφ beside the TV from {sigma_phi}: {real:?}");
+        }
     }
 }

@@ -63,6 +63,17 @@ pub trait Physics: Send + Sync {
     fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]);
     /// ∂g/∂z at z as a row-major `feature_dim × latent_dim` matrix.
     fn jacobian(&self, obs: &[f32], z: &[f64], jac: &mut [f64]);
+    /// How many noise channels the measurements fall into: a learned σ_φ
+    /// has one value per channel. By default each measurement is its own.
+    fn noise_channels(&self) -> usize {
+        self.feature_dim()
+    }
+    /// The channel of each measurement of `obs` (all `< noise_channels()`).
+    fn noise_channel(&self, _obs: &[f32], channel: &mut [usize]) {
+        for (j, c) in channel.iter_mut().enumerate() {
+            *c = j;
+        }
+    }
     /// The vector–Jacobian product (∂g/∂z)ᵀ·r, which backprop needs. The
     /// default forms the Jacobian; sparse models override it.
     fn vjp(&self, obs: &[f32], z: &[f64], r: &[f64], dz: &mut [f64]) {

@@ -111,59 +111,40 @@ impl Env for DeepSea {
     }
 }
 
-/// Deep Sea's physics for IMSM. The latent state is the agent's position
-/// (row, column), scaled to [0, 1]. The measurement is the one-hot
-/// observation, which g renders from the position as a narrow bump on the
-/// grid: g(z)_{r,c} = exp(−((r − z₀(N−1))² + (c − z₁(N−1))²) / 2w²), with
-/// w = 0.5 cells. So the latent has 2 dimensions whatever N is.
+/// Deep Sea's physics for IMSM. The latent state z is the agent's position
+/// (row, column) scaled to [0, 1], and the measurement φ is that position as
+/// the one-hot observation shows it, so g(z) = z. A linear g keeps the
+/// likelihood's gradient proportional to the error at any distance; the
+/// earlier rendering of a narrow bump on the grid gave almost none once the
+/// bump was more than 2 cells from the truth, and a bad start never recovered.
+/// The latent has 2 dimensions whatever N is.
 #[derive(Clone, Copy, Debug)]
 pub struct DeepSeaPhysics {
     pub size: usize,
 }
 
-const RENDER_WIDTH: f64 = 0.5;
-
-impl DeepSeaPhysics {
-    fn render(&self, z: &[f64]) -> impl Iterator<Item = (f64, f64, f64)> + '_ {
-        let s = (self.size - 1) as f64;
-        let (zr, zc) = (z[0] * s, z[1] * s);
-        (0..self.size * self.size).map(move |k| {
-            let (dr, dc) = ((k / self.size) as f64 - zr, (k % self.size) as f64 - zc);
-            ((-(dr * dr + dc * dc) / (2.0 * RENDER_WIDTH * RENDER_WIDTH)).exp(), dr, dc)
-        })
-    }
-}
-
 impl Physics for DeepSeaPhysics {
     fn feature_dim(&self) -> usize {
-        self.size * self.size
+        2
     }
     fn latent_dim(&self) -> usize {
         2
     }
     fn features(&self, obs: &[f32], phi: &mut [f32]) {
-        phi.copy_from_slice(obs);
+        // The terminal observation is all zeros; its transition never reaches the model.
+        let k = obs.iter().position(|&v| v > 0.5).unwrap_or(0);
+        let s = (self.size - 1) as f32;
+        phi[0] = (k / self.size) as f32 / s;
+        phi[1] = (k % self.size) as f32 / s;
     }
     fn decode(&self, _obs: &[f32], z: &[f64], phi: &mut [f64]) {
-        for (p, (g, _, _)) in phi.iter_mut().zip(self.render(z)) {
-            *p = g;
-        }
+        phi.copy_from_slice(z);
     }
-    fn jacobian(&self, _obs: &[f32], z: &[f64], jac: &mut [f64]) {
-        // ∂g/∂z₀ = g·dr·(N−1)/w², and likewise for the column.
-        let k = (self.size - 1) as f64 / (RENDER_WIDTH * RENDER_WIDTH);
-        for (row, (g, dr, dc)) in jac.chunks_exact_mut(2).zip(self.render(z)) {
-            row[0] = g * dr * k;
-            row[1] = g * dc * k;
-        }
+    fn jacobian(&self, _obs: &[f32], _z: &[f64], jac: &mut [f64]) {
+        jac.copy_from_slice(&[1.0, 0.0, 0.0, 1.0]);
     }
-    fn vjp(&self, _obs: &[f32], z: &[f64], r: &[f64], dz: &mut [f64]) {
-        let k = (self.size - 1) as f64 / (RENDER_WIDTH * RENDER_WIDTH);
-        dz.fill(0.0);
-        for (&rj, (g, dr, dc)) in r.iter().zip(self.render(z)) {
-            dz[0] += rj * g * dr * k;
-            dz[1] += rj * g * dc * k;
-        }
+    fn vjp(&self, _obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
+        dz.copy_from_slice(r);
     }
 }
 
@@ -187,37 +168,30 @@ mod tests {
     }
 
     #[test]
-    fn physics_renders_the_position_and_its_jacobian_matches_finite_differences() {
+    fn physics_reads_the_position_and_its_gradient_grows_with_the_error() {
         let p = DeepSeaPhysics { size: 5 };
-        // z at cell (row 2, col 3) renders 1 there, e^-2 on its four neighbours, less elsewhere.
-        let z = [2.0 / 4.0, 3.0 / 4.0];
-        let mut g = vec![0.0; 25];
-        p.decode(&[], &z, &mut g);
-        assert!((g[2 * 5 + 3] - 1.0).abs() < 1e-12);
-        for k in [8, 18, 12, 14] {
-            assert!((g[k] - (-2.0f64).exp()).abs() < 1e-12);
+        let mut env = DeepSea::new(5, 1);
+        let mut obs = vec![0.0; 25];
+        env.reset(None, &mut obs);
+        for a in [env.right_action(0, 0), 1 - env.right_action(1, 1), env.right_action(2, 0)] {
+            env.step(a, &mut obs);
+            let (r, c) = env.position();
+            let mut phi = [0.0; 2];
+            p.features(&obs, &mut phi);
+            assert_eq!(phi, [r as f32 / 4.0, c as f32 / 4.0]);
         }
-        assert_eq!(g.iter().filter(|&&v| v > 0.1).count(), 5);
-        let z = [0.37, 0.61];
-        let mut jac = vec![0.0; 50];
-        p.jacobian(&[], &z, &mut jac);
-        for k in 0..2 {
-            let (mut zp, mut zm) = (z, z);
-            zp[k] += 1e-6;
-            zm[k] -= 1e-6;
-            let (mut gp, mut gm) = (vec![0.0; 25], vec![0.0; 25]);
-            p.decode(&[], &zp, &mut gp);
-            p.decode(&[], &zm, &mut gm);
-            for j in 0..25 {
-                assert!(((gp[j] - gm[j]) / 2e-6 - jac[j * 2 + k]).abs() < 1e-6, "cell {j}, z{k}");
-            }
-        }
-        let r: Vec<f64> = (0..25).map(|j| (j as f64 * 0.37).sin()).collect();
-        let mut dz = [0.0; 2];
-        p.vjp(&[], &z, &r, &mut dz);
-        for k in 0..2 {
-            let jtr: f64 = (0..25).map(|j| jac[j * 2 + k] * r[j]).sum();
-            assert!((dz[k] - jtr).abs() < 1e-12);
+        // g is the identity: the ELBO's pull on z is the error itself, near or far.
+        let mut g = [0.0; 2];
+        p.decode(&[], &[0.3, 0.9], &mut g);
+        assert_eq!(g, [0.3, 0.9]);
+        let mut jac = [0.0; 4];
+        p.jacobian(&[], &[0.3, 0.9], &mut jac);
+        for (near, far) in [(0.01, 0.5), (-0.02, -0.9)] {
+            let (mut dn, mut df) = ([0.0; 2], [0.0; 2]);
+            p.vjp(&[], &[0.3, 0.9], &[near, 0.0], &mut dn);
+            p.vjp(&[], &[0.3, 0.9], &[far, 0.0], &mut df);
+            assert!((df[0] / dn[0] - far / near).abs() < 1e-12);
+            assert_eq!(dn[0], jac[0] * near);
         }
     }
 

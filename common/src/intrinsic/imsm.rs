@@ -4,6 +4,10 @@
 //! the negative ELBO, w·E_q[−log N(φ'; g(z'), σ_φ²)] + KL[q‖p], with
 //! reparameterised samples; the reward is J_i = KL[q‖p] in closed form.
 //!
+//! σ_φ is learned by default, one per noise channel of the physics (a
+//! measurement, or the place it comes from; see [`NoiseScale`]). `learn_sigma
+//! = false` keeps it fixed: the ablation.
+//!
 //! With [`Decoder::Physics`] g is the environment's physics operator and φ'
 //! its measurement of o' (IMSM proper). With [`Decoder::Learned`] g is an MLP
 //! that reconstructs o' itself and knows no physics: the LBS ablation.
@@ -25,6 +29,57 @@ use crate::{Error, Result};
 
 /// Log-stds are clamped to this range: it keeps the KL finite early on.
 const LOG_STD: (f64, f64) = (-7.0, 2.0);
+
+/// How much of its past each channel's noise estimate keeps per update.
+const NOISE_DECAY: f64 = 0.99;
+
+/// The learned likelihood scale: per noise channel, σ_φ² is the mean squared
+/// residual (φ' − g(z'))² under the posterior, decayed over updates and
+/// bounded below by σ_min². That mean is the σ_φ² that maximises the ELBO with
+/// the rest of the model held fixed (its M-step), so σ_φ follows the model at
+/// once rather than at the optimiser's pace.
+///
+/// Why this keeps a noisy TV quiet: the first update sets σ_φ to the scale
+/// of each channel's readings, where encoding them would buy nothing, and a
+/// channel's σ_φ falls only as far as the model learns to predict its
+/// readings. A noisy reading is never predicted, so its σ_φ stays at its
+/// spread and the posterior never learns to encode it. In a linear-Gaussian
+/// model the ELBO alone cannot tell noise from an unknown state (only the sum
+/// of prior and noise variance is identified), so this starting point is the
+/// mechanism, not a detail; the README works through it.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct NoiseScale {
+    sq: Vec<f64>,
+    count: Vec<f64>,
+    floor: f64,
+}
+
+impl NoiseScale {
+    /// Every channel starts at `sigma` with the weight of one reading.
+    pub fn new(channels: usize, sigma: f64, floor: f64) -> Self {
+        Self { sq: vec![sigma * sigma; channels], count: vec![1.0; channels], floor }
+    }
+
+    pub fn var(&self, channel: usize) -> f64 {
+        (self.sq[channel] / self.count[channel]).max(self.floor * self.floor)
+    }
+
+    pub fn sigma(&self) -> Vec<f64> {
+        (0..self.sq.len()).map(|c| self.var(c).sqrt()).collect()
+    }
+
+    /// Folds in one update's squared residuals, each with its channel.
+    pub fn observe(&mut self, channels: &[usize], residual_sq: &[f64]) {
+        for (s, n) in self.sq.iter_mut().zip(&mut self.count) {
+            *s *= NOISE_DECAY;
+            *n *= NOISE_DECAY;
+        }
+        for (&c, &r2) in channels.iter().zip(residual_sq) {
+            self.sq[c] += r2;
+            self.count[c] += 1.0;
+        }
+    }
+}
 
 /// What maps the latent state to the measurement.
 pub enum Decoder {
@@ -60,7 +115,12 @@ pub struct Imsm<T = f32> {
     features: usize,
     obs_dim: usize,
     n_actions: usize,
+    /// The fixed σ_φ, or where the learned one starts.
     sigma_phi: f64,
+    /// The learned σ_φ, if it is learned.
+    noise: Option<NoiseScale>,
+    /// The last loss evaluation's channels and squared residuals, for the M-step.
+    residuals: (Vec<usize>, Vec<f64>),
     recon_weight: f64,
     adam: Adam<T>,
     rng: ChaCha8Rng,
@@ -96,13 +156,20 @@ impl<T: Real> Imsm<T> {
             let sizes = [&[input][..], &cfg.hidden, &[out]].concat();
             Mlp::new(params, name, &sizes, Activation::Relu, Activation::Identity)
         };
+        // With physics the posterior also reads the measurement φ(o'), so it can
+        // place z' in states whose raw observation it has never seen (Deep Sea's
+        // one-hot cells). The prior sees o and a only: it is the learned model of
+        // the dynamics, and where it has no experience it has to be surprised.
+        let m = if physics.is_some() { features } else { 0 };
         let prior = mlp(&mut params, "prior", obs_dim + n_actions, 2 * latent);
-        let posterior = mlp(&mut params, "posterior", 2 * obs_dim + n_actions, 2 * latent);
+        let posterior = mlp(&mut params, "posterior", 2 * obs_dim + n_actions + 2 * m, 2 * latent);
         let decoder_net = match physics {
             None => Some(mlp(&mut params, "decoder", latent, obs_dim)),
             Some(_) if cfg.residual => Some(mlp(&mut params, "residual", latent, features)),
             Some(_) => None,
         };
+        let channels = physics.as_ref().map_or(obs_dim, |p| p.noise_channels());
+        let noise = cfg.learn_sigma.then(|| NoiseScale::new(channels, cfg.sigma_phi, cfg.sigma_min));
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a5e);
         prior.init(&mut params, &mut rng, 0.1);
         posterior.init(&mut params, &mut rng, 0.1);
@@ -122,6 +189,8 @@ impl<T: Real> Imsm<T> {
             obs_dim,
             n_actions,
             sigma_phi: cfg.sigma_phi,
+            noise,
+            residuals: Default::default(),
             recon_weight: cfg.recon_weight,
             adam,
             rng,
@@ -133,18 +202,55 @@ impl<T: Real> Imsm<T> {
         self.latent
     }
 
+    /// σ_φ per noise channel: the learned values, or the fixed one for each.
+    pub fn sigma(&self) -> Vec<f64> {
+        match &self.noise {
+            Some(n) => n.sigma(),
+            None => vec![self.sigma_phi; self.physics.as_ref().map_or(self.obs_dim, |p| p.noise_channels())],
+        }
+    }
+
+    /// The noise channel of each measurement of every transition's o'.
+    fn channels(&self, tr: &Transitions<T>) -> Vec<usize> {
+        let (d, f) = (self.obs_dim, self.features);
+        match &self.physics {
+            Some(ph) => {
+                let mut out = vec![0; tr.len() * f];
+                for (b, ch) in out.chunks_exact_mut(f).enumerate() {
+                    let next: Vec<f32> = tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect();
+                    ph.noise_channel(&next, ch);
+                }
+                out
+            }
+            None => (0..tr.len()).flat_map(|_| 0..f).collect(),
+        }
+    }
+
     /// [o, onehot(a)] and [o, onehot(a), o'] per transition.
+    /// [o, onehot(a)] and [o, onehot(a), o', φ(o')] per transition (no φ
+    /// without physics).
     fn inputs(&self, tr: &Transitions<T>) -> (Vec<T>, Vec<T>) {
         let (d, a) = (self.obs_dim, self.n_actions);
-        let (mut xp, mut xq) = (Vec::with_capacity(tr.len() * (d + a)), Vec::with_capacity(tr.len() * (2 * d + a)));
+        let m = if self.physics.is_some() { self.features } else { 0 };
+        let (mut xp, mut xq) = (Vec::with_capacity(tr.len() * (d + a)), Vec::with_capacity(tr.len() * (2 * d + a + m)));
+        let mut phi = vec![0.0f32; m];
+        let mut measure = |o: &[T], out: &mut Vec<T>| {
+            if let Some(ph) = &self.physics {
+                let o: Vec<f32> = o.iter().map(|v| v.f64() as f32).collect();
+                ph.features(&o, &mut phi);
+                out.extend(phi.iter().map(|&v| T::c(v as f64)));
+            }
+        };
         for (b, &act) in tr.actions.iter().enumerate() {
-            let o = &tr.obs[b * d..(b + 1) * d];
+            let (o, next) = (&tr.obs[b * d..(b + 1) * d], &tr.next[b * d..(b + 1) * d]);
             let onehot = (0..a).map(|k| if k == act as usize { T::one() } else { T::zero() });
             xp.extend_from_slice(o);
             xp.extend(onehot.clone());
             xq.extend_from_slice(o);
             xq.extend(onehot);
-            xq.extend_from_slice(&tr.next[b * d..(b + 1) * d]);
+            xq.extend_from_slice(next);
+            measure(o, &mut xq);
+            measure(next, &mut xq);
         }
         (xp, xq)
     }
@@ -214,66 +320,61 @@ impl<T: Real> Imsm<T> {
             }
         }
 
-        // Reconstruction: 0.5·Σ(g(z) − φ')²/σ² per transition, and ∂/∂z.
-        let mut recon = 0.0;
-        let mut dz = vec![T::zero(); n * l];
-        match (&self.physics, &self.decoder_net) {
-            (Some(ph), residual) => {
-                let d = self.obs_dim;
-                // The optional learned residual r(z), added to g(z).
-                let extra =
-                    residual.as_ref().map(|net| net.forward(&self.params.values, &z, n, &mut self.caches[2]).to_vec());
-                let (mut g, mut r, mut dzb) = (vec![0.0; f], vec![0.0; f], vec![0.0; l]);
-                let mut dres = vec![T::zero(); if extra.is_some() { n * f } else { 0 }];
-                for b in 0..n {
-                    let next: Vec<f32> = tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect();
-                    let zb: Vec<f64> = z[b * l..(b + 1) * l].iter().map(|v| v.f64()).collect();
-                    ph.decode(&next, &zb, &mut g);
-                    for j in 0..f {
-                        let pred = g[j] + extra.as_ref().map_or(0.0, |e| e[b * f + j].f64());
-                        r[j] = pred - targets[b * f + j];
-                        recon += 0.5 * r[j] * r[j] * inv_var;
-                        r[j] *= inv_var * self.recon_weight * inv_n;
-                        if extra.is_some() {
-                            dres[b * f + j] = T::c(r[j]);
-                        }
-                    }
-                    ph.vjp(&next, &zb, &r, &mut dzb);
-                    for k in 0..l {
-                        dz[b * l + k] = T::c(dzb[k]);
-                    }
-                }
-                if let Some(net) = residual {
-                    let mut dz_res = vec![T::zero(); n * l];
-                    net.backward(
-                        &self.params.values,
-                        &mut self.params.grads,
-                        &mut self.caches[2],
-                        &dres,
-                        Some(&mut dz_res),
-                    );
-                    for (a, b) in dz.iter_mut().zip(&dz_res) {
-                        *a += *b;
-                    }
-                }
+        // The predicted measurements g(z) (+ r(z)), or the learned decoder's o'.
+        let d = self.obs_dim;
+        let nexts: Vec<Vec<f32>> = match &self.physics {
+            Some(_) => (0..n).map(|b| tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect()).collect(),
+            None => Vec::new(),
+        };
+        let mut pred = vec![0.0; n * f];
+        let net_out =
+            self.decoder_net.as_ref().map(|net| net.forward(&self.params.values, &z, n, &mut self.caches[2]).to_vec());
+        if let Some(ph) = &self.physics {
+            for (b, g) in pred.chunks_exact_mut(f).enumerate() {
+                let zb: Vec<f64> = z[b * l..(b + 1) * l].iter().map(|v| v.f64()).collect();
+                ph.decode(&nexts[b], &zb, g);
             }
-            (None, Some(dec)) => {
-                let cd = &mut self.caches[2];
-                let y = dec.forward(&self.params.values, &z, n, cd).to_vec();
-                let dy: Vec<T> = y
-                    .iter()
-                    .zip(&targets)
-                    .map(|(&y, &t)| {
-                        let r = y.f64() - t;
-                        recon += 0.5 * r * r * inv_var;
-                        T::c(r * inv_var * self.recon_weight * inv_n)
-                    })
-                    .collect();
-                dec.backward(&self.params.values, &mut self.params.grads, cd, &dy, Some(&mut dz));
+        }
+        if let Some(y) = &net_out {
+            for (p, y) in pred.iter_mut().zip(y) {
+                *p += y.f64();
             }
-            (None, None) => unreachable!("a learned decoder is built whenever there is no physics"),
         }
 
+        // The likelihood: w·Σ ½(pred − φ')²/σ² per transition, with σ per channel.
+        let channels = self.channels(tr);
+        let mut recon = 0.0;
+        let mut dpred = vec![0.0; n * f];
+        let mut residual_sq = Vec::with_capacity(n * f);
+        for (i, (dp, &ch)) in dpred.iter_mut().zip(&channels).enumerate() {
+            let r = pred[i] - targets[i];
+            let inv_var = self.noise.as_ref().map_or(inv_var, |s| 1.0 / s.var(ch));
+            recon += 0.5 * r * r * inv_var;
+            *dp = r * inv_var * self.recon_weight * inv_n;
+            residual_sq.push(r * r);
+        }
+        self.residuals = (channels, residual_sq);
+
+        // Back through the decoder to z.
+        let mut dz = vec![T::zero(); n * l];
+        if let Some(ph) = &self.physics {
+            let mut dzb = vec![0.0; l];
+            for b in 0..n {
+                let zb: Vec<f64> = z[b * l..(b + 1) * l].iter().map(|v| v.f64()).collect();
+                ph.vjp(&nexts[b], &zb, &dpred[b * f..(b + 1) * f], &mut dzb);
+                for k in 0..l {
+                    dz[b * l + k] = T::c(dzb[k]);
+                }
+            }
+        }
+        if let Some(net) = &self.decoder_net {
+            let dy: Vec<T> = dpred.iter().map(|&v| T::c(v)).collect();
+            let mut dz_net = vec![T::zero(); n * l];
+            net.backward(&self.params.values, &mut self.params.grads, &mut self.caches[2], &dy, Some(&mut dz_net));
+            for (a, b) in dz.iter_mut().zip(&dz_net) {
+                *a += *b;
+            }
+        }
         // KL[q‖p] and the gradients of everything into the two heads.
         let mut kl_sum = 0.0;
         let (mut dp, mut dq) = (vec![T::zero(); n * 2 * l], vec![T::zero(); n * 2 * l]);
@@ -306,6 +407,19 @@ impl<T: Real> Imsm<T> {
         ElboStats { loss: self.recon_weight * recon + kl, kl, recon }
     }
 
+    /// One training step: a gradient step on the negative ELBO, then the
+    /// learned σ_φ's M-step on the residuals it saw.
+    pub fn train_step(&mut self, tr: &Transitions<T>) -> ElboStats {
+        let eps = self.noise(tr.len());
+        let s = self.loss_and_grad(tr, &eps);
+        self.adam.step(&mut self.params.values, &self.params.grads);
+        if let Some(noise) = &mut self.noise {
+            let (ch, r2) = std::mem::take(&mut self.residuals);
+            noise.observe(&ch, &r2);
+        }
+        s
+    }
+
     /// Draws the reparameterisation noise for `n` transitions.
     pub fn noise(&mut self, n: usize) -> Vec<T> {
         (0..n * self.latent).map(|_| T::c(StandardNormal.sample(&mut self.rng))).collect()
@@ -328,9 +442,7 @@ impl IntrinsicModule for Imsm<f32> {
         if tr.is_empty() {
             return Vec::new();
         }
-        let eps = self.noise(tr.len());
-        let s = self.loss_and_grad(&tr, &eps);
-        self.adam.step(&mut self.params.values, &self.params.grads);
+        let s = self.train_step(&tr);
         vec![("elbo_loss", s.loss), ("kl", s.kl), ("recon", s.recon)]
     }
 
@@ -353,13 +465,29 @@ impl IntrinsicModule for Imsm<f32> {
         super::replace_optimiser(&mut self.adam, adam)
     }
 
-    /// The reparameterisation RNG, so a resumed run draws the same noise.
+    /// The reparameterisation RNG, so a resumed run draws the same noise, and
+    /// the learned σ_φ.
     fn save_state(&self) -> Vec<u8> {
-        crate::env::snapshot(&self.rng)
+        crate::env::snapshot(&(&self.rng, &self.noise))
     }
 
     fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
-        self.rng = crate::env::restore(bytes)?;
+        let (rng, noise): (ChaCha8Rng, Option<NoiseScale>) = crate::env::restore(bytes)?;
+        let channels = |n: &Option<NoiseScale>| n.as_ref().map(|n| n.sq.len());
+        if channels(&noise) != channels(&self.noise) {
+            return Err(Error::State(format!(
+                "the learned σ_φ has {:?} channels, this model {:?}",
+                channels(&noise),
+                channels(&self.noise)
+            )));
+        }
+        if let Some(n) = &noise
+            && n.sq.iter().chain(&n.count).any(|v| !v.is_finite() || *v < 0.0)
+        {
+            return Err(Error::State("the learned σ_φ holds a negative or non-finite value".into()));
+        }
+        self.rng = rng;
+        self.noise = noise;
         Ok(())
     }
 }

@@ -56,8 +56,13 @@ pub struct IntrinsicConfig {
     pub normalise: bool,
     /// Discount of that return.
     pub gamma: f64,
-    /// IMSM/LBS: std of the likelihood p(φ'|z') = N(g(z'), σ_φ²).
+    /// IMSM/LBS: std of the likelihood p(φ'|z') = N(g(z'), σ_φ²): where the
+    /// learned σ_φ starts, or its fixed value with `learn_sigma = false`.
     pub sigma_phi: f64,
+    /// IMSM/LBS: learn σ_φ per noise channel through the ELBO (the default).
+    pub learn_sigma: bool,
+    /// IMSM/LBS: the floor of the learned σ_φ.
+    pub sigma_min: f64,
     /// IMSM/LBS: weight of the reconstruction term in the negative ELBO.
     pub recon_weight: f64,
     /// IMSM: add a small learned MLP residual to the physics decoder, g(z) + r(z).
@@ -83,7 +88,9 @@ impl Default for IntrinsicConfig {
             epochs: 1,
             normalise: true,
             gamma: 0.99,
-            sigma_phi: 0.1,
+            sigma_phi: 1.0,
+            learn_sigma: true,
+            sigma_min: 0.01,
             recon_weight: 1.0,
             residual: false,
             latent_dim: 16,
@@ -111,6 +118,9 @@ impl IntrinsicConfig {
         }
         if !(self.sigma_phi > 0.0 && self.sigma_phi.is_finite()) {
             return f("sigma_phi", "must be finite and > 0");
+        }
+        if self.learn_sigma && !(self.sigma_min > 0.0 && self.sigma_min < self.sigma_phi) {
+            return f("sigma_min", "must be > 0 and below sigma_phi, where the learned σ_φ starts");
         }
         if !(self.recon_weight >= 0.0 && self.recon_weight.is_finite()) {
             return f("recon_weight", "must be finite and >= 0");

@@ -153,6 +153,21 @@ impl Physics for ThreatPhysics {
             *d = h * r;
         }
     }
+
+    /// One noise channel per grid cell, and one for the footprint's cells off
+    /// the grid (which read 0 and are predicted 0). Noise is a property of the
+    /// place a reading comes from, so a noisy region learns its own σ_φ while
+    /// the rest of the field keeps a tight one.
+    fn noise_channels(&self) -> usize {
+        self.n * self.n + 1
+    }
+
+    fn noise_channel(&self, obs: &[f32], channel: &mut [usize]) {
+        let (x, y) = self.position(obs);
+        for (c, t) in channel.iter_mut().zip(&self.taps) {
+            *c = sensor::cell(self.n, x, y, t).unwrap_or(self.n * self.n);
+        }
+    }
 }
 
 /// The environment. See the module docs for the rules.

@@ -142,10 +142,11 @@ fn a_contradicting_next_state_is_more_surprising_than_a_confirming_one() {
     let confirm = batch(&|r, c| (r + 1, c + 1));
     let contradict = batch(&|r, c| (r + 1, c.saturating_sub(1)));
     for _ in 0..1500 {
-        let eps = m.noise(confirm.len());
-        m.loss_and_grad(&confirm, &eps);
-        m.adam.step(&mut m.params.values, &m.params.grads);
+        m.train_step(&confirm);
     }
+    // The default learns σ_φ: deterministic moves are predictable, so it falls from its start.
+    let sigma = m.sigma();
+    assert!(sigma.iter().all(|&s| s < 0.2 * cfg.sigma_phi), "σ_φ {sigma:?}");
     let (a, b) = (m.surprise(&confirm), m.surprise(&contradict));
     for (k, (a, b)) in a.iter().zip(&b).enumerate() {
         assert!(*b > 3.0 * a, "transition {k}: contradicting {b} vs confirming {a}");
