@@ -30,6 +30,11 @@ use crate::{Error, Result};
 /// Log-stds are clamped to this range: it keeps the KL finite early on.
 const LOG_STD: (f64, f64) = (-7.0, 2.0);
 
+/// The physics reads observations in f32, whatever the model's precision.
+fn as_f32<T: Real>(v: &[T]) -> Vec<f32> {
+    v.iter().map(|x| x.f64() as f32).collect()
+}
+
 /// How much of its past each channel's noise estimate keeps per update.
 const NOISE_DECAY: f64 = 0.99;
 
@@ -156,7 +161,7 @@ impl<T: Real> Imsm<T> {
             let sizes = [&[input][..], &cfg.hidden, &[out]].concat();
             Mlp::new(params, name, &sizes, Activation::Relu, Activation::Identity)
         };
-        // With physics the posterior also reads the measurement φ(o'), so it can
+        // With physics the posterior also reads the measurements φ(o) and φ(o'), so it can
         // place z' in states whose raw observation it has never seen (Deep Sea's
         // one-hot cells). The prior sees o and a only: it is the learned model of
         // the dynamics, and where it has no experience it has to be surprised.
@@ -217,7 +222,7 @@ impl<T: Real> Imsm<T> {
             Some(ph) => {
                 let mut out = vec![0; tr.len() * f];
                 for (b, ch) in out.chunks_exact_mut(f).enumerate() {
-                    let next: Vec<f32> = tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect();
+                    let next = as_f32(&tr.next[b * d..(b + 1) * d]);
                     ph.noise_channel(&next, ch);
                 }
                 out
@@ -226,9 +231,8 @@ impl<T: Real> Imsm<T> {
         }
     }
 
-    /// [o, onehot(a)] and [o, onehot(a), o'] per transition.
-    /// [o, onehot(a)] and [o, onehot(a), o', φ(o')] per transition (no φ
-    /// without physics).
+    /// [o, onehot(a)] and [o, onehot(a), o', φ(o), φ(o')] per transition (no
+    /// φ without physics).
     fn inputs(&self, tr: &Transitions<T>) -> (Vec<T>, Vec<T>) {
         let (d, a) = (self.obs_dim, self.n_actions);
         let m = if self.physics.is_some() { self.features } else { 0 };
@@ -236,7 +240,7 @@ impl<T: Real> Imsm<T> {
         let mut phi = vec![0.0f32; m];
         let mut measure = |o: &[T], out: &mut Vec<T>| {
             if let Some(ph) = &self.physics {
-                let o: Vec<f32> = o.iter().map(|v| v.f64() as f32).collect();
+                let o = as_f32(o);
                 ph.features(&o, &mut phi);
                 out.extend(phi.iter().map(|&v| T::c(v as f64)));
             }
@@ -290,7 +294,7 @@ impl<T: Real> Imsm<T> {
                 let mut out = Vec::with_capacity(tr.len() * self.features);
                 let mut phi = vec![0.0f32; self.features];
                 for b in 0..tr.len() {
-                    let next: Vec<f32> = tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect();
+                    let next = as_f32(&tr.next[b * d..(b + 1) * d]);
                     ph.features(&next, &mut phi);
                     out.extend(phi.iter().map(|&v| v as f64));
                 }
@@ -323,7 +327,7 @@ impl<T: Real> Imsm<T> {
         // The predicted measurements g(z) (+ r(z)), or the learned decoder's o'.
         let d = self.obs_dim;
         let nexts: Vec<Vec<f32>> = match &self.physics {
-            Some(_) => (0..n).map(|b| tr.next[b * d..(b + 1) * d].iter().map(|v| v.f64() as f32).collect()).collect(),
+            Some(_) => (0..n).map(|b| as_f32(&tr.next[b * d..(b + 1) * d])).collect(),
             None => Vec::new(),
         };
         let mut pred = vec![0.0; n * f];
