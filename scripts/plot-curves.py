@@ -14,7 +14,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 run_dir, methods, seeds, out = sys.argv[1], sys.argv[2].split(), sys.argv[3].split(), sys.argv[4]
+title = sys.argv[5] if len(sys.argv) > 5 else "Threat field N = 30, sparse reward"
 BINS = 40
+# Student's t, 97.5% quantile, by degrees of freedom: the 95% interval of a mean over seeds.
+T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23,
+        11: 2.20, 12: 2.18, 13: 2.16, 14: 2.14, 15: 2.13, 16: 2.12, 17: 2.11, 18: 2.10, 19: 2.09}
 
 
 def episodes(path):
@@ -63,15 +67,18 @@ for m in methods:
         conv.append(eps[hit[0] + 99]["env_steps"] if len(hit) else None)
     reached = [c for c in conv if c is not None]
     rows.append((m, np.mean(finals), np.std(finals), len(reached), np.mean(reached) if reached else None))
-axes[0].set_title("Threat field N = 30, sparse reward: extrinsic return (mean ± std over seeds)")
+axes[0].set_title(f"{title}: extrinsic return (mean ± std over seeds)")
 axes[1].set_title("success rate")
 axes[1].legend()
 fig.tight_layout()
 fig.savefig(out, dpi=100)
 
 print(f"Seeds {' '.join(seeds)}; {max_steps} env steps per run.\n")
-print("| method | final success (last 10% of episodes) | seeds reaching 0.5 | mean env steps to 0.5 |")
-print("|---|---|---|---|")
+print("| method | final success (last 10% of episodes), mean ± std | 95% interval | seeds reaching 0.5 | mean env steps to 0.5 |")
+print("|---|---|---|---|---|")
 for m, mu, sd, k, c in rows:
     cs = f"{c:,.0f}" if c is not None else "never"
-    print(f"| {m} | {mu:.2f} ± {sd:.2f} | {k}/{len(seeds)} | {cs} |")
+    n = len(seeds)
+    # np.std is the population std; the interval uses the sample std.
+    h = T975.get(n - 1, 1.96) * sd * np.sqrt(n / (n - 1)) / np.sqrt(n) if n > 1 else float("nan")
+    print(f"| {m} | {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] | {k}/{n} | {cs} |")
