@@ -4,7 +4,7 @@
 //! The distributed learner calls the same [`Learner::update`] on
 //! trajectories that arrive from actors; the actors run [`Collector`].
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
 
 use rand::SeedableRng;
@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{AcCache, ActorCritic, PolicyConfig};
+use crate::checkpoint::Checkpoint;
 use crate::dist::Categorical;
 use crate::env::{EpisodeStats, Space, VecEnv};
 use crate::envs::EnvConfig;
@@ -32,6 +33,9 @@ pub struct TrainConfig {
     /// T: steps per environment per rollout.
     pub rollout_len: usize,
     pub total_steps: u64,
+    /// Gradient steps of the policy on each batch: later passes are
+    /// off-policy, which V-trace corrects.
+    pub epochs: usize,
     pub gamma: f64,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
@@ -143,6 +147,7 @@ impl Default for TrainConfig {
             num_envs: 8,
             rollout_len: 32,
             total_steps: 500_000,
+            epochs: 1,
             gamma: 0.99,
             vtrace: VtraceConfig::default(),
             loss: LossConfig::default(),
@@ -162,6 +167,9 @@ impl TrainConfig {
         }
         if self.rollout_len == 0 {
             return Err(Error::config("rollout_len", "must be > 0"));
+        }
+        if self.epochs == 0 {
+            return Err(Error::config("epochs", "must be > 0"));
         }
         if !(0.0..=1.0).contains(&self.gamma) {
             return Err(Error::config("gamma", "must be in [0, 1]"));
@@ -290,6 +298,7 @@ pub struct Learner {
     pub gamma: f32,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
+    pub epochs: usize,
     /// The intrinsic module the learner trains; actors score with copies.
     pub module: Box<dyn IntrinsicModule>,
     pub normaliser: RewardNormaliser,
@@ -320,6 +329,7 @@ impl Learner {
             gamma: cfg.gamma as f32,
             vtrace: cfg.vtrace.clone(),
             loss: cfg.loss.clone(),
+            epochs: cfg.epochs,
             module,
             normaliser: RewardNormaliser::new(cfg.intrinsic.gamma),
             mix: cfg.intrinsic.clone(),
@@ -329,36 +339,52 @@ impl Learner {
         })
     }
 
-    /// One gradient step on a rollout whose environment `i` is stream `i`
-    /// (the single-process trainer's case).
-    pub fn update(&mut self, r: &Rollout) -> UpdateStats {
-        let streams: Vec<String> = (0..r.num_envs).map(|i| i.to_string()).collect();
-        self.update_streams(r, &streams)
+    /// Every trained model's parameters by name, as the weights message and
+    /// a checkpoint carry them: `policy` and the intrinsic module's.
+    pub fn blobs(&self) -> BTreeMap<String, crate::wire::Blob> {
+        let mut b = self.module.blobs();
+        b.insert("policy".to_string(), self.agent.to_blob());
+        b
     }
 
-    /// One gradient step on a rollout, correcting for the behaviour policy
-    /// with V-trace. `streams` names each column's environment stream (e.g.
-    /// `actor-0/3`), across which the intrinsic normaliser carries its return.
-    pub fn update_streams(&mut self, r: &Rollout, streams: &[String]) -> UpdateStats {
-        let (n, m, a) = (r.steps(), r.num_envs, self.agent.n_actions);
-        let gamma = self.gamma;
-
-        // Rewards: c1·J_e + c2·J_i, with J_i scaled by the running std of its
-        // discounted return. Discounts: a time-limit cut ends the trace but is
-        // paid the discounted value of the state it cut off.
-        let done: Vec<bool> = r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| d || t).collect();
-        let mut scale = 1.0;
-        if self.mix.method != intrinsic::Method::None && self.mix.normalise {
-            self.normaliser.observe(&r.intrinsic, &done, streams);
-            scale = self.normaliser.scale();
+    /// The learner's whole state at `version` / `env_steps` of the run `cfg`,
+    /// as a checkpoint; the caller adds any actor states.
+    pub fn checkpoint(&self, cfg: &TrainConfig, version: u64, env_steps: u64) -> Result<Checkpoint> {
+        let config_toml =
+            toml::to_string(cfg).map_err(|e| Error::config("config", format!("cannot be written as TOML: {e}")))?;
+        let mut optimisers = BTreeMap::from([("policy".to_string(), self.adam.clone())]);
+        if let Some(a) = self.module.optimiser() {
+            optimisers.insert("intrinsic".to_string(), a.clone());
         }
-        let (c1, c2) = (self.mix.c1 as f32, (self.mix.c2 * scale) as f32);
-        let mut rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| c1 * e + c2 * i).collect();
-        let discounts: Vec<f32> =
-            r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
+        Ok(Checkpoint {
+            version,
+            env_steps,
+            config_toml,
+            blobs: self.blobs(),
+            optimisers,
+            states: BTreeMap::from([
+                ("intrinsic".to_string(), self.module.save_state()),
+                ("normaliser".to_string(), crate::env::snapshot(&self.normaliser)),
+            ]),
+        })
+    }
+
+    /// One gradient step on a rollout whose environment `i` is stream `i`
+    /// (the single-process trainer's case).
+    /// One gradient step of the policy on `r`, its rewards and discounts
+    /// given; the values (and so the bootstraps) are the current ones.
+    /// Returns the loss, the optimiser's report and the log importance ratios.
+    fn policy_step(
+        &mut self,
+        r: &Rollout,
+        rewards: &[f32],
+        discounts: &[f32],
+        truncated_obs: &[f32],
+    ) -> (LossStats, AdamStats, Vec<f32>) {
+        let (n, m, a, gamma) = (r.steps(), r.num_envs, self.agent.n_actions, self.gamma);
+        let mut rewards = rewards.to_vec();
         if !r.truncated_obs.is_empty() {
-            let obs: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
-            let v = self.agent.values(&obs, r.truncated_obs.len(), &mut self.aux);
+            let v = self.agent.values(truncated_obs, r.truncated_obs.len(), &mut self.aux);
             for ((k, _), v) in r.truncated_obs.iter().zip(v) {
                 rewards[*k] += gamma * v;
             }
@@ -374,7 +400,7 @@ impl Learner {
             .zip(&r.behaviour_logp)
             .map(|((row, &act), &mu)| Categorical::from_logits(row).log_prob(act as usize) - mu)
             .collect();
-        let vt = vtrace(&log_rhos, &rewards, &discounts, &values, &bootstrap, &self.vtrace);
+        let vt = vtrace(&log_rhos, &rewards, discounts, &values, &bootstrap, &self.vtrace);
 
         // Loss, backprop, Adam.
         let (mut dlogits, mut dvalues) = (vec![0.0; n * a], vec![0.0; n]);
@@ -390,7 +416,42 @@ impl Learner {
         } else {
             AdamStats { grad_norm: f64::NAN, clip_scale: 0.0, skipped: true }
         };
-        self.skipped_updates += s.skipped as u64;
+        (loss, s, log_rhos)
+    }
+
+    pub fn update(&mut self, r: &Rollout) -> UpdateStats {
+        let streams: Vec<String> = (0..r.num_envs).map(|i| i.to_string()).collect();
+        self.update_streams(r, &streams)
+    }
+
+    /// `epochs` gradient steps on a rollout, correcting for the behaviour policy
+    /// with V-trace. `streams` names each column's environment stream (e.g.
+    /// `actor-0/3`), across which the intrinsic normaliser carries its return.
+    pub fn update_streams(&mut self, r: &Rollout, streams: &[String]) -> UpdateStats {
+        let (n, gamma) = (r.steps(), self.gamma);
+
+        // Rewards: c1·J_e + c2·J_i, with J_i scaled by the running std of its
+        // discounted return. Discounts: a time-limit cut ends the trace but is
+        // paid the discounted value of the state it cut off.
+        let done: Vec<bool> = r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| d || t).collect();
+        let mut scale = 1.0;
+        if self.mix.method != intrinsic::Method::None && self.mix.normalise {
+            self.normaliser.observe(&r.intrinsic, &done, streams);
+            scale = self.normaliser.scale();
+        }
+        let (c1, c2) = (self.mix.c1 as f32, (self.mix.c2 * scale) as f32);
+        let rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| c1 * e + c2 * i).collect();
+        let discounts: Vec<f32> =
+            r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
+        let truncated_obs: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+        let mut stats = Vec::with_capacity(self.epochs);
+        for _ in 0..self.epochs {
+            stats.push(self.policy_step(r, &rewards, &discounts, &truncated_obs));
+        }
+        // The report is the first pass's, on the behaviour policy's batch.
+        let skipped = stats.iter().any(|(_, s, _)| s.skipped);
+        let (loss, s, log_rhos) = stats.swap_remove(0);
+        self.skipped_updates += skipped as u64;
         let mean_rho = log_rhos.iter().map(|l| (*l as f64).exp()).sum::<f64>() / n as f64;
         let mut intrinsic_losses = Vec::new();
         for _ in 0..self.mix.epochs {
@@ -401,7 +462,7 @@ impl Learner {
         UpdateStats {
             loss,
             grad_norm: s.grad_norm,
-            skipped: s.skipped,
+            skipped,
             mean_rho,
             intrinsic_mean,
             extrinsic_mean,
@@ -449,7 +510,15 @@ impl RecentEpisodes {
 
 /// Single-process training: collect, update, repeat. `on_update` sees each
 /// update's record and the episodes that finished in its rollout.
-pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[EpisodeStats])) -> Result<TrainSummary> {
+pub fn train(cfg: &TrainConfig, on_update: impl FnMut(&UpdateRecord, &[EpisodeStats])) -> Result<TrainSummary> {
+    train_learner(cfg, on_update).map(|(summary, _)| summary)
+}
+
+/// [`train`], also handing back the trained learner (to checkpoint it).
+pub fn train_learner(
+    cfg: &TrainConfig,
+    mut on_update: impl FnMut(&UpdateRecord, &[EpisodeStats]),
+) -> Result<(TrainSummary, Learner)> {
     let mut learner = Learner::new(cfg)?;
     let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed, cfg.seed)?;
     let mut rollout = Rollout::default();
@@ -496,12 +565,33 @@ pub fn train(cfg: &TrainConfig, mut on_update: impl FnMut(&UpdateRecord, &[Episo
             break;
         }
     }
-    Ok(summary)
+    Ok((summary, learner))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each pass recomputes the target policy and values, so two epochs on a
+    /// batch are exactly two one-epoch updates on it (with no intrinsic
+    /// module, whose own update would also run twice).
+    #[test]
+    fn two_epochs_on_a_batch_are_two_updates_on_it() {
+        let cfg = TrainConfig::default();
+        let mut once = Learner::new(&cfg).unwrap();
+        let mut twice = Learner::new(&TrainConfig { epochs: 2, ..cfg.clone() }).unwrap();
+        let mut collector = Collector::new(&cfg.env, cfg.num_envs, 1, 1).unwrap();
+        let mut r = Rollout::default();
+        collector.collect(&once.agent, cfg.rollout_len, &mut r);
+        let first = once.update(&r);
+        let after_one = once.agent.params.values.clone();
+        once.update(&r);
+        let s = twice.update(&r);
+        assert_eq!(twice.adam.step, 2);
+        assert_ne!(after_one, once.agent.params.values, "the second pass moved the policy");
+        assert_eq!(twice.agent.params.values, once.agent.params.values);
+        assert_eq!(s.loss, first.loss, "the report is the first pass's");
+    }
 
     #[test]
     fn an_update_on_extreme_values_is_skipped_and_the_policy_stays_finite() {

@@ -173,36 +173,14 @@ impl Core {
             run: self.cfg.distributed.run.clone(),
             learner: self.id,
             version: self.version,
-            blobs: {
-                let mut b = self.learner.module.blobs();
-                b.insert("policy".to_string(), self.learner.agent.to_blob());
-                b
-            },
+            blobs: self.learner.blobs(),
         }
     }
 
     fn checkpoint(&self, dir: &Path) -> Result<()> {
-        let weights = self.weights();
-        weights.validate().map_err(|e| anyhow::anyhow!("refusing to checkpoint: {e}"))?;
-        let mut states = BTreeMap::from([
-            ("intrinsic".to_string(), self.learner.module.save_state()),
-            ("normaliser".to_string(), imsm_common::env::snapshot(&self.learner.normaliser)),
-        ]);
-        states.extend(self.actor_states.iter().map(|(id, s)| (format!("actor/{id}"), s.clone())));
-        let ck = Checkpoint {
-            version: self.version,
-            env_steps: self.env_steps,
-            config_toml: toml::to_string(&self.cfg)?,
-            blobs: weights.blobs,
-            optimisers: {
-                let mut o = BTreeMap::from([("policy".to_string(), self.learner.adam.clone())]);
-                if let Some(a) = self.learner.module.optimiser() {
-                    o.insert("intrinsic".to_string(), a.clone());
-                }
-                o
-            },
-            states,
-        };
+        self.weights().validate().map_err(|e| anyhow::anyhow!("refusing to checkpoint: {e}"))?;
+        let mut ck = self.learner.checkpoint(&self.cfg, self.version, self.env_steps)?;
+        ck.states.extend(self.actor_states.iter().map(|(id, s)| (format!("actor/{id}"), s.clone())));
         checkpoint::save(dir, &ck)?;
         Ok(())
     }

@@ -2,8 +2,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
+use imsm_common::checkpoint;
 use imsm_common::metrics::{JsonlWriter, Record, trace_update};
-use imsm_common::train::train;
+use imsm_common::train::train_learner;
 
 use crate::config_args::ConfigArgs;
 
@@ -17,6 +18,10 @@ pub struct TrainArgs {
     /// Log every Nth update to the console (JSONL gets all of them).
     #[arg(long, default_value_t = 50)]
     log_every: u64,
+    /// Write the trained learner to this directory at the end, as a
+    /// checkpoint that `learner eval --checkpoint` and `render` read.
+    #[arg(long)]
+    save: Option<PathBuf>,
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
@@ -29,7 +34,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     tracing::info!(env = %cfg.env.id(), seed = cfg.seed, total_steps = cfg.total_steps, "training");
     let mut out = a.metrics.as_deref().map(JsonlWriter::create).transpose()?;
     let mut write_err = None;
-    let summary = train(&cfg, |rec, episodes| {
+    let (summary, learner) = train_learner(&cfg, |rec, episodes| {
         if rec.version.is_multiple_of(a.log_every.max(1)) {
             trace_update(rec);
         }
@@ -46,6 +51,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
     })?;
     if let Some(e) = write_err {
         return Err(e).context("writing metrics");
+    }
+    if let Some(dir) = &a.save {
+        let ck = learner.checkpoint(&cfg, summary.updates, summary.env_steps)?;
+        let path = checkpoint::save(dir, &ck).with_context(|| format!("saving the checkpoint to {}", dir.display()))?;
+        tracing::info!(path = %path.display(), "saved");
     }
     let tail: Vec<f64> = summary.episodes.iter().rev().take(20).map(|e| e.ret).collect();
     let mean = tail.iter().sum::<f64>() / tail.len().max(1) as f64;

@@ -98,3 +98,35 @@ fn a_run_with_eval_episodes_reports_the_policy_beside_the_planners_on_the_same_s
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--eval-episodes evaluates on the threat field"));
 }
+
+/// `learner train --save` keeps the trained policy: `learner eval` of the
+/// checkpoint beats the random walk on the same evaluation episodes.
+#[test]
+fn train_saves_a_policy_that_eval_scores_above_the_random_walk() {
+    let dir = scratch("threat-train-save");
+    let cfg = dir.join("run.toml");
+    std::fs::write(
+        &cfg,
+        "seed = 1\ntotal_steps = 300000\n[env]\nname = \"threat\"\nsize = 12\nthreats = 2\nreward = \"dense\"\n",
+    )
+    .unwrap();
+    let ck = dir.join("ck");
+    let learner = |args: &[&str]| {
+        let out =
+            std::process::Command::new(imsm_tests::bin("learner")).args(args).env("RUST_LOG", "warn").output().unwrap();
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        out.stdout
+    };
+    learner(&["train", "--config", cfg.to_str().unwrap(), "--save", ck.to_str().unwrap()]);
+    let saved = checkpoint::load(&ck).unwrap();
+    assert!(saved.env_steps >= 300_000 && saved.blobs.contains_key("policy"), "{:?}", saved.blobs.keys());
+    let eval = |policy: &[&str]| -> f64 {
+        let mut args = vec!["eval", "--episodes", "200", "--seed", "5000"];
+        args.extend_from_slice(policy);
+        let v: serde_json::Value = serde_json::from_slice(&learner(&args)).unwrap();
+        v["success_rate"].as_f64().unwrap()
+    };
+    let trained = eval(&["--checkpoint", ck.to_str().unwrap()]);
+    let random = eval(&["--config", cfg.to_str().unwrap(), "--policy", "random_walk"]);
+    assert!(trained > random + 0.15, "trained {trained} vs random walk {random}");
+}
