@@ -12,12 +12,13 @@ use imsm_tests::{Proc, endpoint, free_port, scratch};
 /// bsuite's Deep Sea budget and score: over the first 10 000 episodes, the
 /// agent has solved size N when fewer than 90% of them were "bad" (left the
 /// optimal diagonal). Here a good episode is one that found the treasure.
+/// Every method takes 4 module steps per batch, as `scripts/sweep-deep-sea` does.
 fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
     let cfg = TrainConfig {
         seed,
         env: EnvConfig::DeepSea { size, mapping_seed: None },
         total_steps: 10_000 * size as u64,
-        intrinsic: IntrinsicConfig { method, ..IntrinsicConfig::default() },
+        intrinsic: IntrinsicConfig { method, epochs: 4, ..IntrinsicConfig::default() },
         ..TrainConfig::default()
     };
     let s = train(&cfg, |_, _| {}).unwrap();
@@ -27,10 +28,10 @@ fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
 }
 
 /// Measured over seeds 1–20 at N = 20 (README, "Intrinsic modules"): no
-/// intrinsic reward solves 0 of 20, RND 20 of 20, IMSM 14 of 20 (3 of seeds
-/// 1–4: 0.00, 0.77, 0.75, 0.50). So the test asserts what holds across
+/// intrinsic reward solves 0 of 20, RND 20 of 20, IMSM 18 of 20 (all of
+/// seeds 1–4: 0.64, 0.58, 0.37, 0.56). So the test asserts what holds across
 /// seeds: none fails on seeds 1–4, RND solves seeds 1 and 2, and IMSM at
-/// least 2 of seeds 1–4. An IMSM that gives no useful reward scores like none.
+/// least 3 of seeds 1–4. An IMSM that gives no useful reward scores like none.
 #[test]
 fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd_and_imsm() {
     for seed in 1..=4 {
@@ -42,7 +43,7 @@ fn deep_sea_20_is_not_solved_without_intrinsic_reward_and_is_with_rnd_and_imsm()
         assert!(rnd >= 0.1, "RND, seed {seed}: only {rnd} good episodes");
     }
     let imsm: Vec<f64> = (1..=4).map(|seed| good_fraction(Method::Imsm, 20, seed)).collect();
-    assert!(imsm.iter().filter(|&&g| g >= 0.1).count() >= 2, "IMSM solved fewer than 2 of seeds 1-4: {imsm:?}");
+    assert!(imsm.iter().filter(|&&g| g >= 0.1).count() >= 3, "IMSM solved fewer than 3 of seeds 1-4: {imsm:?}");
 }
 
 #[test]
