@@ -11,7 +11,7 @@ use imsm_common::train::TrainConfig;
 use plotters::prelude::*;
 
 use crate::render::font;
-use crate::threat_cmd::{PolicyPlanner, wilson};
+use crate::threat_cmd::{PolicyArgs, PolicyPlanner, wilson};
 
 /// A trained policy acting on the power environment's observation.
 struct Trained(PolicyPlanner, Vec<f32>);
@@ -29,11 +29,13 @@ impl Operator for Trained {
 
 fn operator(
     cfg: &TrainConfig,
-    name: &str,
+    a: &PolicyArgs,
     ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
 ) -> Result<Box<dyn Operator>> {
-    Ok(match (ck, name) {
-        (Some((ck_cfg, blob)), _) => Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?, Vec::new())),
+    Ok(match (ck, a.policy.as_str()) {
+        (Some((ck_cfg, blob)), _) => {
+            Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?.greedy(a.greedy), Vec::new()))
+        }
         (None, "baseline1") => Box::new(Baseline1::new()),
         (None, "random") => Box::new(RandomOperator::new(cfg.seed)),
         (None, other) => bail!("unknown policy `{other}` for the power environment (known: baseline1, random)"),
@@ -43,7 +45,7 @@ fn operator(
 pub fn eval(
     cfg: &TrainConfig,
     p: &PowerConfig,
-    policy: &str,
+    policy: &PolicyArgs,
     ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
     episodes: usize,
 ) -> Result<()> {
@@ -90,7 +92,7 @@ fn frame(env: &PowerEnv) -> Frame {
 pub fn render(
     cfg: &TrainConfig,
     p: &PowerConfig,
-    policy: &str,
+    policy: &PolicyArgs,
     ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
     out: &Path,
 ) -> Result<()> {

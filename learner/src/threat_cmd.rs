@@ -24,11 +24,15 @@ pub struct PolicyArgs {
     cfg: ConfigArgs,
     /// A planner: `baseline1`, `lawnmower` or `random_walk`.
     #[arg(long, default_value = "baseline1", conflicts_with = "checkpoint")]
-    policy: String,
+    pub(crate) policy: String,
     /// A trained policy: the checkpoint directory of a `learner run`. Its
     /// stored config is the base that `--config` and the flags override.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// With `--checkpoint`: take the policy's most likely action instead of
+    /// sampling it, as a deterministic planner does.
+    #[arg(long, requires = "checkpoint")]
+    pub(crate) greedy: bool,
 }
 
 #[derive(Debug, Args)]
@@ -48,10 +52,12 @@ pub struct RenderArgs {
     out: PathBuf,
 }
 
-/// A trained actor–critic as a planner: it samples from its policy.
+/// A trained actor–critic as a planner: it samples from its policy, or
+/// with `greedy` takes the most likely action.
 #[derive(Debug)]
 pub(crate) struct PolicyPlanner {
     agent: ActorCritic,
+    greedy: bool,
     rng: ChaCha8Rng,
     cache: AcCache<f32>,
     obs: Vec<f32>,
@@ -74,8 +80,17 @@ impl Planner for PolicyPlanner {
 }
 
 impl PolicyPlanner {
-    /// An action sampled from the policy at `obs`.
+    /// Takes the most likely action instead of sampling.
+    pub(crate) fn greedy(self, greedy: bool) -> Self {
+        Self { greedy, ..self }
+    }
+
+    /// The policy's action at `obs`: sampled, or the most likely one (the first on a tie).
     pub(crate) fn act_on(&mut self, obs: &[f32]) -> usize {
+        if self.greedy {
+            let (logits, _) = self.agent.forward(obs, 1, &mut self.cache);
+            return logits.iter().enumerate().fold(0, |best, (i, &l)| if l > logits[best] { i } else { best });
+        }
         self.agent.act(obs, 1, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
         self.actions[0] as usize
     }
@@ -87,6 +102,7 @@ impl PolicyPlanner {
         agent.load_blob(blob).context("the checkpoint's policy does not fit this environment")?;
         Ok(Self {
             agent,
+            greedy: false,
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             cache: AcCache::default(),
             obs: Vec::new(),
@@ -112,13 +128,13 @@ fn resolve(a: &PolicyArgs) -> Result<(TrainConfig, Option<Checkpoint>)> {
 }
 
 /// The threat config and the policy that `a` names.
-fn setup(cfg: TrainConfig, ck: Option<Checkpoint>, policy: &str) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
+fn setup(cfg: TrainConfig, ck: Option<Checkpoint>, a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
     let EnvConfig::Threat(threat) = &cfg.env else {
         bail!("`eval` and `render` run the threat and power environments; got `{}`", cfg.env.id())
     };
     let policy: Box<dyn Planner> = match ck {
-        Some((ck_cfg, blob)) => Box::new(PolicyPlanner::new(&cfg, &ck_cfg, &blob)?),
-        None => planner::by_name(policy, cfg.seed)?,
+        Some((ck_cfg, blob)) => Box::new(PolicyPlanner::new(&cfg, &ck_cfg, &blob)?.greedy(a.greedy)),
+        None => planner::by_name(&a.policy, cfg.seed)?,
     };
     Ok((threat.clone(), cfg.seed, policy))
 }
@@ -137,9 +153,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     let (cfg, ck) = resolve(&a.policy)?;
     if let EnvConfig::Power(p) = &cfg.env {
-        return crate::power_cmd::eval(&cfg, p, &a.policy.policy, ck, a.episodes);
+        return crate::power_cmd::eval(&cfg, p, &a.policy, ck, a.episodes);
     }
-    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy.policy)?;
+    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy)?;
     let e = planner::evaluate(&cfg, policy.as_mut(), a.episodes, seed)?;
     tracing::info!(
         policy = policy.name(),
@@ -154,7 +170,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     println!(
         "{}",
         serde_json::json!({
-            "policy": policy.name(), "size": cfg.size, "episodes": e.episodes, "seed": seed,
+            "policy": policy.name(), "greedy": a.policy.greedy, "size": cfg.size, "episodes": e.episodes, "seed": seed,
             "success_rate": e.success_rate, "localised_rate": e.localised_rate,
             "mean_return": e.mean_return, "mean_gain_per_cell": e.mean_gain_per_cell,
         })
@@ -180,9 +196,9 @@ fn play(env: &mut ThreatEnv, policy: &mut dyn Planner, seed: u64) -> f64 {
 pub fn render(a: RenderArgs) -> Result<()> {
     let (cfg, ck) = resolve(&a.policy)?;
     if let EnvConfig::Power(p) = &cfg.env {
-        return crate::power_cmd::render(&cfg, p, &a.policy.policy, ck, &a.out);
+        return crate::power_cmd::render(&cfg, p, &a.policy, ck, &a.out);
     }
-    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy.policy)?;
+    let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy)?;
     let mut env = ThreatEnv::new(cfg)?;
     let ret = play(&mut env, policy.as_mut(), seed);
     let title = format!("{}, seed {seed}", policy_title(policy.name()));

@@ -100,7 +100,8 @@ fn a_run_with_eval_episodes_reports_the_policy_beside_the_planners_on_the_same_s
 }
 
 /// `learner train --save` keeps the trained policy: `learner eval` of the
-/// checkpoint beats the random walk on the same evaluation episodes.
+/// checkpoint, sampled or `--greedy`, beats the random walk on the same
+/// evaluation episodes.
 #[test]
 fn train_saves_a_policy_that_eval_scores_above_the_random_walk() {
     let dir = scratch("threat-train-save");
@@ -124,9 +125,13 @@ fn train_saves_a_policy_that_eval_scores_above_the_random_walk() {
         let mut args = vec!["eval", "--episodes", "200", "--seed", "5000"];
         args.extend_from_slice(policy);
         let v: serde_json::Value = serde_json::from_slice(&learner(&args)).unwrap();
+        assert_eq!(v["greedy"], policy.contains(&"--greedy"), "{v}");
         v["success_rate"].as_f64().unwrap()
     };
     let trained = eval(&["--checkpoint", ck.to_str().unwrap()]);
+    let greedy = eval(&["--checkpoint", ck.to_str().unwrap(), "--greedy"]);
     let random = eval(&["--config", cfg.to_str().unwrap(), "--policy", "random_walk"]);
     assert!(trained > random + 0.15, "trained {trained} vs random walk {random}");
+    // The most likely action of a trained policy is a good one too.
+    assert!(greedy > random + 0.15, "greedy {greedy} vs random walk {random}");
 }
