@@ -1,10 +1,13 @@
 """Curves from `learner train --metrics` JSONL files: mean ± std over seeds.
 
-Usage: plot-curves.py RUN_DIR "METHODS" "SEEDS" OUT.png; prints a Markdown table.
+Usage: plot-curves.py RUN_DIR "METHODS" "SEEDS" OUT.png [TITLE]; prints a Markdown table.
 Episodes are binned by env steps; each bin's value is the mean over the
-episodes that ended in it, per seed, then mean and std over seeds.
+episodes that ended in it, per seed, then mean and std over seeds. Where
+RUN_DIR holds `<method>-<seed>.eval.json` (`learner eval` of the saved policy),
+the table adds its success rate, mean and 95% interval over seeds.
 """
 import json
+import os
 import sys
 
 import matplotlib
@@ -66,19 +69,57 @@ for m in methods:
         hit = np.nonzero(run >= 0.5)[0]
         conv.append(eps[hit[0] + 99]["env_steps"] if len(hit) else None)
     reached = [c for c in conv if c is not None]
-    rows.append((m, np.mean(finals), np.std(finals), len(reached), np.mean(reached) if reached else None))
+    evals = []
+    for s in seeds:
+        path = f"{run_dir}/{m}-{s}.eval.json"
+        if os.path.exists(path):
+            with open(path) as f:
+                evals.append(json.load(f))
+    rows.append((m, finals, len(reached), np.mean(reached) if reached else None, evals))
 axes[0].set_title(f"{title}: extrinsic return (mean ± std over seeds)")
 axes[1].set_title("success rate")
 axes[1].legend()
 fig.tight_layout()
 fig.savefig(out, dpi=100)
 
+
+
+def interval(xs):
+    """Mean, sample std and the 95% t-interval's half-width of a mean over seeds."""
+    n = len(xs)
+    mu = float(np.mean(xs))
+    sd = float(np.std(xs, ddof=1)) if n > 1 else float("nan")
+    return mu, sd, T975.get(n - 1, 1.96) * sd / np.sqrt(n) if n > 1 else float("nan")
+
+
+n = len(seeds)
+has_eval = any(len(r[4]) == n for r in rows)
 print(f"Seeds {' '.join(seeds)}; {max_steps} env steps per run.\n")
-print("| method | final success (last 10% of episodes), mean ± std | 95% interval | seeds reaching 0.5 | mean env steps to 0.5 |")
-print("|---|---|---|---|---|")
-for m, mu, sd, k, c in rows:
+head = "| method | final success (last 10% of episodes), mean ± std | 95% interval | seeds reaching 0.5 | mean env steps to 0.5 |"
+rule = "|---|---|---|---|---|"
+if has_eval:
+    e = rows[0][4][0]["episodes"] if rows[0][4] else "?"
+    head += f" evaluation success ({e} episodes, seeds 1–{e}), mean ± std | 95% interval |"
+    rule += "---|---|"
+print(head)
+print(rule)
+for m, finals, k, c, evals in rows:
     cs = f"{c:,.0f}" if c is not None else "never"
-    n = len(seeds)
-    # np.std is the population std; the interval uses the sample std.
-    h = T975.get(n - 1, 1.96) * sd * np.sqrt(n / (n - 1)) / np.sqrt(n) if n > 1 else float("nan")
-    print(f"| {m} | {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] | {k}/{n} | {cs} |")
+    mu, sd, h = interval(finals)
+    line = f"| {m} | {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] | {k}/{n} | {cs} |"
+    if has_eval:
+        if len(evals) == n:
+            mu, sd, h = interval([e["success_rate"] for e in evals])
+            line += f" {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] |"
+        else:
+            line += f" {len(evals)} of {n} evaluated | |"
+    print(line)
+b1 = f"{run_dir}/baseline1.eval.json"
+if has_eval and os.path.exists(b1):
+    with open(b1) as f:
+        b = json.load(f)
+    k, e = round(b["success_rate"] * b["episodes"]), b["episodes"]
+    # Wilson's 95% interval for a rate over episodes (not seeds: the planner is deterministic).
+    p, z = k / e, 1.96
+    c, w = (p + z * z / (2 * e)) / (1 + z * z / e), z * np.sqrt(p * (1 - p) / e + z * z / (4 * e * e)) / (1 + z * z / e)
+    print(f"| Baseline 1 (planner) | | | | | {p:.2f} ({k}/{e} episodes) | [{c - w:.2f}, {c + w:.2f}] |")
