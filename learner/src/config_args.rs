@@ -25,6 +25,9 @@ pub struct ConfigArgs {
     pub rollout_len: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Intrinsic reward: `none`, `imsm`, `lbs`, `rnd` or `icm` (`[intrinsic] method`).
+    #[arg(long)]
+    pub intrinsic: Option<String>,
     /// Stop once the mean return of the last 20 episodes reaches this.
     #[arg(long)]
     pub target_return: Option<f64>,
@@ -55,6 +58,11 @@ impl ConfigArgs {
         set!(seed => seed, total_steps => total_steps, num_envs => num_envs, rollout_len => rollout_len, lr => adam.lr);
         if self.target_return.is_some() {
             cfg.target_return = self.target_return;
+        }
+        if let Some(m) = &self.intrinsic {
+            cfg.intrinsic.method = toml::Value::String(m.clone())
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("unknown --intrinsic `{m}` (known: none, imsm, lbs, rnd, icm)"))?;
         }
         Ok(cfg)
     }

@@ -76,6 +76,19 @@ fn print_config_round_trips() {
 }
 
 #[test]
+fn intrinsic_flag_sets_the_method_and_names_a_bad_one() {
+    let threat = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/threat.toml");
+    let out = learner(&["train", "--config", threat.to_str().unwrap(), "--intrinsic", "imsm", "--print-config"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cfg: toml::Value = toml::from_str(&String::from_utf8_lossy(&out.stdout)).unwrap();
+    assert_eq!(cfg["intrinsic"]["method"].as_str(), Some("imsm"));
+    assert_eq!(cfg["epochs"].as_integer(), Some(4), "the file's other fields stay");
+    let out = learner(&["train", "--env", "cartpole", "--intrinsic", "curiosity"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--intrinsic `curiosity`") && err.contains("rnd"), "{err}");
+}
+
+#[test]
 fn example_configs_load() {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs");
     let mut n = 0;
