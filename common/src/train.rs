@@ -369,8 +369,6 @@ impl Learner {
         })
     }
 
-    /// One gradient step on a rollout whose environment `i` is stream `i`
-    /// (the single-process trainer's case).
     /// One gradient step of the policy on `r`, its rewards and discounts
     /// given; the values (and so the bootstraps) are the current ones.
     /// Returns the loss, the optimiser's report and the log importance ratios.
@@ -419,6 +417,8 @@ impl Learner {
         (loss, s, log_rhos)
     }
 
+    /// An update on a rollout whose environment `i` is stream `i` (the
+    /// single-process trainer's case).
     pub fn update(&mut self, r: &Rollout) -> UpdateStats {
         let streams: Vec<String> = (0..r.num_envs).map(|i| i.to_string()).collect();
         self.update_streams(r, &streams)
