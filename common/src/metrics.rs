@@ -31,6 +31,9 @@ pub struct UpdateRecord {
     pub value_loss: f64,
     pub entropy: f64,
     pub grad_norm: f64,
+    /// The policy's learning rate in this update (it falls with `anneal_lr`).
+    #[serde(default)]
+    pub lr: f64,
     /// Mean return of the last (up to) 20 finished episodes.
     pub mean_return_20: Option<f64>,
     /// Fraction of those episodes that met the environment's goal.

@@ -36,6 +36,10 @@ pub struct TrainConfig {
     /// Gradient steps of the policy on each batch: later passes are
     /// off-policy, which V-trace corrects.
     pub epochs: usize,
+    /// Decay the policy's learning rate linearly towards 0 over
+    /// `total_steps` (CleanRL's PPO default), so the final weights settle
+    /// instead of drifting at a constant step size.
+    pub anneal_lr: bool,
     pub gamma: f64,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
@@ -148,6 +152,7 @@ impl Default for TrainConfig {
             rollout_len: 32,
             total_steps: 500_000,
             epochs: 1,
+            anneal_lr: false,
             gamma: 0.99,
             vtrace: VtraceConfig::default(),
             loss: LossConfig::default(),
@@ -299,6 +304,10 @@ pub struct Learner {
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
     pub epochs: usize,
+    /// The configured policy learning rate, and the run's length when it is
+    /// annealed (see [`Learner::set_progress`]).
+    base_lr: f64,
+    anneal_over: Option<u64>,
     /// The intrinsic module the learner trains; actors score with copies.
     pub module: Box<dyn IntrinsicModule>,
     pub normaliser: RewardNormaliser,
@@ -330,6 +339,8 @@ impl Learner {
             vtrace: cfg.vtrace.clone(),
             loss: cfg.loss.clone(),
             epochs: cfg.epochs,
+            base_lr: cfg.adam.lr,
+            anneal_over: cfg.anneal_lr.then_some(cfg.total_steps),
             module,
             normaliser: RewardNormaliser::new(cfg.intrinsic.gamma),
             mix: cfg.intrinsic.clone(),
@@ -367,6 +378,17 @@ impl Learner {
                 ("normaliser".to_string(), crate::env::snapshot(&self.normaliser)),
             ]),
         })
+    }
+
+    /// Tells the learner how many env steps the run has trained on before the
+    /// next update. With `anneal_lr` the policy's learning rate becomes
+    /// `lr · (1 − env_steps / total_steps)`; it is a function of the count
+    /// alone, so a resumed run continues the same schedule.
+    pub fn set_progress(&mut self, env_steps: u64) {
+        if let Some(total) = self.anneal_over {
+            let frac = 1.0 - env_steps as f64 / total.max(1) as f64;
+            self.adam.config.lr = self.base_lr * frac.clamp(0.0, 1.0);
+        }
     }
 
     /// One gradient step of the policy on `r`, its rewards and discounts
@@ -527,6 +549,7 @@ pub fn train_learner(
     let start = Instant::now();
     while summary.env_steps < cfg.total_steps {
         collector.collect(&learner.agent, cfg.rollout_len, &mut rollout);
+        learner.set_progress(summary.env_steps);
         // One process: the learner's module scores, as an actor's copy would.
         intrinsic::score(learner.module.as_mut(), &mut rollout);
         let stats = learner.update(&rollout);
@@ -546,6 +569,7 @@ pub fn train_learner(
             value_loss: stats.loss.value,
             entropy: stats.loss.entropy,
             grad_norm: stats.grad_norm,
+            lr: learner.adam.config.lr,
             skipped_updates: learner.skipped_updates,
             mean_return_20: mean,
             success_rate_20: recent.success_rate(),
@@ -591,6 +615,22 @@ mod tests {
         assert_ne!(after_one, once.agent.params.values, "the second pass moved the policy");
         assert_eq!(twice.agent.params.values, once.agent.params.values);
         assert_eq!(s.loss, first.loss, "the report is the first pass's");
+    }
+
+    /// With `anneal_lr` the step size falls linearly in the env steps
+    /// trained on before each update; without it, it stays put.
+    #[test]
+    fn anneal_lr_decays_the_step_size_linearly_over_the_run() {
+        let base = TrainConfig { total_steps: 8 * 32 * 10, ..TrainConfig::default() };
+        for anneal in [false, true] {
+            let mut lrs = Vec::new();
+            train(&TrainConfig { anneal_lr: anneal, ..base.clone() }, |rec, _| lrs.push(rec.lr)).unwrap();
+            assert_eq!(lrs.len(), 10);
+            for (k, lr) in lrs.iter().enumerate() {
+                let want = if anneal { 1e-3 * (1.0 - k as f64 / 10.0) } else { 1e-3 };
+                assert!((lr - want).abs() < 1e-12, "anneal {anneal}, update {k}: lr {lr}, want {want}");
+            }
+        }
     }
 
     #[test]

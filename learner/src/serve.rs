@@ -563,6 +563,7 @@ impl TrainLoop {
             let rollout = Rollout::concat_envs(&parts);
             let streams: Vec<String> =
                 batch.iter().flat_map(|(a, m, _)| (0..m.rollout.num_envs).map(move |i| format!("{a}/{i}"))).collect();
+            core.learner.set_progress(core.env_steps);
             let stats = core.learner.update_streams(&rollout, &streams);
             if sync.is_some() {
                 for (actor, m, _) in &batch {
@@ -615,6 +616,7 @@ impl TrainLoop {
                 value_loss: stats.loss.value,
                 entropy: stats.loss.entropy,
                 grad_norm: stats.grad_norm,
+                lr: core.learner.adam.config.lr,
                 mean_return_20: recent.mean_return(),
                 success_rate_20: recent.success_rate(),
                 intrinsic_mean: stats.intrinsic_mean,

@@ -104,7 +104,12 @@ fn a_synchronous_run_resumed_at_20_ends_bit_identical_to_an_uninterrupted_one() 
     let _g = serial();
     for (method, config) in [
         ("none", "seed = 3\n"),
-        ("imsm", "seed = 3\n[env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n"),
+        // With the learning rate annealed, whose schedule must resume too.
+        (
+            "imsm",
+            "seed = 3\ntotal_steps = 50000\nanneal_lr = true\n\
+             [env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n",
+        ),
     ] {
         let dir = scratch(&format!("exact-{method}"));
         let cfg = dir.join("run.toml");
@@ -121,6 +126,14 @@ fn a_synchronous_run_resumed_at_20_ends_bit_identical_to_an_uninterrupted_one() 
             "{method}: the resumed run's weights differ from the uninterrupted run's"
         );
         assert_eq!(straight.states, resumed.states, "{method}: learner-side state differs");
+        if method == "imsm" {
+            // The last update (version 40) ran after 39 batches of 2 × 8 × 32 steps.
+            let want = 1e-3 * (1.0 - 39.0 * 512.0 / 50000.0);
+            for ck in [&straight, &resumed] {
+                let lr = ck.optimisers["policy"].config.lr;
+                assert!((lr - want).abs() < 1e-12, "the annealed learning rate is {lr}, want {want}");
+            }
+        }
     }
 }
 
