@@ -92,6 +92,12 @@ def interval(xs):
     return mu, sd, T975.get(n - 1, 1.96) * sd / np.sqrt(n) if n > 1 else float("nan")
 
 
+def bounds(mu, h):
+    """The interval of a rate, clipped to [0, 1]: a bimodal spread over few seeds
+    can put the t-interval's ends outside."""
+    return f"[{max(mu - h, 0.0):.2f}, {min(mu + h, 1.0):.2f}]"
+
+
 n = len(seeds)
 has_eval = any(len(r[4]) == n for r in rows)
 print(f"Seeds {' '.join(seeds)}; {max_steps} env steps per run.\n")
@@ -106,11 +112,11 @@ print(rule)
 for m, finals, k, c, evals in rows:
     cs = f"{c:,.0f}" if c is not None else "never"
     mu, sd, h = interval(finals)
-    line = f"| {m} | {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] | {k}/{n} | {cs} |"
+    line = f"| {m} | {mu:.2f} ± {sd:.2f} | {bounds(mu, h)} | {k}/{n} | {cs} |"
     if has_eval:
         if len(evals) == n:
             mu, sd, h = interval([e["success_rate"] for e in evals])
-            line += f" {mu:.2f} ± {sd:.2f} | [{mu - h:.2f}, {mu + h:.2f}] |"
+            line += f" {mu:.2f} ± {sd:.2f} | {bounds(mu, h)} |"
         else:
             line += f" {len(evals)} of {n} evaluated | |"
     print(line)
