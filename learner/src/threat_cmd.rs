@@ -173,6 +173,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             "policy": policy.name(), "greedy": a.policy.greedy, "size": cfg.size, "episodes": e.episodes, "seed": seed,
             "success_rate": e.success_rate, "localised_rate": e.localised_rate,
             "mean_return": e.mean_return, "mean_gain_per_cell": e.mean_gain_per_cell,
+            "tv_fraction": e.tv_fraction,
         })
     );
     Ok(())

@@ -328,6 +328,12 @@ impl ThreatEnv {
         }
     }
 
+    /// Whether a reading of the last step came from the noisy TV: how often a
+    /// policy looks at it is what a TV-distracted agent gives away.
+    pub fn reads_tv(&self) -> bool {
+        self.cells.iter().flatten().any(|&c| self.on_tv(c as usize))
+    }
+
     /// Whether cell `c` lies on the noisy TV, if one is configured.
     fn on_tv(&self, c: usize) -> bool {
         self.cfg.noisy_tv.is_some_and(|tv| {

@@ -287,6 +287,8 @@ pub struct PlannerEval {
     pub mean_gain_per_cell: f64,
     /// Fraction of threats localised, over all episodes.
     pub localised_rate: f64,
+    /// With a noisy TV: the fraction of steps with a reading from it.
+    pub tv_fraction: Option<f64>,
 }
 
 /// Runs `planner` for `episodes` episodes; episode i is seeded `seed + i`.
@@ -301,6 +303,7 @@ pub fn evaluate(
     let mut obs = vec![0.0; env.layout().len()];
     let cells = (cfg.size * cfg.size) as f64;
     let (mut wins, mut ret, mut gain, mut found, mut total) = (0usize, 0.0, 0.0, 0usize, 0usize);
+    let (mut steps, mut on_tv) = (0usize, 0usize);
     for i in 0..episodes {
         env.reset(Some(seed + i as u64), &mut obs);
         planner.reset(&env);
@@ -308,6 +311,8 @@ pub fn evaluate(
             let a = planner.act(&env);
             let s = env.step(a, &mut obs);
             ret += s.reward as f64;
+            steps += 1;
+            on_tv += env.reads_tv() as usize;
             if s.terminated || s.truncated {
                 break;
             }
@@ -324,5 +329,6 @@ pub fn evaluate(
         mean_return: ret / k,
         mean_gain_per_cell: gain / k,
         localised_rate: found as f64 / total.max(1) as f64,
+        tv_fraction: cfg.noisy_tv.map(|_| on_tv as f64 / steps.max(1) as f64),
     })
 }

@@ -280,6 +280,46 @@ fn noisy_tv_cells_read_pure_noise() {
     assert!((other_std - 0.2).abs() < 0.01, "other residual std {other_std}");
 }
 
+/// The evaluation's share of steps that read the TV, against a count from
+/// the geometry alone: a step reads the TV when some grid cell lies both in
+/// the footprint disc around the UAV and in the TV's disc.
+#[test]
+fn tv_fraction_counts_the_steps_whose_footprint_meets_the_tv() {
+    let tv = NoisyTv { x: 8, y: 9, radius: 2.5, std: 1.0 };
+    let cfg = ThreatConfig { size: 16, noisy_tv: Some(tv), ..ThreatConfig::default() };
+    let (n, r) = (cfg.size as i64, cfg.footprint_radius as i64);
+    let meets = |(x, y): (usize, usize)| {
+        (0..n * n).any(|c| {
+            let (cx, cy) = (c % n, c / n);
+            let (dx, dy) = (cx - x as i64, cy - y as i64);
+            let (tx, ty) = ((cx - tv.x as i64) as f64, (cy - tv.y as i64) as f64);
+            dx * dx + dy * dy <= r * r && tx * tx + ty * ty <= tv.radius * tv.radius
+        })
+    };
+    // The episodes `evaluate` plays: one env and one walk, episode i seeded 7 + i.
+    let (mut env, mut walk) = (ThreatEnv::new(cfg.clone()).unwrap(), RandomWalk::new(40));
+    let mut obs = vec![0.0; env.layout().len()];
+    let (mut steps, mut hits) = (0, 0);
+    for i in 0..20 {
+        env.reset(Some(7 + i), &mut obs);
+        walk.reset(&env);
+        loop {
+            let s = env.step(walk.act(&env), &mut obs);
+            steps += 1;
+            hits += meets(env.position()) as usize;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+    }
+    let want = hits as f64 / steps as f64;
+    assert!(want > 0.05 && want < 0.95, "the walk should meet the TV on some steps only: {want}");
+    let e = planner::evaluate(&cfg, &mut RandomWalk::new(40), 20, 7).unwrap();
+    assert_eq!(e.tv_fraction, Some(want));
+    let none = ThreatConfig { noisy_tv: None, ..cfg };
+    assert_eq!(planner::evaluate(&none, &mut RandomWalk::new(40), 1, 7).unwrap().tv_fraction, None);
+}
+
 #[test]
 fn outliers_appear_at_the_configured_rate() {
     // Fraction of readings more than 4σ from h·f. Without outliers that is
