@@ -60,9 +60,10 @@ impl ConfigArgs {
             cfg.target_return = self.target_return;
         }
         if let Some(m) = &self.intrinsic {
+            // serde's error lists the enum's variants, so the message cannot go stale.
             cfg.intrinsic.method = toml::Value::String(m.clone())
                 .try_into()
-                .map_err(|_| anyhow::anyhow!("unknown --intrinsic `{m}` (known: none, imsm, lbs, rnd, icm)"))?;
+                .map_err(|e: toml::de::Error| anyhow::anyhow!("unknown --intrinsic `{m}`: {}", e.message()))?;
         }
         Ok(cfg)
     }
