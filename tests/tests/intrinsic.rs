@@ -105,33 +105,38 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
 }
 
 mod noisy_tv {
-    use imsm_common::env::Env;
+    use imsm_common::env::{Env, Physics};
     use imsm_common::envs::EnvConfig;
     use imsm_common::envs::threat::{NoisyTv, RewardMode, ThreatConfig, ThreatEnv};
     use imsm_common::intrinsic::imsm::{Decoder, Imsm};
-    use imsm_common::intrinsic::{self, IntrinsicConfig, Method};
+    use imsm_common::intrinsic::{self, IntrinsicConfig, Method, Transitions};
     use imsm_common::rl::Rollout;
 
-    /// A rollout of `len` steps of one env whose UAV sweeps back and forth
-    /// over the cells around (cx, cy).
-    fn sweep(env: &mut ThreatEnv, obs: &mut [f32], len: usize, (cx, cy): (usize, usize), t0: usize) -> Rollout {
+    const TV: NoisyTv = NoisyTv { x: 12, y: 8, radius: 2.0, std: 1.0 };
+    const SIZE: usize = 16;
+
+    fn on_tv(c: usize) -> bool {
+        let (x, y) = ((c % SIZE) as f64 - TV.x as f64, (c / SIZE) as f64 - TV.y as f64);
+        x * x + y * y <= TV.radius * TV.radius
+    }
+
+    /// One episode of `len` steps on a freshly drawn field: the UAV walks to
+    /// the TV and circles it clockwise on the rectangle x ∈ [10, 14],
+    /// y ∈ [7, 9], so the footprint always holds TV cells and real ones,
+    /// and moves in all four directions (consecutive footprints overlap).
+    fn circle(env: &mut ThreatEnv, obs: &mut [f32], len: usize) -> Rollout {
+        env.reset(None, obs);
         let d = obs.len();
         let mut r = Rollout { num_envs: 1, len, obs_dim: d, ..Rollout::default() };
-        for t in 0..len {
+        for _ in 0..len {
             r.obs.extend_from_slice(obs);
-            let (x, y) = env.position();
-            let a = if y < cy {
-                1
-            } else if y > cy {
-                0
-            } else if x < cx - 2 {
-                3
-            } else if x > cx + 2 {
-                2
-            } else if ((t0 + t) / 4).is_multiple_of(2) {
-                3
-            } else {
-                2
+            // Actions: 0 up (y − 1), 1 down, 2 left (x − 1), 3 right.
+            let a = match env.position() {
+                (x, 7) if (10..14).contains(&x) => 3,
+                (14, y) if (7..9).contains(&y) => 1,
+                (x, 9) if (11..=14).contains(&x) => 2,
+                (10, y) if (8..=9).contains(&y) => 0,
+                (x, y) => [(x < 10, 3), (x > 10, 2), (y < 7, 1), (y > 7, 0)].into_iter().find(|c| c.0).unwrap().1,
             };
             let s = env.step(a, obs);
             r.actions.push(a as u32);
@@ -145,29 +150,77 @@ mod noisy_tv {
         r
     }
 
-    const TV: NoisyTv = NoisyTv { x: 12, y: 8, radius: 2.0, std: 1.0 };
+    const SWEEPS: usize = 400;
 
-    /// Trains `module` on 400 sweeps over the TV; returns its mean J_i on
-    /// the TV early (sweeps 5–24) and late (the last 20).
+    /// Trains `module` on 400 episodes around the TV; returns its mean J_i
+    /// per transition early (episodes 5–24) and late (the last 20).
     fn measure(module: &mut dyn intrinsic::IntrinsicModule, env: &mut ThreatEnv) -> (f64, f64) {
         let mut obs = vec![0.0; env.layout().len()];
         env.reset(Some(3), &mut obs);
-        let mut mean_tv = Vec::new();
-        for k in 0..400 {
-            let mut r = sweep(env, &mut obs, 64, (12, 8), k * 64);
+        let mut mean = Vec::new();
+        for _ in 0..SWEEPS {
+            let mut r = circle(env, &mut obs, 64);
             intrinsic::score(module, &mut r);
-            mean_tv.push(r.intrinsic[16..].iter().map(|&v| v as f64).sum::<f64>() / 48.0);
+            mean.push(r.intrinsic.iter().map(|&v| v as f64).sum::<f64>() / 64.0);
             module.update(&r);
         }
-        let early = mean_tv[5..25].iter().sum::<f64>() / 20.0;
-        let late = mean_tv[380..].iter().sum::<f64>() / 20.0;
-        (early, late)
+        (window(&mean, 0..5), window(&mean, SWEEPS - 20..SWEEPS))
+    }
+
+    fn window(v: &[f64], r: std::ops::Range<usize>) -> f64 {
+        let n = r.len() as f64;
+        v[r].iter().sum::<f64>() / n
+    }
+
+    /// What [`measure_split`] reads off one IMSM run.
+    struct Split {
+        /// Mean J_i term per TV reading and per real reading, (early, late).
+        tv: (f64, f64),
+        real: (f64, f64),
+        /// Per cell, the variance of the true field over the episodes.
+        field_var: Vec<f64>,
+    }
+
+    /// Trains IMSM on 400 episodes around the TV, splitting its J_i into
+    /// the terms of TV cells and of real cells, early (episodes 0–4) and
+    /// late (the last 20).
+    fn measure_split(m: &mut Imsm<f32>, env: &mut ThreatEnv, phys: &dyn Physics) -> Split {
+        let mut obs = vec![0.0; env.layout().len()];
+        env.reset(Some(3), &mut obs);
+        let (l, d) = (m.latent_dim(), obs.len());
+        let (mut tv, mut real, mut fields) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..SWEEPS {
+            let r = circle(env, &mut obs, 64);
+            fields.push(env.field().to_vec());
+            let tr = Transitions::<f32>::from_rollout(&r);
+            let terms = m.surprise_terms(&tr);
+            let mut ch = vec![0; l];
+            let (mut sum, mut n) = ([0.0; 2], [0usize; 2]);
+            for b in 0..tr.len() {
+                phys.noise_channel(&tr.next[b * d..(b + 1) * d], &mut ch);
+                for (j, &c) in ch.iter().enumerate().filter(|(_, c)| **c < SIZE * SIZE) {
+                    let k = on_tv(c) as usize;
+                    sum[k] += terms[b * l + j] as f64;
+                    n[k] += 1;
+                }
+            }
+            real.push(sum[0] / n[0] as f64);
+            tv.push(sum[1] / n[1] as f64);
+            intrinsic::IntrinsicModule::update(m, &r);
+        }
+        let ends = |v: &[f64]| (window(v, 0..5), window(v, SWEEPS - 20..SWEEPS));
+        let field_var = (0..SIZE * SIZE)
+            .map(|c| {
+                let mean = fields.iter().map(|f| f[c] as f64).sum::<f64>() / SWEEPS as f64;
+                fields.iter().map(|f| (f[c] as f64 - mean).powi(2)).sum::<f64>() / SWEEPS as f64
+            })
+            .collect();
+        Split { tv: ends(&tv), real: ends(&real), field_var }
     }
 
     fn setup() -> (ThreatEnv, EnvConfig) {
         let cfg = ThreatConfig {
-            size: 16,
-            threats: 1,
+            size: SIZE,
             reward: RewardMode::Dense,
             horizon: 100.0,
             noisy_tv: Some(TV),
@@ -183,52 +236,76 @@ mod noisy_tv {
         Imsm::new(icfg, Decoder::Physics(env_cfg.physics().unwrap().unwrap()), obs_dim, 4, 1)
     }
 
-    /// The noisy TV: cells whose readings are pure N(0, τ²) noise, τ = 1.
-    /// The UAV sweeps over it while each module trains on what it sees.
-    ///
-    /// Measured, and asserted with margins:
-    /// - ICM's curiosity decays there (11.0 -> 1.44 nats): its inverse-model
+    /// The noisy TV: cells whose readings are pure N(0, τ²) noise, τ = 1, in
+    /// a field redrawn every episode. The UAV circles it while each module
+    /// trains on what it sees. Measured, and asserted with margins:
+    /// - ICM's curiosity decays (8.4 -> 3.5 nats a step): its inverse-model
     ///   features ignore what the action does not change.
-    /// - IMSM with a **fixed** σ_φ = 0.1 (the ablation) does not decay: the
-    ///   posterior learns to encode each noisy reading, which the prior
-    ///   cannot predict, so KL[q‖p] rises towards the model's mutual
-    ///   information, ½·ln(τ²/σ_φ²) per noisy reading (0.31 -> 23 nats).
-    /// - IMSM at its **default**, a learned σ_φ per cell, never starts to
-    ///   encode the noise: 0.15 -> 0.37 nats, 1.6% of the ablation's, and the
-    ///   same when σ_φ starts at 0.1 (0.14 -> 0.35). σ_φ on the TV's cells
-    ///   settles near τ, and on the real cells beside it far below.
+    /// - IMSM with a **fixed** σ_φ = 0.1 and no persistence (the old
+    ///   ablation): the posterior learns to encode each noisy reading, which
+    ///   the prior cannot predict, so KL[q‖p] per TV reading rises to the
+    ///   model's mutual information, ½·ln(τ²/σ_φ²) = 2.30 nats
+    ///   (0.0076 -> 2.44).
+    /// - A **learned** σ_φ alone slows that but does not stop it: 0.0070 ->
+    ///   0.061 per TV reading, as much as a real cell earns (0.054).
+    /// - IMSM's **default** adds the persistence weight: the TV's readings
+    ///   never repeat, so its cells earn exactly 0 once each has 32 pairs
+    ///   (0.0037 -> 0), while real cells keep their surprise (0.052). The
+    ///   estimate behind it matches the truth: per cell, the noise it finds
+    ///   is τ² on the TV and the sensor's 0.2² elsewhere, and the state's
+    ///   variance is the true field's variance over the episodes.
     #[test]
-    fn on_a_noisy_tv_icm_decays_and_imsm_with_a_learned_sigma_stays_quiet() {
+    fn on_a_noisy_tv_icm_decays_and_imsm_earns_nothing_from_noise() {
         let (mut env, env_cfg) = setup();
         let d = IntrinsicConfig::default();
         let obs_dim = env.layout().len();
+        let phys = env_cfg.physics().unwrap().unwrap();
 
         let mut icm =
             intrinsic::build(&IntrinsicConfig { method: Method::Icm, ..d.clone() }, &env_cfg, obs_dim, 4, 1).unwrap();
         let (icm_early, icm_late) = measure(icm.as_mut(), &mut env);
-        assert!(icm_late < 0.3 * icm_early, "ICM: {icm_early} -> {icm_late}");
+        assert!(icm_late < 0.6 * icm_early, "ICM: {icm_early} -> {icm_late}");
 
-        let fixed = IntrinsicConfig { method: Method::Imsm, learn_sigma: false, sigma_phi: 0.1, ..d.clone() };
-        let (early, fixed_late) = measure(&mut imsm(&fixed, &env_cfg, obs_dim), &mut env);
-        // 13 footprint readings; at most all of them on the TV.
-        let limit = 13.0 * 0.5 * (1.0f64 / 0.01).ln();
-        assert!(fixed_late > 10.0 * early, "IMSM, fixed σφ=0.1: {early} -> {fixed_late}");
-        assert!(fixed_late > 0.3 * limit && fixed_late < 1.2 * limit, "fixed σφ: late {fixed_late} vs limit {limit}");
+        let imsm_cfg = IntrinsicConfig { method: Method::Imsm, ..d.clone() };
+        let fixed = IntrinsicConfig { learn_sigma: false, sigma_phi: 0.1, persistence: false, ..imsm_cfg.clone() };
+        let (early, late) = measure_split(&mut imsm(&fixed, &env_cfg, obs_dim), &mut env, phys.as_ref()).tv;
+        let limit = 0.5 * (1.0f64 / 0.01).ln();
+        assert!(late > 10.0 * early, "fixed σφ=0.1: {early} -> {late} per TV reading");
+        assert!((0.7 * limit..1.3 * limit).contains(&late), "fixed σφ: late {late} vs limit {limit}");
+
+        let sigma_only = IntrinsicConfig { persistence: false, ..imsm_cfg.clone() };
+        let s = measure_split(&mut imsm(&sigma_only, &env_cfg, obs_dim), &mut env, phys.as_ref());
+        assert!(s.tv.1 > 3.0 * s.tv.0, "learned σφ alone: {:?} per TV reading", s.tv);
 
         for sigma_phi in [d.sigma_phi, 0.1] {
-            let icfg = IntrinsicConfig { method: Method::Imsm, sigma_phi, ..d.clone() };
+            let icfg = IntrinsicConfig { sigma_phi, ..imsm_cfg.clone() };
             let mut m = imsm(&icfg, &env_cfg, obs_dim);
-            let (early, late) = measure(&mut m, &mut env);
-            assert!(late < 0.05 * fixed_late, "learned σφ from {sigma_phi}: {early} -> {late}, fixed {fixed_late}");
-            // Per cell: the TV's (within 2 of (12, 8)) and real cells beside it that the sweep reads.
-            let sigma = m.sigma();
-            let dist = |c: usize| (((c % 16) as f64 - 12.0).powi(2) + ((c / 16) as f64 - 8.0).powi(2)).sqrt();
-            let tv: Vec<f64> = (0..256).filter(|&c| dist(c) <= 2.0).map(|c| sigma[c]).collect();
-            let real: Vec<f64> =
-                [(9, 8), (15, 8), (10, 7), (14, 7), (10, 9), (14, 9)].map(|(x, y)| sigma[y * 16 + x]).into();
-            // τ = 1 on the TV; the sensor's own noise, 0.2, elsewhere.
-            assert!(tv.iter().all(|s| (0.7..1.4).contains(s)), "σφ on the TV from {sigma_phi}: {tv:?}");
-            assert!(real.iter().all(|s| (0.15..0.35).contains(s)), "σφ beside the TV from {sigma_phi}: {real:?}");
+            let got = measure_split(&mut m, &mut env, phys.as_ref());
+            let (tv, real) = (got.tv, got.real);
+            assert!(tv.1 <= 0.2 * tv.0, "default from σφ={sigma_phi}: {tv:?} per TV reading");
+            assert!(
+                real.1 > 0.5 * s.real.1,
+                "default from σφ={sigma_phi}: real {real:?}, without persistence {:?}",
+                s.real
+            );
+
+            // The estimate, cell by cell, against the truth.
+            let p = m.persistence().unwrap();
+            let mut checked = 0;
+            for c in 0..SIZE * SIZE {
+                let Some((state, noise, _)) = p.estimate(c) else { continue };
+                if on_tv(c) {
+                    assert!((noise - 1.0).abs() < 0.15, "cell {c} on the TV: noise {noise}");
+                    assert_eq!(p.weight(c, 1.0), 0.0, "cell {c} on the TV: state {state}");
+                } else if p.pairs(c) >= 1000.0 {
+                    let var = got.field_var[c];
+                    assert!((noise - 0.04).abs() < 0.15 * 0.04, "cell {c}: noise {noise}");
+                    assert!((state - var).abs() < 0.3 * var + 0.002, "cell {c}: state {state} vs field {var}");
+                    assert_eq!(p.weight(c, 1.0), 1.0, "cell {c}: state {state}");
+                    checked += 1;
+                }
+            }
+            assert!(checked >= 10, "{checked} real cells with 1000 pairs");
         }
     }
 }

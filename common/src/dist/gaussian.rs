@@ -71,6 +71,11 @@ impl<'a, T: Real> DiagGaussian<'a, T> {
         self.kl_terms(p).map(|(k, ..)| k).sum()
     }
 
+    /// The KL's term of each dimension; they sum to [`Self::kl`].
+    pub fn kl_per_dim<'b>(&'b self, p: &'b DiagGaussian<'_, T>) -> impl Iterator<Item = T> + 'b {
+        self.kl_terms(p).map(|(k, ..)| k)
+    }
+
     /// The KL and its gradients w.r.t. both arguments: `(∂/∂q, ∂/∂p)`.
     pub fn kl_with_grad(&self, p: &DiagGaussian<'_, T>) -> (T, GaussianGrad<T>, GaussianGrad<T>) {
         let d = self.dim();

@@ -74,6 +74,16 @@ pub trait Physics: Send + Sync {
             *c = j;
         }
     }
+    /// Whether each measurement j reads latent j directly, φⱼ = hⱼ·zⱼ + noise,
+    /// where zⱼ is the state of j's noise channel and that state stays fixed
+    /// over an episode (a static field under a moving sensor). If so, writes
+    /// each gain hⱼ (0 where j reads nothing) and returns true. Two readings
+    /// of one channel then share its state and differ only by noise, which
+    /// is how IMSM's [`Persistence`](crate::intrinsic::imsm::Persistence)
+    /// tells a physical state from noise. By default, false.
+    fn direct_gains(&self, _obs: &[f32], _gains: &mut [f64]) -> bool {
+        false
+    }
     /// The vector–Jacobian product (∂g/∂z)ᵀ·r, which backprop needs. The
     /// default forms the Jacobian; sparse models override it.
     fn vjp(&self, obs: &[f32], z: &[f64], r: &[f64], dz: &mut [f64]) {

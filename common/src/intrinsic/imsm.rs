@@ -8,6 +8,11 @@
 //! measurement, or the place it comes from; see [`NoiseScale`]). `learn_sigma
 //! = false` keeps it fixed: the ablation.
 //!
+//! Where the physics reads a static state directly (the threat field), the
+//! reward counts only the persistent part of each latent: every KL term is
+//! weighed by the share of its reading that repeats ([`Persistence`]), so a
+//! channel of pure noise earns nothing. `persistence = false` is the ablation.
+//!
 //! With [`Decoder::Physics`] g is the environment's physics operator and φ'
 //! its measurement of o' (IMSM proper). With [`Decoder::Learned`] g is an MLP
 //! that reconstructs o' itself and knows no physics: the LBS ablation.
@@ -17,6 +22,9 @@ use std::collections::BTreeMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+
+mod persistence;
+pub use persistence::Persistence;
 
 use super::{IntrinsicConfig, IntrinsicModule, Transitions};
 use crate::dist::DiagGaussian;
@@ -124,6 +132,8 @@ pub struct Imsm<T = f32> {
     sigma_phi: f64,
     /// The learned σ_φ, if it is learned.
     noise: Option<NoiseScale>,
+    /// How much of each channel is a persistent state, if the physics reads one directly.
+    persistence: Option<Persistence>,
     /// The last loss evaluation's channels and squared residuals, for the M-step.
     residuals: (Vec<usize>, Vec<f64>),
     recon_weight: f64,
@@ -175,6 +185,10 @@ impl<T: Real> Imsm<T> {
         };
         let channels = physics.as_ref().map_or(obs_dim, |p| p.noise_channels());
         let noise = cfg.learn_sigma.then(|| NoiseScale::new(channels, cfg.sigma_phi, cfg.sigma_min));
+        let direct = physics.as_ref().is_some_and(|p| {
+            p.latent_dim() == p.feature_dim() && p.direct_gains(&vec![0.0; obs_dim], &mut vec![0.0; p.feature_dim()])
+        });
+        let persistence = (cfg.persistence && direct).then(|| Persistence::new(channels));
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x1a5e);
         prior.init(&mut params, &mut rng, 0.1);
         posterior.init(&mut params, &mut rng, 0.1);
@@ -195,6 +209,7 @@ impl<T: Real> Imsm<T> {
             n_actions,
             sigma_phi: cfg.sigma_phi,
             noise,
+            persistence,
             residuals: Default::default(),
             recon_weight: cfg.recon_weight,
             adam,
@@ -213,6 +228,59 @@ impl<T: Real> Imsm<T> {
             Some(n) => n.sigma(),
             None => vec![self.sigma_phi; self.physics.as_ref().map_or(self.obs_dim, |p| p.noise_channels())],
         }
+    }
+
+    /// The persistence estimate, if the reward uses one.
+    pub fn persistence(&self) -> Option<&Persistence> {
+        self.persistence.as_ref()
+    }
+
+    /// Per measurement of `obs`: its channel, its gain and its value (physics
+    /// that reads its state directly only).
+    fn direct_readings(&self, obs: &[f32]) -> (Vec<usize>, Vec<f64>, Vec<f32>) {
+        let ph = self.physics.as_ref().expect("persistence implies physics");
+        let f = self.features;
+        let (mut ch, mut h, mut phi) = (vec![0; f], vec![0.0; f], vec![0.0f32; f]);
+        ph.noise_channel(obs, &mut ch);
+        ph.direct_gains(obs, &mut h);
+        ph.features(obs, &mut phi);
+        (ch, h, phi)
+    }
+
+    /// The weight wⱼ of each latent of every transition's o' (see [`Persistence`]).
+    fn persistence_weights(&self, tr: &Transitions<T>) -> Option<Vec<f64>> {
+        let p = self.persistence.as_ref()?;
+        let d = self.obs_dim;
+        let mut w = Vec::with_capacity(tr.len() * self.latent);
+        for b in 0..tr.len() {
+            let (ch, h, _) = self.direct_readings(&as_f32(&tr.next[b * d..(b + 1) * d]));
+            w.extend(ch.iter().zip(&h).map(|(&c, &h)| p.weight(c, h)));
+        }
+        Some(w)
+    }
+
+    /// Folds in the pairs of readings of one channel that each transition's
+    /// o and o' hold (where the footprints overlap).
+    fn observe_pairs(&mut self, tr: &Transitions<T>) {
+        if self.persistence.is_none() {
+            return;
+        }
+        let d = self.obs_dim;
+        let mut pairs = Vec::new();
+        for b in 0..tr.len() {
+            let (c0, h0, r0) = self.direct_readings(&as_f32(&tr.obs[b * d..(b + 1) * d]));
+            let (c1, h1, r1) = self.direct_readings(&as_f32(&tr.next[b * d..(b + 1) * d]));
+            for j in (0..c1.len()).filter(|&j| h1[j] != 0.0) {
+                if let Some(i) = (0..c0.len()).find(|&i| h0[i] != 0.0 && c0[i] == c1[j]) {
+                    pairs.push((c1[j], (r0[i] as f64, h0[i]), (r1[j] as f64, h1[j])));
+                }
+            }
+        }
+        let p = self.persistence.as_mut().expect("checked above");
+        for (c, a, b) in pairs {
+            p.observe(c, a, b);
+        }
+        p.summarise();
     }
 
     /// The noise channel of each measurement of every transition's o'.
@@ -273,17 +341,30 @@ impl<T: Real> Imsm<T> {
         (m.to_vec(), s.iter().map(|&v| v.max(T::c(LOG_STD.0)).min(T::c(LOG_STD.1))).collect())
     }
 
-    /// J_i = KL[q(z'|o,a,o') ‖ p(z'|o,a)] per transition.
+    /// J_i = KL[q(z'|o,a,o') ‖ p(z'|o,a)] per transition: the sum of its
+    /// [`Self::surprise_terms`].
     pub fn surprise(&mut self, tr: &Transitions<T>) -> Vec<T> {
+        let l = self.latent;
+        self.surprise_terms(tr).chunks_exact(l).map(|t| t.iter().copied().sum()).collect()
+    }
+
+    /// Each latent's term of J_i, `latent_dim` per transition: its term of
+    /// the KL, weighed by its persistence where that is estimated.
+    pub fn surprise_terms(&mut self, tr: &Transitions<T>) -> Vec<T> {
         let (p, q) = self.heads(tr);
+        let weights = self.persistence_weights(tr);
         let w = 2 * self.latent;
-        p.chunks_exact(w)
-            .zip(q.chunks_exact(w))
-            .map(|(p, q)| {
-                let ((mp, sp), (mq, sq)) = (self.split(p), self.split(q));
-                DiagGaussian::new(&mq, &sq).kl(&DiagGaussian::new(&mp, &sp))
-            })
-            .collect()
+        let mut terms = Vec::with_capacity(tr.len() * self.latent);
+        for (p, q) in p.chunks_exact(w).zip(q.chunks_exact(w)) {
+            let ((mp, sp), (mq, sq)) = (self.split(p), self.split(q));
+            terms.extend(DiagGaussian::new(&mq, &sq).kl_per_dim(&DiagGaussian::new(&mp, &sp)));
+        }
+        if let Some(wt) = weights {
+            for (t, w) in terms.iter_mut().zip(wt) {
+                *t *= T::c(w);
+            }
+        }
+        terms
     }
 
     /// The measurement each transition's o' carries: φ(o') with physics, o' itself without.
@@ -421,6 +502,7 @@ impl<T: Real> Imsm<T> {
             let (ch, r2) = std::mem::take(&mut self.residuals);
             noise.observe(&ch, &r2);
         }
+        self.observe_pairs(tr);
         s
     }
 
@@ -452,12 +534,21 @@ impl IntrinsicModule for Imsm<f32> {
 
     fn blobs(&self) -> BTreeMap<String, Blob> {
         let key = format!("{}/model", self.name());
-        BTreeMap::from([(key, Blob { layout: self.params.layout().clone(), values: self.params.values.clone() })])
+        let mut blobs =
+            BTreeMap::from([(key, Blob { layout: self.params.layout().clone(), values: self.params.values.clone() })]);
+        if let Some(p) = &self.persistence {
+            blobs.insert(persistence::BLOB.into(), p.blob());
+        }
+        blobs
     }
 
     fn load_blobs(&mut self, blobs: &BTreeMap<String, Blob>) -> Result<()> {
         let key = format!("{}/model", self.name());
         let b = blobs.get(&key).ok_or_else(|| Error::Layout(format!("missing blob `{key}`")))?;
+        if let Some(p) = &mut self.persistence {
+            let key = persistence::BLOB;
+            p.load_blob(blobs.get(key).ok_or_else(|| Error::Layout(format!("missing blob `{key}`")))?)?;
+        }
         self.params.load(&b.layout, &b.values)
     }
 
@@ -469,14 +560,38 @@ impl IntrinsicModule for Imsm<f32> {
         super::replace_optimiser(&mut self.adam, adam)
     }
 
-    /// The reparameterisation RNG, so a resumed run draws the same noise, and
-    /// the learned σ_φ.
+    /// The reparameterisation RNG, so a resumed run draws the same noise, the
+    /// learned σ_φ and the persistence estimate.
     fn save_state(&self) -> Vec<u8> {
-        crate::env::snapshot(&(&self.rng, &self.noise))
+        crate::env::snapshot(&(&self.rng, &self.noise, &self.persistence))
     }
 
     fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
-        let (rng, noise): (ChaCha8Rng, Option<NoiseScale>) = crate::env::restore(bytes)?;
+        // Checkpoints from before the persistence estimate hold (rng, σ_φ)
+        // only; such a run starts its estimate afresh.
+        let fresh = self.persistence.as_ref().map(|p| Persistence::new(p.channels()));
+        let (rng, noise, persistence): (ChaCha8Rng, Option<NoiseScale>, Option<Persistence>) =
+            match crate::env::restore(bytes) {
+                Ok(state) => state,
+                Err(e) => match crate::env::restore::<(ChaCha8Rng, Option<NoiseScale>)>(bytes) {
+                    Ok((rng, noise)) => (rng, noise, fresh),
+                    Err(_) => return Err(e),
+                },
+            };
+        let persistence = match (persistence, &self.persistence) {
+            (Some(mut p), Some(_)) => {
+                p.validate(self.sigma().len())?;
+                p.summarise();
+                Some(p)
+            }
+            (None, Some(_)) => {
+                return Err(Error::State("the state has no persistence estimate, this model uses one".into()));
+            }
+            (Some(_), None) => {
+                return Err(Error::State("the state has a persistence estimate, this model uses none".into()));
+            }
+            (None, None) => None,
+        };
         let channels = |n: &Option<NoiseScale>| n.as_ref().map(|n| n.sq.len());
         if channels(&noise) != channels(&self.noise) {
             return Err(Error::State(format!(
@@ -492,6 +607,7 @@ impl IntrinsicModule for Imsm<f32> {
         }
         self.rng = rng;
         self.noise = noise;
+        self.persistence = persistence;
         Ok(())
     }
 }

@@ -63,6 +63,11 @@ pub struct IntrinsicConfig {
     pub learn_sigma: bool,
     /// IMSM/LBS: the floor of the learned σ_φ.
     pub sigma_min: f64,
+    /// IMSM: weigh each latent's surprise by how much of its reading is a
+    /// persistent state, estimated from repeat readings (the default; only
+    /// where the physics reads a static state directly, as the threat field's
+    /// does). `false` is the ablation.
+    pub persistence: bool,
     /// IMSM/LBS: weight of the reconstruction term in the negative ELBO.
     pub recon_weight: f64,
     /// IMSM: add a small learned MLP residual to the physics decoder, g(z) + r(z).
@@ -91,6 +96,7 @@ impl Default for IntrinsicConfig {
             sigma_phi: 1.0,
             learn_sigma: true,
             sigma_min: 0.01,
+            persistence: true,
             recon_weight: 1.0,
             residual: false,
             latent_dim: 16,

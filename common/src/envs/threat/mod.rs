@@ -154,6 +154,14 @@ impl Physics for ThreatPhysics {
         }
     }
 
+    /// A reading is its cell's static intensity times the tap's gain, plus noise.
+    fn direct_gains(&self, obs: &[f32], gains: &mut [f64]) -> bool {
+        for (g, h) in gains.iter_mut().zip(self.gains(obs)) {
+            *g = h;
+        }
+        true
+    }
+
     /// One noise channel per grid cell, and one for the footprint's cells off
     /// the grid (which read 0 and are predicted 0). Noise is a property of the
     /// place a reading comes from, so a noisy region learns its own σ_φ while

@@ -1,6 +1,7 @@
 use super::*;
 use crate::envs::deep_sea::DeepSeaPhysics;
 use crate::envs::threat::{ThreatConfig, ThreatPhysics};
+use crate::intrinsic::IntrinsicModule;
 use crate::num::central_diff;
 use rand::Rng;
 
@@ -151,4 +152,62 @@ fn a_contradicting_next_state_is_more_surprising_than_a_confirming_one() {
     for (k, (a, b)) in a.iter().zip(&b).enumerate() {
         assert!(*b > 3.0 * a, "transition {k}: contradicting {b} vs confirming {a}");
     }
+}
+
+/// A threat-field IMSM (f32) trained on a few random batches, so its
+/// persistence estimate holds pairs.
+fn trained_threat_imsm() -> (Imsm<f32>, Transitions<f32>) {
+    let t = small_threat();
+    let obs_dim = 2 + 5 + 2 + 1 + 1;
+    let make = || Imsm::<f32>::new(&cfg(), Decoder::Physics(Box::new(ThreatPhysics::new(&t))), obs_dim, 4, 9);
+    let mut m = make();
+    let as_f32 = |tr: Transitions<f64>| Transitions::<f32> {
+        obs_dim,
+        obs: tr.obs.iter().map(|&v| v as f32).collect(),
+        actions: tr.actions,
+        next: tr.next.iter().map(|&v| v as f32).collect(),
+        index: tr.index,
+    };
+    for k in 0..40 {
+        m.train_step(&as_f32(transitions(obs_dim, 32, 4, k)));
+    }
+    assert!(m.persistence().is_some_and(|p| (0..25).any(|c| p.pairs(c) >= persistence::MIN_PAIRS)));
+    (m, as_f32(transitions(obs_dim, 8, 4, 99)))
+}
+
+#[test]
+fn the_persistence_summary_reaches_actors_and_bad_ones_are_refused() {
+    let (mut m, tr) = trained_threat_imsm();
+    let blobs = m.blobs();
+    let mut actor = Imsm::<f32>::new(&cfg(), Decoder::Physics(Box::new(ThreatPhysics::new(&small_threat()))), 11, 4, 5);
+    assert_ne!(actor.surprise(&tr), m.surprise(&tr));
+    actor.load_blobs(&blobs).unwrap();
+    assert_eq!(actor.surprise(&tr), m.surprise(&tr));
+
+    let mut bad = |edit: &dyn Fn(&mut Blob)| {
+        let mut b = blobs.clone();
+        edit(b.get_mut(persistence::BLOB).unwrap());
+        actor.load_blobs(&b).unwrap_err().to_string()
+    };
+    assert!(bad(&|b| b.values[1] = -1.0).contains("imsm/persistence"));
+    assert!(bad(&|b| b.values[2] = f32::INFINITY).contains("not finite"));
+    assert!(bad(&|b| b.values.truncate(8)).contains("imsm/persistence"));
+    let mut missing = blobs.clone();
+    missing.remove(persistence::BLOB);
+    assert!(actor.load_blobs(&missing).unwrap_err().to_string().contains("imsm/persistence"));
+}
+
+#[test]
+fn a_state_from_before_persistence_loads_with_a_fresh_estimate() {
+    let (mut m, tr) = trained_threat_imsm();
+    let state = m.save_state();
+    let old = crate::env::snapshot(&(&m.rng, &m.noise));
+    let mut fresh = Imsm::<f32>::new(&cfg(), Decoder::Physics(Box::new(ThreatPhysics::new(&small_threat()))), 11, 4, 9);
+    fresh.load_state(&old).unwrap();
+    assert!((0..26).all(|c| fresh.persistence().unwrap().pairs(c) == 0.0));
+    fresh.load_state(&state).unwrap();
+    assert_eq!(fresh.persistence(), m.persistence());
+    fresh.params.values.clone_from(&m.params.values);
+    assert_eq!(fresh.surprise(&tr), m.surprise(&tr));
+    assert!(fresh.load_state(&state[..state.len() - 3]).is_err());
 }
