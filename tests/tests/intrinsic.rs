@@ -289,8 +289,18 @@ mod noisy_tv {
                 s.real
             );
 
+            // The learned σ_φ on the cells the loop reads most: τ = 1 on the TV; on real cells the
+            // sensor's 0.2 plus what the model has not learned of a field redrawn every episode
+            // (measured 0.26-0.38).
+            let (p, sigma) = (m.persistence().unwrap(), m.sigma());
+            let (tv_sigma, real_sigma): (Vec<_>, Vec<_>) = (0..SIZE * SIZE)
+                .filter(|&c| p.pairs(c) >= 1000.0)
+                .map(|c| (on_tv(c), sigma[c]))
+                .partition(|(tv, _)| *tv);
+            assert!(tv_sigma.iter().all(|(_, s)| (0.85..1.15).contains(s)), "σφ on the TV: {tv_sigma:?}");
+            assert!(real_sigma.iter().all(|(_, s)| (0.15..0.45).contains(s)), "σφ on real cells: {real_sigma:?}");
+
             // The estimate, cell by cell, against the truth.
-            let p = m.persistence().unwrap();
             let mut checked = 0;
             for c in 0..SIZE * SIZE {
                 let Some((state, noise, _)) = p.estimate(c) else { continue };

@@ -10,7 +10,7 @@
 //!
 //! Where the physics reads a static state directly (the threat field), the
 //! reward counts only the persistent part of each latent: every KL term is
-//! weighed by the share of its reading that repeats ([`Persistence`]), so a
+//! weighed by whether its channel's readings repeat ([`Persistence`]), so a
 //! channel of pure noise earns nothing. `persistence = false` is the ablation.
 //!
 //! With [`Decoder::Physics`] g is the environment's physics operator and φ'
@@ -52,14 +52,13 @@ const NOISE_DECAY: f64 = 0.99;
 /// the rest of the model held fixed (its M-step), so σ_φ follows the model at
 /// once rather than at the optimiser's pace.
 ///
-/// Why this keeps a noisy TV quiet: the first update sets σ_φ to the scale
-/// of each channel's readings, where encoding them would buy nothing, and a
-/// channel's σ_φ falls only as far as the model learns to predict its
-/// readings. A noisy reading is never predicted, so its σ_φ stays at its
-/// spread and the posterior never learns to encode it. In a linear-Gaussian
-/// model the ELBO alone cannot tell noise from an unknown state (only the sum
-/// of prior and noise variance is identified), so this starting point is the
-/// mechanism, not a detail; the README works through it.
+/// What this does on a noisy TV: the first update sets σ_φ to the scale of
+/// each channel's readings, where encoding them buys nothing, and a channel's
+/// σ_φ falls only as far as the model learns to predict its readings. That
+/// slows the posterior's encoding of noise but does not stop it: in a
+/// linear-Gaussian model the ELBO alone cannot tell noise from an unknown
+/// state (only the sum of prior and noise variance is identified), so the
+/// TV's surprise still grows. [`Persistence`] is what removes it.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NoiseScale {
     sq: Vec<f64>,
