@@ -234,15 +234,21 @@ impl<T: Real> Imsm<T> {
         self.persistence.as_ref()
     }
 
-    /// Per measurement of `obs`: its channel, its gain and its value (physics
-    /// that reads its state directly only).
-    fn direct_readings(&self, obs: &[f32]) -> (Vec<usize>, Vec<f64>, Vec<f32>) {
+    /// Per measurement of `obs`: its channel and its gain (physics that reads
+    /// its state directly only).
+    fn channels_and_gains(&self, obs: &[f32]) -> (Vec<usize>, Vec<f64>) {
         let ph = self.physics.as_ref().expect("persistence implies physics");
-        let f = self.features;
-        let (mut ch, mut h, mut phi) = (vec![0; f], vec![0.0; f], vec![0.0f32; f]);
+        let (mut ch, mut h) = (vec![0; self.features], vec![0.0; self.features]);
         ph.noise_channel(obs, &mut ch);
         ph.direct_gains(obs, &mut h);
-        ph.features(obs, &mut phi);
+        (ch, h)
+    }
+
+    /// [`Self::channels_and_gains`] and the readings themselves.
+    fn direct_readings(&self, obs: &[f32]) -> (Vec<usize>, Vec<f64>, Vec<f32>) {
+        let (ch, h) = self.channels_and_gains(obs);
+        let mut phi = vec![0.0f32; self.features];
+        self.physics.as_ref().expect("persistence implies physics").features(obs, &mut phi);
         (ch, h, phi)
     }
 
@@ -252,7 +258,7 @@ impl<T: Real> Imsm<T> {
         let d = self.obs_dim;
         let mut w = Vec::with_capacity(tr.len() * self.latent);
         for b in 0..tr.len() {
-            let (ch, h, _) = self.direct_readings(&as_f32(&tr.next[b * d..(b + 1) * d]));
+            let (ch, h) = self.channels_and_gains(&as_f32(&tr.next[b * d..(b + 1) * d]));
             w.extend(ch.iter().zip(&h).map(|(&c, &h)| p.weight(c, h)));
         }
         Some(w)
