@@ -17,19 +17,6 @@ pub enum RewardMode {
     Dense,
 }
 
-/// How the coarse uncertainty map is laid out in the observation.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CoarseFrame {
-    /// G×G blocks fixed to the grid; the policy must relate them to its position.
-    #[default]
-    Grid,
-    /// The same G×G blocks on a (2G−1)×(2G−1) canvas centred on the UAV's block
-    /// (0 off the grid), so "uncertainty lies to the left" is one fixed input.
-    /// The same information as `Grid`, in the frame the policy acts in.
-    Egocentric,
-}
-
 /// Relative frequencies of the three threat types.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -98,7 +85,6 @@ pub struct ThreatConfig {
     pub window: usize,
     /// G: the coarse map of remaining uncertainty is G×G blocks.
     pub coarse: usize,
-    pub coarse_frame: CoarseFrame,
     /// Off by default; for testing how intrinsic rewards treat unlearnable noise.
     pub noisy_tv: Option<NoisyTv>,
 }
@@ -125,7 +111,6 @@ impl Default for ThreatConfig {
             success_fraction: 0.5,
             window: 7,
             coarse: 6,
-            coarse_frame: CoarseFrame::Grid,
             noisy_tv: None,
         }
     }

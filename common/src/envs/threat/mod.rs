@@ -36,7 +36,7 @@ use rand_distr::StandardNormal;
 use crate::Result;
 use crate::env::{Env, Physics, Space, Step};
 pub use belief::Belief;
-pub use config::{CoarseFrame, NoisyTv, RewardMode, ThreatConfig, ThreatMix};
+pub use config::{NoisyTv, RewardMode, ThreatConfig, ThreatMix};
 pub use field::{Shape, Threat};
 pub use planner::{GreedyInfo, Lawnmower, Planner, RandomWalk};
 use sensor::Tap;
@@ -102,11 +102,7 @@ pub struct ThreatPhysics {
 impl ThreatPhysics {
     pub fn new(cfg: &ThreatConfig) -> Self {
         let taps = sensor::footprint(cfg.footprint_radius, cfg.kernel_width);
-        let coarse = match cfg.coarse_frame {
-            CoarseFrame::Grid => cfg.coarse,
-            CoarseFrame::Egocentric => 2 * cfg.coarse - 1,
-        };
-        let layout = ObsLayout { window: cfg.window, taps: taps.len(), coarse };
+        let layout = ObsLayout { window: cfg.window, taps: taps.len(), coarse: cfg.coarse };
         Self { n: cfg.size, taps, layout }
     }
 
@@ -396,20 +392,8 @@ impl ThreatEnv {
         let hi = (self.cfg.size - 1) as f32;
         obs[p] = self.x as f32 / hi;
         obs[p + 1] = self.y as f32 / hi;
-        let g = self.cfg.coarse;
-        let mean_std = |b: usize| (self.coarse_sum[b] / self.coarse_cells[b]) as f32;
-        let map = &mut obs[l.coarse_map()];
-        match self.cfg.coarse_frame {
-            CoarseFrame::Grid => map.iter_mut().enumerate().for_each(|(b, o)| *o = mean_std(b)),
-            CoarseFrame::Egocentric => {
-                // Canvas cell (i, j) shows block (bx + i − (G−1), by + j − (G−1)).
-                let side = l.coarse;
-                let (bx, by) = (self.block[self.x] as usize, self.block[self.y] as usize);
-                for (k, o) in map.iter_mut().enumerate() {
-                    let (gx, gy) = ((bx + k % side).wrapping_sub(g - 1), (by + k / side).wrapping_sub(g - 1));
-                    *o = if gx < g && gy < g { mean_std(gy * g + gx) } else { 0.0 };
-                }
-            }
+        for ((o, s), c) in obs[l.coarse_map()].iter_mut().zip(&self.coarse_sum).zip(&self.coarse_cells) {
+            *o = (s / c) as f32;
         }
         obs[l.time_left()] = self.steps_left() as f32 / self.max_steps as f32;
     }

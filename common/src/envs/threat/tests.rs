@@ -192,43 +192,6 @@ fn observation_has_a_fixed_size_and_says_what_it_should() {
     assert_eq!(lens[0], 2 * 49 + 13 + 2 + 36 + 1);
 }
 
-/// The egocentric map is the grid map moved so that the UAV's block sits at
-/// the centre, found here from the UAV's cell rather than from the code's
-/// block index; everything else in the observation is the same.
-#[test]
-fn egocentric_coarse_map_is_the_grid_map_centred_on_the_uav() {
-    let (n, g) = (30, 6);
-    let grid = ThreatConfig::with_size(n);
-    let ego = ThreatConfig { coarse_frame: CoarseFrame::Egocentric, ..grid.clone() };
-    let (mut a, mut b) = (ThreatEnv::new(grid).unwrap(), ThreatEnv::new(ego).unwrap());
-    let (la, lb) = (a.layout(), b.layout());
-    assert_eq!(lb.coarse, 2 * g - 1);
-    let (mut oa, mut ob) = (vec![0.0; la.len()], vec![0.0; lb.len()]);
-    a.reset(Some(4), &mut oa);
-    b.reset(Some(4), &mut ob);
-    let mut walk = RandomWalk::new(8);
-    for step in 0..150 {
-        let act = walk.act(&a);
-        a.step(act, &mut oa);
-        b.step(act, &mut ob);
-        assert_eq!(oa[..la.coarse_map().start], ob[..lb.coarse_map().start]);
-        assert_eq!(oa[la.time_left()], ob[lb.time_left()]);
-        let (x, y) = a.position();
-        let (ux, uy) = ((x * g / n) as i64, (y * g / n) as i64);
-        let (map_a, map_b) = (&oa[la.coarse_map()], &ob[lb.coarse_map()]);
-        let side = lb.coarse as i64;
-        for (k, &v) in map_b.iter().enumerate() {
-            let (gx, gy) = (k as i64 % side + ux - (g as i64 - 1), k as i64 / side + uy - (g as i64 - 1));
-            let want = if (0..g as i64).contains(&gx) && (0..g as i64).contains(&gy) {
-                map_a[(gy * g as i64 + gx) as usize]
-            } else {
-                0.0
-            };
-            assert_eq!(v, want, "step {step}, canvas cell {k}, UAV at ({x}, {y})");
-        }
-    }
-}
-
 #[test]
 fn malformed_configs_name_the_field() {
     let field_of = |cfg: ThreatConfig| match cfg.validate() {
