@@ -43,6 +43,9 @@ pub struct TrainConfig {
     pub gamma: f64,
     pub vtrace: VtraceConfig,
     pub loss: LossConfig,
+    /// The policy's optimiser; a key `[adam]` leaves out keeps the trainer's
+    /// default ([`TrainConfig::default_adam`]).
+    #[serde(deserialize_with = "adam_over_default")]
     pub adam: AdamConfig,
     pub policy: PolicyConfig,
     /// The intrinsic reward and how it is mixed with the extrinsic one.
@@ -156,7 +159,7 @@ impl Default for TrainConfig {
             gamma: 0.99,
             vtrace: VtraceConfig::default(),
             loss: LossConfig::default(),
-            adam: AdamConfig { lr: 1e-3, max_grad_norm: Some(0.5), ..AdamConfig::default() },
+            adam: Self::default_adam(),
             policy: PolicyConfig::default(),
             intrinsic: IntrinsicConfig::default(),
             target_return: None,
@@ -165,7 +168,16 @@ impl Default for TrainConfig {
     }
 }
 
+fn adam_over_default<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<AdamConfig, D::Error> {
+    AdamConfig::deserialize_over(d, TrainConfig::default_adam())
+}
+
 impl TrainConfig {
+    /// The policy's optimiser by default: lr 1e-3, gradients clipped to norm 0.5.
+    pub fn default_adam() -> AdamConfig {
+        AdamConfig { lr: 1e-3, max_grad_norm: Some(0.5), ..AdamConfig::default() }
+    }
+
     pub fn validate(&self) -> Result<()> {
         if self.num_envs == 0 {
             return Err(Error::config("num_envs", "must be > 0"));
@@ -595,6 +607,23 @@ pub fn train_learner(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A partial `[adam]` or `[intrinsic.adam]` table changes only the keys
+    /// it names; the rest keep the trainer's and the modules' own defaults,
+    /// which differ from each other and from `AdamConfig::default()`.
+    #[test]
+    fn a_partial_adam_table_keeps_the_other_defaults() {
+        let cfg: TrainConfig = toml::from_str("[adam]\nbeta1 = 0.9\n[intrinsic.adam]\nlr = 0.002\n").unwrap();
+        assert_eq!(cfg.adam, AdamConfig { beta1: 0.9, ..TrainConfig::default_adam() });
+        assert_eq!(cfg.intrinsic.adam, AdamConfig { lr: 0.002, ..IntrinsicConfig::default_adam() });
+        assert_eq!(cfg.adam.max_grad_norm, Some(0.5));
+        assert_eq!(cfg.intrinsic.adam.max_grad_norm, Some(1.0));
+        // A whole table round-trips, and a misspelt key is named with its line.
+        let back: TrainConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+        let e = toml::from_str::<TrainConfig>("seed = 2\n[adam]\nbeta_1 = 0.9\n").unwrap_err().to_string();
+        assert!(e.contains("beta_1") && e.contains("line 3"), "{e}");
+    }
 
     /// Each pass recomputes the target policy and values, so two epochs on a
     /// batch are exactly two one-epoch updates on it (with no intrinsic

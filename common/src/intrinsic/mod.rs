@@ -48,6 +48,7 @@ pub struct IntrinsicConfig {
     pub c2: f64,
     /// Hidden widths of the module's networks.
     pub hidden: Vec<usize>,
+    #[serde(deserialize_with = "adam_over_default")]
     pub adam: AdamConfig,
     /// Gradient steps of the module per batch.
     pub epochs: usize,
@@ -89,7 +90,7 @@ impl Default for IntrinsicConfig {
             c1: 1.0,
             c2: 0.1,
             hidden: vec![64, 64],
-            adam: AdamConfig { lr: 5e-4, max_grad_norm: Some(1.0), ..AdamConfig::default() },
+            adam: Self::default_adam(),
             epochs: 1,
             normalise: true,
             gamma: 0.99,
@@ -108,7 +109,17 @@ impl Default for IntrinsicConfig {
     }
 }
 
+fn adam_over_default<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<AdamConfig, D::Error> {
+    AdamConfig::deserialize_over(d, IntrinsicConfig::default_adam())
+}
+
 impl IntrinsicConfig {
+    /// The intrinsic modules' optimiser by default: lr 5e-4, gradients
+    /// clipped to norm 1; a key `[intrinsic.adam]` leaves out keeps these.
+    pub fn default_adam() -> AdamConfig {
+        AdamConfig { lr: 5e-4, max_grad_norm: Some(1.0), ..AdamConfig::default() }
+    }
+
     pub fn validate(&self) -> Result<()> {
         let f = |field: &str, reason: &str| Err(Error::config(format!("intrinsic.{field}"), reason));
         for (v, name) in [(self.c1, "c1"), (self.c2, "c2")] {

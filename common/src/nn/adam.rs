@@ -1,4 +1,4 @@
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::num::Real;
 use crate::{Error, Result};
@@ -32,6 +32,32 @@ impl AdamConfig {
         check(self.eps > 0.0, "adam.eps", "must be > 0")?;
         check(self.max_grad_norm.is_none_or(|m| m > 0.0), "adam.max_grad_norm", "must be > 0")
     }
+
+    /// Reads an `[adam]` table over `base`: each key the table names replaces
+    /// base's value, and the others keep it. The trainer and the intrinsic
+    /// modules have their own defaults (`base`), so `[adam] beta1 = 0.9`
+    /// must not also reset the learning rate and the clipping to this type's.
+    pub fn deserialize_over<'de, D: Deserializer<'de>>(d: D, base: AdamConfig) -> Result<AdamConfig, D::Error> {
+        let p = AdamPatch::deserialize(d)?;
+        Ok(AdamConfig {
+            lr: p.lr.unwrap_or(base.lr),
+            beta1: p.beta1.unwrap_or(base.beta1),
+            beta2: p.beta2.unwrap_or(base.beta2),
+            eps: p.eps.unwrap_or(base.eps),
+            max_grad_norm: p.max_grad_norm.or(base.max_grad_norm),
+        })
+    }
+}
+
+/// The keys of an `[adam]` table, each optional.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AdamPatch {
+    lr: Option<f64>,
+    beta1: Option<f64>,
+    beta2: Option<f64>,
+    eps: Option<f64>,
+    max_grad_norm: Option<f64>,
 }
 
 /// What one step did.
