@@ -140,7 +140,7 @@ mod tests {
         let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..3)).collect();
         let adv: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let tgt: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let lc = LossConfig { vf_coef: 0.5, ent_coef: 0.1 };
+        let lc = LossConfig { vf_coef: 0.5, ent_coef: 0.1, ..LossConfig::default() };
         let loss = |ac: &ActorCritic<f64>| {
             let mut cache = AcCache::default();
             let (l, v) = ac.forward(&obs, n, &mut cache);

@@ -34,6 +34,9 @@ pub struct UpdateRecord {
     /// The policy's learning rate in this update (it falls with `anneal_lr`).
     #[serde(default)]
     pub lr: f64,
+    /// The weight of the entropy floor's term after this update (`loss.ent_floor`).
+    #[serde(default)]
+    pub ent_floor_weight: f64,
     /// Mean return of the last (up to) 20 finished episodes.
     pub mean_return_20: Option<f64>,
     /// Fraction of those episodes that met the environment's goal.

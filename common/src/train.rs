@@ -19,7 +19,9 @@ use crate::envs::EnvConfig;
 use crate::intrinsic::{self, IntrinsicConfig, IntrinsicModule, RewardNormaliser};
 use crate::metrics::UpdateRecord;
 use crate::nn::{Adam, AdamConfig, AdamStats};
-use crate::rl::{LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, vtrace};
+use crate::rl::{
+    EntropyFloor, LossConfig, LossStats, Rollout, VtraceConfig, actor_critic_loss, uniform_cross_entropy, vtrace,
+};
 use crate::{Error, Result};
 
 /// Everything that defines a training run; one TOML file, CLI overrides.
@@ -305,6 +307,8 @@ pub struct UpdateStats {
     pub extrinsic_mean: f64,
     /// The intrinsic module's own losses.
     pub intrinsic_losses: Vec<(&'static str, f64)>,
+    /// The weight of the entropy floor's term after the update (`loss.ent_floor`).
+    pub ent_floor_weight: f64,
 }
 
 /// The policy, its optimiser, the intrinsic module and the update rule.
@@ -326,6 +330,8 @@ pub struct Learner {
     pub mix: IntrinsicConfig,
     /// Updates whose loss or gradient was not finite and so changed nothing.
     pub skipped_updates: u64,
+    /// The weight of the entropy floor's term (`loss.ent_floor`).
+    pub ent_floor: EntropyFloor,
     cache: AcCache<f32>,
     aux: AcCache<f32>,
 }
@@ -357,6 +363,7 @@ impl Learner {
             normaliser: RewardNormaliser::new(cfg.intrinsic.gamma),
             mix: cfg.intrinsic.clone(),
             skipped_updates: 0,
+            ent_floor: EntropyFloor::default(),
             cache: AcCache::default(),
             aux: AcCache::default(),
         })
@@ -388,6 +395,7 @@ impl Learner {
             states: BTreeMap::from([
                 ("intrinsic".to_string(), self.module.save_state()),
                 ("normaliser".to_string(), crate::env::snapshot(&self.normaliser)),
+                ("entropy_floor".to_string(), crate::env::snapshot(&self.ent_floor)),
             ]),
         })
     }
@@ -436,8 +444,12 @@ impl Learner {
 
         // Loss, backprop, Adam.
         let (mut dlogits, mut dvalues) = (vec![0.0; n * a], vec![0.0; n]);
-        let loss =
+        let mut loss =
             actor_critic_loss(&logits, &values, &r.actions, &vt.pg_adv, &vt.vs, &self.loss, &mut dlogits, &mut dvalues);
+        if self.ent_floor.weight > 0.0 {
+            loss.total += uniform_cross_entropy(&logits, a, self.ent_floor.weight as f32, &mut dlogits);
+        }
+        self.ent_floor.observe(&self.loss, loss.entropy);
         self.agent.params.zero_grad();
         self.agent.backward(&mut self.cache, &dlogits, &dvalues);
         let p = &mut self.agent.params;
@@ -501,6 +513,7 @@ impl Learner {
             intrinsic_mean,
             extrinsic_mean,
             intrinsic_losses,
+            ent_floor_weight: self.ent_floor.weight,
         }
     }
 }
@@ -582,6 +595,7 @@ pub fn train_learner(
             entropy: stats.loss.entropy,
             grad_norm: stats.grad_norm,
             lr: learner.adam.config.lr,
+            ent_floor_weight: stats.ent_floor_weight,
             skipped_updates: learner.skipped_updates,
             mean_return_20: mean,
             success_rate_20: recent.success_rate(),
@@ -607,6 +621,46 @@ pub fn train_learner(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A policy made deterministic (entropy ≈ 0) has no gradient back: the
+    /// entropy bonus leaves it there, and the floor's term pulls it out. Once
+    /// the entropy is above the floor, the term's weight falls back to 0.
+    #[test]
+    fn an_entropy_floor_pulls_a_deterministic_policy_back() {
+        let run = |floor: f64| {
+            // The threat field's sparse reward keeps the advantages small, as
+            // in the runs where policies collapsed.
+            let cfg = TrainConfig {
+                env: EnvConfig::parse("threat:12").unwrap(),
+                loss: LossConfig { ent_floor: floor, ..LossConfig::default() },
+                ..TrainConfig::default()
+            };
+            let mut l = Learner::new(&cfg).unwrap();
+            let p = &mut l.agent.params;
+            let w = p.layout().get("actor.2.weight").unwrap().range();
+            let b = p.layout().get("actor.2.bias").unwrap().range();
+            p.values[w].fill(0.0);
+            p.values[b].copy_from_slice(&[12.0, -12.0, -12.0, -12.0]);
+            let mut collector = Collector::new(&cfg.env, cfg.num_envs, 1, 1).unwrap();
+            let mut r = Rollout::default();
+            let (mut first, mut last, mut peak) = (None, 0.0, 0.0f64);
+            for _ in 0..300 {
+                collector.collect(&l.agent, cfg.rollout_len, &mut r);
+                let s = l.update(&r);
+                first.get_or_insert(s.loss.entropy);
+                (last, peak) = (s.loss.entropy, peak.max(s.ent_floor_weight));
+            }
+            (first.unwrap(), last, peak, l.ent_floor.weight)
+        };
+        let (h0, h_fixed, peak_fixed, _) = run(0.0);
+        assert!(h0 < 1e-3, "the start is deterministic: H = {h0}");
+        assert!(h_fixed < 1e-3, "the bonus alone left it deterministic, H = {h_fixed}");
+        assert_eq!(peak_fixed, 0.0);
+        let (_, h_floor, peak, end) = run(0.3);
+        assert!(h_floor > 0.3, "the floor brought the entropy back to {h_floor}");
+        assert!(peak > 0.0 && peak <= 1.0, "the weight rose, boundedly, to {peak}");
+        assert!(end < peak, "and fell once the entropy was above the floor ({end} < {peak})");
+    }
 
     /// A partial `[adam]` or `[intrinsic.adam]` table changes only the keys
     /// it names; the rest keep the trainer's and the modules' own defaults,

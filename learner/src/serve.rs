@@ -157,6 +157,9 @@ impl Core {
                         imsm_common::env::restore(bytes).context("the checkpoint's normaliser")?;
                     l.normaliser = RewardNormaliser { gamma: core.cfg.intrinsic.gamma, ..n };
                 }
+                None if name == "entropy_floor" => {
+                    l.ent_floor = imsm_common::env::restore(bytes).context("the checkpoint's entropy floor")?;
+                }
                 Some(("actor", id)) => {
                     core.actor_states.insert(id.to_string(), bytes.clone());
                 }
@@ -617,6 +620,7 @@ impl TrainLoop {
                 entropy: stats.loss.entropy,
                 grad_norm: stats.grad_norm,
                 lr: core.learner.adam.config.lr,
+                ent_floor_weight: stats.ent_floor_weight,
                 mean_return_20: recent.mean_return(),
                 success_rate_20: recent.success_rate(),
                 intrinsic_mean: stats.intrinsic_mean,

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use imsm_common::agent::{ActorCritic, PolicyConfig};
 use imsm_common::checkpoint::{self, Checkpoint};
 use imsm_common::envs::EnvConfig;
-use imsm_common::rl::Rollout;
+use imsm_common::rl::{EntropyFloor, Rollout};
 use imsm_common::train::Collector;
 use imsm_common::wire::{TrajectoryMsg, encode};
 use imsm_tests::*;
@@ -104,10 +104,11 @@ fn a_synchronous_run_resumed_at_20_ends_bit_identical_to_an_uninterrupted_one() 
     let _g = serial();
     for (method, config) in [
         ("none", "seed = 3\n"),
-        // With the learning rate annealed, whose schedule must resume too.
+        // With the learning rate annealed, whose schedule must resume too, and
+        // an entropy floor above ln 4, so that its weight moves at every step.
         (
             "imsm",
-            "seed = 3\ntotal_steps = 50000\nanneal_lr = true\n\
+            "seed = 3\ntotal_steps = 50000\nanneal_lr = true\n[loss]\nent_floor = 2.0\n\
              [env]\nname = \"threat\"\nsize = 12\nthreats = 2\n[intrinsic]\nmethod = \"imsm\"\n",
         ),
     ] {
@@ -127,6 +128,8 @@ fn a_synchronous_run_resumed_at_20_ends_bit_identical_to_an_uninterrupted_one() 
         );
         assert_eq!(straight.states, resumed.states, "{method}: learner-side state differs");
         if method == "imsm" {
+            let floor: EntropyFloor = imsm_common::env::restore(&resumed.states["entropy_floor"]).unwrap();
+            assert!(floor.weight > 0.0, "the floor's weight never moved: {floor:?}");
             // The last update (version 40) ran after 39 batches of 2 × 8 × 32 steps.
             let want = 1e-3 * (1.0 - 39.0 * 512.0 / 50000.0);
             for ck in [&straight, &resumed] {

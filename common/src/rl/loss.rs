@@ -12,11 +12,21 @@ use crate::{Error, Result};
 pub struct LossConfig {
     pub vf_coef: f64,
     pub ent_coef: f64,
+    /// A floor on the policy's mean entropy, in nats (0: none). Below it a
+    /// second term, `w · CE(uniform, π)`, pulls the policy back towards
+    /// uniform; its weight w grows while a batch's entropy is below the
+    /// floor and falls to 0 above it. The entropy bonus cannot do this: once
+    /// π is deterministic its gradient `p ⊙ (log p + H)` vanishes, whereas
+    /// the cross-entropy's, `π − uniform`, stays of order 1.
+    pub ent_floor: f64,
+    /// How fast w moves, per policy step: by
+    /// `ent_floor_rate · (ent_floor − H) / ent_floor`, within [0, 1].
+    pub ent_floor_rate: f64,
 }
 
 impl Default for LossConfig {
     fn default() -> Self {
-        Self { vf_coef: 0.5, ent_coef: 0.001 }
+        Self { vf_coef: 0.5, ent_coef: 0.001, ent_floor: 0.0, ent_floor_rate: 0.05 }
     }
 }
 
@@ -28,8 +38,47 @@ impl LossConfig {
         if self.ent_coef.is_nan() || self.ent_coef < 0.0 {
             return Err(Error::config("loss.ent_coef", "must be >= 0"));
         }
+        if !(self.ent_floor.is_finite() && self.ent_floor >= 0.0) {
+            return Err(Error::config("loss.ent_floor", "must be finite and >= 0"));
+        }
+        if !(self.ent_floor_rate.is_finite() && self.ent_floor_rate > 0.0) {
+            return Err(Error::config("loss.ent_floor_rate", "must be finite and > 0"));
+        }
         Ok(())
     }
+}
+
+/// The weight of the floor term of [`LossConfig::ent_floor`], in [0, 1].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EntropyFloor {
+    pub weight: f64,
+}
+
+impl EntropyFloor {
+    /// Moves the weight after a policy step whose batch had mean entropy `h`.
+    pub fn observe(&mut self, cfg: &LossConfig, h: f64) {
+        if cfg.ent_floor > 0.0 && h.is_finite() {
+            let step = cfg.ent_floor_rate * (cfg.ent_floor - h) / cfg.ent_floor;
+            self.weight = (self.weight + step).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// Adds `weight · mean_rows CE(uniform, softmax(row))` to a loss: its value
+/// is returned, and its gradient `weight · (p − 1/A) / N` added to `dlogits`.
+pub fn uniform_cross_entropy<T: Real>(logits: &[T], n_actions: usize, weight: T, dlogits: &mut [T]) -> f64 {
+    let n = logits.len() / n_actions;
+    let (s, u) = (weight / T::c(n as f64), T::c(1.0 / n_actions as f64));
+    let mut ce = 0.0;
+    let mut c = Categorical::from_logits(&logits[..n_actions]);
+    for (row, drow) in logits.chunks_exact(n_actions).zip(dlogits.chunks_exact_mut(n_actions)) {
+        c.set_logits(row);
+        ce -= c.log_probs().iter().map(|l| l.f64()).sum::<f64>() / n_actions as f64;
+        for (a, d) in drow.iter_mut().enumerate() {
+            *d += s * (c.prob(a) - u);
+        }
+    }
+    weight.f64() * ce / n as f64
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -95,6 +144,38 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// The floor term's gradient against finite differences, and its value:
+    /// 0 at uniform, ln A − H-like growth as the policy sharpens.
+    #[test]
+    fn uniform_cross_entropy_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let (n, a, w) = (5, 4, 0.7);
+        let logits: Vec<f64> = (0..n * a).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let value = |l: &[f64]| uniform_cross_entropy(l, a, w, &mut vec![0.0; n * a]);
+        let mut d = vec![0.0; n * a];
+        uniform_cross_entropy(&logits, a, w, &mut d);
+        for i in 0..n * a {
+            let mut p = logits.clone();
+            p[i] += 1e-6;
+            let up = value(&p);
+            p[i] -= 2e-6;
+            let fd = (up - value(&p)) / 2e-6;
+            assert!((fd - d[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", d[i]);
+        }
+        // Uniform rows: CE = ln A, the least it can be; gradient 0.
+        let mut d = vec![0.0f64; a];
+        let v = uniform_cross_entropy(&[0.5; 4], a, 1.0, &mut d);
+        assert!((v - (a as f64).ln()).abs() < 1e-12 && d.iter().all(|g| g.abs() < 1e-15));
+        // A saturated row keeps a gradient of order 1, unlike the entropy's.
+        let mut d = vec![0.0f64; a];
+        uniform_cross_entropy(&[40.0, 0.0, 0.0, 0.0], a, 1.0, &mut d);
+        assert!((d[0] - 0.75).abs() < 1e-9 && (d[1] + 0.25).abs() < 1e-9, "{d:?}");
+        let c = Categorical::from_logits(&[40.0f64, 0.0, 0.0, 0.0]);
+        let mut dh = vec![0.0f64; a];
+        c.grad_entropy(1.0, &mut dh);
+        assert!(dh.iter().all(|g| g.abs() < 1e-15), "the entropy's gradient has vanished: {dh:?}");
+    }
+
     #[test]
     fn gradients_match_finite_differences() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
@@ -105,7 +186,7 @@ mod tests {
         let adv: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let tgt: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         // A large entropy weight so its gradient is visible in the check.
-        let cfg = LossConfig { vf_coef: 0.5, ent_coef: 0.3 };
+        let cfg = LossConfig { vf_coef: 0.5, ent_coef: 0.3, ..LossConfig::default() };
         let loss = |l: &[f64], v: &[f64]| {
             let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
             actor_critic_loss(l, v, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv).total

@@ -7,7 +7,7 @@ mod returns;
 mod rollout;
 mod vtrace;
 
-pub use loss::{LossConfig, LossStats, actor_critic_loss, value_loss};
+pub use loss::{EntropyFloor, LossConfig, LossStats, actor_critic_loss, uniform_cross_entropy, value_loss};
 pub use returns::{discounted_returns, gae};
 pub use rollout::Rollout;
 pub use vtrace::{VtraceConfig, VtraceOut, vtrace};
