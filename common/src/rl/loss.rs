@@ -144,8 +144,9 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// The floor term's gradient against finite differences, and its value:
-    /// 0 at uniform, ln A − H-like growth as the policy sharpens.
+    /// The floor term's gradient against finite differences; its value is
+    /// ln A, its least, at uniform, and its gradient stays of order 1 where
+    /// the entropy's has vanished.
     #[test]
     fn uniform_cross_entropy_matches_finite_differences() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
