@@ -42,6 +42,10 @@ def binned(eps, edges, key):
 
 
 data = {m: {s: episodes(f"{run_dir}/{m}-{s}.jsonl") for s in seeds} for m in methods}
+empty = [f"{m}-{s}" for m in methods for s in seeds if not data[m][s]]
+if empty:
+    sys.exit(f"plot-curves: no finished episode in {run_dir}/{empty[0]}.jsonl"
+             f" (and {len(empty) - 1} more): STEPS / num_envs must exceed the episode length T")
 max_steps = max(e["env_steps"] for m in data.values() for eps in m.values() for e in eps)
 edges = np.linspace(0, max_steps, BINS + 1)
 mid = (edges[:-1] + edges[1:]) / 2
