@@ -23,7 +23,7 @@ use imsm_common::cli::ProgressBar;
 use imsm_common::envs::EnvConfig;
 use imsm_common::intrinsic::RewardNormaliser;
 use imsm_common::metrics::{JsonlWriter, Record, UpdateRecord, trace_update};
-use imsm_common::rl::Rollout;
+use imsm_common::rl::{EntropyFloor, Rollout};
 use imsm_common::train::{Learner, RecentEpisodes, TrainConfig, env_dims};
 use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs};
 use imsm_common::wire::{Message, RunConfigMsg, TrajectoryMsg, WeightsMsg, encode, peek_trajectory};
@@ -158,7 +158,8 @@ impl Core {
                     l.normaliser = RewardNormaliser { gamma: core.cfg.intrinsic.gamma, ..n };
                 }
                 None if name == "entropy_floor" => {
-                    l.ent_floor = imsm_common::env::restore(bytes).context("the checkpoint's entropy floor")?;
+                    let f: EntropyFloor = imsm_common::env::restore(bytes).context("the checkpoint's entropy floor")?;
+                    l.ent_floor = f.checked().context("the checkpoint's entropy floor")?;
                 }
                 Some(("actor", id)) => {
                     core.actor_states.insert(id.to_string(), bytes.clone());

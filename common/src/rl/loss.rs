@@ -55,6 +55,16 @@ pub struct EntropyFloor {
 }
 
 impl EntropyFloor {
+    /// The floor as restored from a checkpoint, refused unless its weight is
+    /// in [0, 1]: a damaged one must not scale the loss by NaN or 1e30.
+    pub fn checked(self) -> Result<Self> {
+        if (0.0..=1.0).contains(&self.weight) {
+            Ok(self)
+        } else {
+            Err(Error::Layout(format!("entropy_floor: weight must be in [0, 1], not {}", self.weight)))
+        }
+    }
+
     /// Moves the weight after a policy step whose batch had mean entropy `h`.
     pub fn observe(&mut self, cfg: &LossConfig, h: f64) {
         if cfg.ent_floor > 0.0 && h.is_finite() {
@@ -143,6 +153,15 @@ pub fn actor_critic_loss<T: Real>(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn a_restored_floor_weight_outside_0_1_is_refused() {
+        assert!(EntropyFloor { weight: 0.4 }.checked().is_ok());
+        for w in [f64::NAN, -0.1, 1.5, f64::INFINITY] {
+            let e = EntropyFloor { weight: w }.checked().unwrap_err().to_string();
+            assert!(e.contains("entropy_floor: weight"), "{e}");
+        }
+    }
 
     /// The floor term's gradient against finite differences; its value is
     /// ln A, its least, at uniform, and its gradient stays of order 1 where
