@@ -17,7 +17,9 @@ pub struct LossConfig {
     /// uniform; its weight w grows while a batch's entropy is below the
     /// floor and falls to 0 above it. The entropy bonus cannot do this: once
     /// π is deterministic its gradient `p ⊙ (log p + H)` vanishes, whereas
-    /// the cross-entropy's, `π − uniform`, stays of order 1.
+    /// the cross-entropy's, `π − uniform`, stays of order 1. Under Adam even a
+    /// small w then takes full-size steps, so one update puts π near uniform
+    /// rather than at the floor (measured in the README; why it is off).
     pub ent_floor: f64,
     /// How fast w moves, per policy step: by
     /// `ent_floor_rate · (ent_floor − H) / ent_floor`, within [0, 1].
