@@ -2,7 +2,9 @@
 per line, each the median of repeated runs:
 - opendss_<feeder>_cold / opendss_<feeder>_resolve (ieee123, ieee8500):
   compile+solve, then Solve again
-  with controls settled (dss-python);
+  with controls settled and nothing changed (dss-python);
+- opendss_<feeder>_load_change: controls off, LoadMult moved between 0.90
+  and 1.08 before each Solve, the Solve alone timed;
 - observability: not an OpenDSS feature; absent;
 - pypower_<case>: runpf (PYPOWER), pandapower_<case>: runpp (pandapower,
   with numba if installed), on MATPOWER cases read by matpowercaseframes.
@@ -42,6 +44,17 @@ def opendss(name, master, settings=()):
     print(f"opendss_{name}_cold={median_ms(reps, cold):.4f}")
     cold()
     print(f"opendss_{name}_resolve={median_ms(10 * reps, lambda: DSS.ActiveCircuit.Solution.Solve()):.4f}")
+    sol = DSS.ActiveCircuit.Solution
+    DSS.Text.Command = "set controlmode=off"
+    t = []
+    for k in range(10 * reps + 1):
+        sol.LoadMult = 0.90 if k % 2 == 0 else 1.08
+        t0 = time.perf_counter()
+        sol.Solve()
+        t.append((time.perf_counter() - t0) * 1e3)
+        if not sol.Converged:
+            raise SystemExit(f"OpenDSS did not converge on {name} at LoadMult {sol.LoadMult}")
+    print(f"opendss_{name}_load_change={statistics.median(t[1:]):.4f}")
 
 
 def matpower(path, name):

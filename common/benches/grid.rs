@@ -3,8 +3,12 @@
 //! - `nr_<case>`: admittance matrix plus Newton–Raphson from a flat start;
 //! - `<feeder>_cold` (IEEE 123 and 8500): parse the feeder and solve it
 //!   with regulator and capacitor control;
-//! - `<feeder>_resolve`: solve again with controls settled, from the last
-//!   solution (what OpenDSS's `Solve` does the second time);
+//! - `<feeder>_resolve`: solve again with controls settled and nothing
+//!   changed, from the last solution (what OpenDSS's `Solve` does the
+//!   second time): "nothing changed", which measures almost nothing;
+//! - `<feeder>_load_change`: controls off, the load multiplier moved
+//!   between 0.90 and 1.08 before each solve, the solve alone timed, from
+//!   the last solution (OpenDSS: `LoadMult`, then `Solve`);
 //! - `<feeder>_observe`: the exact numerical observability check with the
 //!   minimum placement (with zero injection on IEEE 123, without on 8500,
 //!   where the zero-injection program is too slow; see the README);
@@ -40,6 +44,25 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     t[reps / 2]
 }
 
+/// Median time of a solve after the load multiplier moved (0.90 ↔ 1.08),
+/// controls off, the change itself not timed.
+fn load_change_ms(f: &mut Feeder, reps: usize) -> f64 {
+    f.controls_off = true;
+    let mut t: Vec<f64> = (0..=reps)
+        .map(|k| {
+            f.set_load_multiplier(if k % 2 == 0 { 0.90 } else { 1.08 }).expect("multiplier");
+            let t0 = Instant::now();
+            black_box(f.solve().expect("solves"));
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .skip(1)
+        .collect();
+    f.controls_off = false;
+    f.set_load_multiplier(1.0).expect("multiplier");
+    t.sort_by(f64::total_cmp);
+    t[reps / 2]
+}
+
 fn main() {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
     for (case, reps) in [("case300", 50), ("case2869pegase", 11)] {
@@ -63,6 +86,7 @@ fn main() {
         let mut f = Feeder::load(&master).expect("feeder");
         f.solve().expect("solves");
         println!("{name}_resolve={:.4}", median_ms(10 * reps, || drop(black_box(f.solve().expect("solves")))));
+        println!("{name}_load_change={:.4}", load_change_ms(&mut f, 10 * reps));
         let net = Network::from_feeder(&f);
         let pmus = place::minimum(&net, zero_injection).expect("placement").pmus;
         let check = median_ms(reps, || drop(black_box(observe::numerical(&net, &pmus, zero_injection))));

@@ -28,6 +28,11 @@ pub enum GridCommand {
         /// Scale every load (OpenDSS's `Set LoadMult`); feeders only.
         #[arg(long, value_name = "M")]
         load_mult: Option<f64>,
+        /// Give loads their own multipliers, on P and Q: a CSV file of
+        /// `load,factor` rows (`load.name`, as OpenDSS names it; a header
+        /// line is allowed); loads not listed keep 1. Feeders only.
+        #[arg(long, value_name = "FILE.csv")]
+        load_factors: Option<PathBuf>,
         /// Print every control action (tap and capacitor changes) in order,
         /// as OpenDSS's event log; feeders only.
         #[arg(long)]
@@ -110,6 +115,26 @@ fn load(a: &CaseArg) -> Result<(Case, Network)> {
     Ok((case, net))
 }
 
+/// `load,factor` rows, by [`Feeder::load_groups`] name; unlisted loads keep 1.
+fn read_load_factors(path: &std::path::Path, f: &Feeder) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let index: std::collections::BTreeMap<&str, usize> =
+        f.load_groups.iter().enumerate().map(|(k, (name, _))| (name.as_str(), k)).collect();
+    let mut factors = vec![1.0; f.load_groups.len()];
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || (i == 0 && line.to_ascii_lowercase().starts_with("load,")) {
+            continue;
+        }
+        let at = format!("{}:{}", path.display(), i + 1);
+        let Some((name, value)) = line.split_once(',') else { bail!("{at}: expected `load,factor`, got `{line}`") };
+        let name = name.trim().to_ascii_lowercase();
+        let Some(&k) = index.get(name.as_str()) else { bail!("{at}: no load `{name}` in this feeder") };
+        factors[k] = value.trim().parse().with_context(|| format!("{at}: factor `{}`", value.trim()))?;
+    }
+    Ok(factors)
+}
+
 pub fn run(cmd: GridCommand) -> Result<()> {
     match cmd {
         GridCommand::Info(a) if is_dss(&a) => {
@@ -140,11 +165,15 @@ pub fn run(cmd: GridCommand) -> Result<()> {
             println!("topology: {shape}{}", if connected { "" } else { " (not connected)" });
             println!("zero-injection buses: {}", zi.join(" "));
         }
-        GridCommand::Pf { case, voltages, load_mult, events, currents } if is_dss(&case) => {
+        GridCommand::Pf { case, voltages, load_mult, load_factors, events, currents } if is_dss(&case) => {
             let start = std::time::Instant::now();
             let mut f = feeder(&case)?;
             if let Some(m) = load_mult {
                 f.set_load_multiplier(m).context("--load-mult")?;
+            }
+            if let Some(path) = load_factors {
+                let factors = read_load_factors(&path, &f)?;
+                f.set_load_factors(&factors).with_context(|| path.display().to_string())?;
             }
             let parsed = start.elapsed();
             let solved = std::time::Instant::now();
@@ -195,9 +224,9 @@ pub fn run(cmd: GridCommand) -> Result<()> {
                 std::fs::write(&path, out).with_context(|| format!("writing {}", path.display()))?;
             }
         }
-        GridCommand::Pf { case, voltages, load_mult, currents, .. } => {
-            if currents.is_some() {
-                bail!("--currents applies to OpenDSS feeders");
+        GridCommand::Pf { case, voltages, load_mult, load_factors, currents, .. } => {
+            if currents.is_some() || load_factors.is_some() {
+                bail!("--currents and --load-factors apply to OpenDSS feeders");
             }
             if load_mult.is_some() {
                 bail!("--load-mult applies to OpenDSS feeders; scale a MATPOWER case's Pd/Qd instead");

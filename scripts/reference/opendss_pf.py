@@ -8,6 +8,11 @@ Usage:
   opendss_pf.py MASTER.dss OURS.csv --currents OURS_I.csv [--itol 1e-5]
                 (also every line's conductor currents, from `grid pf --currents`)
   opendss_pf.py MASTER.dss --dump OUT.csv       (write OpenDSS's voltages)
+  opendss_pf.py MASTER.dss OURS.csv --factors F.csv
+                (first multiply each listed load's kW and kvar by its factor,
+                 load by load: the file `grid pf --load-factors` read)
+  opendss_pf.py MASTER.dss --make-factors F.csv --sigma 0.2 --seed 1
+                (write a lognormal factor for every load, for both tools)
 Exits non-zero, naming the worst node, when a relative magnitude difference
 exceeds --tol, or when --taps differ from OpenDSS's final tap positions.
 """
@@ -21,13 +26,45 @@ import time
 from dss import DSS
 
 
-def solve(master, settings):
+def read_factors(path):
+    out = {}
+    with open(path) as f:
+        for i, line in enumerate(f):
+            line = line.strip()
+            if not line or (i == 0 and line.lower().startswith("load,")):
+                continue
+            name, value = line.split(",")
+            out[name.strip().lower()] = float(value)
+    return out
+
+
+def apply_factors(factors):
+    """kW and kvar of each listed load times its factor, set on the load
+    itself (the kvar setter keeps the product exact, whatever the pf)."""
+    loads = DSS.ActiveCircuit.Loads
+    i = loads.First
+    seen = 0
+    while i > 0:
+        f = factors.get(f"load.{loads.Name.lower()}")
+        if f is not None:
+            kw, kvar = loads.kW, loads.kvar
+            loads.kW = kw * f
+            loads.kvar = kvar * f
+            seen += 1
+        i = loads.Next
+    if seen != len(factors):
+        sys.exit(f"{len(factors) - seen} factors name no load of this feeder")
+
+
+def solve(master, settings, factors=None):
     text = DSS.Text
     text.Command = "clear"
     start = time.perf_counter()
     text.Command = f'compile "{master}"'
     for s in settings:
         text.Command = f"set {s}"
+    if factors:
+        apply_factors(factors)
     text.Command = "solve"
     cold = time.perf_counter() - start
     sol = DSS.ActiveCircuit.Solution
@@ -57,8 +94,25 @@ def main():
     p.add_argument("--taps")
     p.add_argument("--currents")
     p.add_argument("--itol", type=float, default=1e-5)
+    p.add_argument("--factors")
+    p.add_argument("--make-factors")
+    p.add_argument("--sigma", type=float, default=0.2)
+    p.add_argument("--seed", type=int, default=1)
     a = p.parse_args()
-    names, pu, angles, taps, cold, iters, ctrl = solve(a.master, a.set)
+    if a.make_factors:
+        import random
+
+        rng = random.Random(a.seed)
+        DSS.Text.Command = "clear"
+        DSS.Text.Command = f'compile "{a.master}"'
+        with open(a.make_factors, "w") as f:
+            f.write("load,factor\n")
+            for n in DSS.ActiveCircuit.Loads.AllNames:
+                # Lognormal with median 1, as the environment draws them.
+                f.write(f"load.{n.lower()},{math.exp(a.sigma * rng.gauss(0, 1)):.12f}\n")
+        return
+    factors = read_factors(a.factors) if a.factors else None
+    names, pu, angles, taps, cold, iters, ctrl = solve(a.master, a.set, factors)
     print(f"{a.master}: OpenDSS {len(set(n.split('.')[0] for n in names))} buses, {len(names)} nodes, "
           f"{iters} iterations, {ctrl} control iterations, compile+solve {cold*1e3:.1f} ms, taps {taps}")
     if a.dump:

@@ -10,13 +10,19 @@
 //!   missing target is an error at the line that names it);
 //! - `Set k=v` (also `Set VoltageBases=[…]`), `Clear`;
 //! - `Open class.name [terminal]` and `Close …`, as the property `open=yes`/`no`;
+//! - `BatchEdit class.pattern k=v …`, an edit of every object of the class
+//!   defined so far whose name the pattern matches (OpenDSS's regular
+//!   expressions, searched anywhere in the name: literals, `.`, `*`, `+`,
+//!   `?`, `^` and `$`; other syntax is an error at its line);
 //! - values in `[…]`, `(…)`, `{…}`, `"…"` or `'…'`; a group holding reverse
 //!   Polish arithmetic, as OpenDSS allows, is evaluated;
 //! - positional values (`R1=1 1 1 1` sets r1, x1, r0 and x0) and abbreviated
 //!   property names, in OpenDSS's property order for each class.
 //!
 //! Commands that do not change the network (`Solve`, `CalcVoltageBases`,
-//! `BusCoords`, `Show`, `Plot`, …) are accepted and noted once each.
+//! `BusCoords`, `Show`, `Plot`, …) are accepted and noted once each. Those
+//! that would change it and are not read (`AllocateLoads`, `Disable`,
+//! `Reduce`, …) are an error at their line, never silently skipped.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -212,6 +218,23 @@ impl Script {
                     let value = if verb == "open" { "yes" } else { "no" };
                     self.objects[k].props.push(Prop { key: "open".into(), value: value.into(), at: at.clone() });
                 }
+                "batchedit" => {
+                    let Some((target, rest)) = rest.split_first().filter(|(t, _)| t.key.is_none()) else {
+                        return Err(parse_err(&at, "`BatchEdit` needs class.pattern".into()));
+                    };
+                    let (class, pattern) = split_target(&target.text, &at)?;
+                    let matcher = Pattern::new(&pattern, &at)?;
+                    for obj in self.objects.iter_mut().filter(|o| o.class == class && matcher.is_match(&o.name)) {
+                        push_props(obj, rest, &at);
+                    }
+                }
+                "allocateloads" | "disable" | "enable" | "reduce" | "rotate" | "makebuslist" | "remove"
+                | "setkvbase" | "setloadandgenkv" | "interpolate" | "relcalc" | "capacity" => {
+                    return Err(parse_err(
+                        &at,
+                        format!("`{}` changes the network and is not supported; edit the objects instead", head.text),
+                    ));
+                }
                 "clear" | "clearall" => {
                     *self = Script::default();
                     state.last = None;
@@ -259,6 +282,67 @@ fn parse_err(at: &Span, reason: String) -> Error {
 }
 
 /// `class.name`, lower case; `circuit.x` stands for the circuit's source.
+/// An OpenDSS `BatchEdit` name pattern: a regular expression searched
+/// anywhere in the name, in the subset that feeder files use.
+#[derive(Debug)]
+struct Pattern {
+    /// (item, repetition: `1`, `?`, `*` or `+`); `None` is `.`.
+    items: Vec<(Option<char>, char)>,
+    start: bool,
+    end: bool,
+}
+
+impl Pattern {
+    fn new(text: &str, at: &Span) -> Result<Self> {
+        let mut chars: Vec<char> = text.chars().collect();
+        let start = chars.first() == Some(&'^');
+        if start {
+            chars.remove(0);
+        }
+        let end = chars.last() == Some(&'$');
+        if end {
+            chars.pop();
+        }
+        let mut items: Vec<(Option<char>, char)> = Vec::new();
+        for c in chars {
+            match c {
+                '*' | '+' | '?' => match items.last_mut() {
+                    Some(last) if last.1 == '1' => last.1 = c,
+                    _ => return Err(parse_err(at, format!("BatchEdit pattern `{text}`: `{c}` repeats nothing"))),
+                },
+                '.' => items.push((None, '1')),
+                '[' | ']' | '(' | ')' | '|' | '\\' | '{' | '}' | '^' | '$' => {
+                    return Err(parse_err(
+                        at,
+                        format!("BatchEdit pattern `{text}`: `{c}` is not supported (literals, . * + ? ^ $ are)"),
+                    ));
+                }
+                c => items.push((Some(c), '1')),
+            }
+        }
+        Ok(Self { items, start, end })
+    }
+
+    fn is_match(&self, name: &str) -> bool {
+        let name: Vec<char> = name.chars().collect();
+        let starts = if self.start { 0..=0 } else { 0..=name.len() };
+        starts.into_iter().any(|s| self.match_at(0, &name[s..]))
+    }
+
+    fn match_at(&self, item: usize, rest: &[char]) -> bool {
+        let Some(&(want, rep)) = self.items.get(item) else { return !self.end || rest.is_empty() };
+        let fits = |c: &char| want.is_none_or(|w| w.eq_ignore_ascii_case(c));
+        let (min, max) = match rep {
+            '1' => (1, 1),
+            '?' => (0, 1),
+            '*' => (0, usize::MAX),
+            _ => (1, usize::MAX),
+        };
+        let run = rest.iter().take_while(|c| fits(c)).count().min(max);
+        (min..=run).rev().any(|k| self.match_at(item + 1, &rest[k..]))
+    }
+}
+
 fn split_target(target: &str, at: &Span) -> Result<(String, String)> {
     let t = target.to_ascii_lowercase();
     match t.split_once('.') {
@@ -1134,6 +1218,29 @@ mod tests {
         assert!(e.contains("no such object"), "{e}");
         let e = parse("New Line.a\nOpen Line.b 1\n").unwrap_err().to_string();
         assert!(e.starts_with("t.dss:2:") && e.contains("Line.b`: no such object"), "{e}");
+    }
+
+    /// `BatchEdit` edits the objects of its class defined so far whose
+    /// names the pattern matches anywhere; later ones and other classes are
+    /// untouched. Commands that would change the network unread are errors.
+    #[test]
+    fn batchedit_edits_matching_objects_and_network_commands_are_refused() {
+        let s = parse(
+            "New Load.a1 kw=1\nNew Load.b12 kw=1\nNew Line.a1\nBatchEdit Load..* vminpu=0.85\n\
+             BatchEdit Load.^b1.$ kw=7\nBatchEdit load.2 kv=0.2\nNew Load.c kw=1\n",
+        )
+        .unwrap();
+        let vmin = |n: &str| s.find("load", n).and_then(|o| o.get("vminpu")).map(|p| p.value.clone());
+        assert_eq!((vmin("a1"), vmin("b12"), vmin("c")), (Some("0.85".into()), Some("0.85".into()), None));
+        assert!(s.find("line", "a1").unwrap().get("vminpu").is_none());
+        let kw = |n: &str| s.find("load", n).unwrap().get("kw").unwrap().value.clone();
+        assert_eq!((kw("a1"), kw("b12")), ("1".to_string(), "7".to_string()));
+        assert_eq!(s.find("load", "b12").unwrap().get("kv").unwrap().at.line, 6);
+        assert!(s.find("load", "a1").unwrap().get("kv").is_none());
+        let e = parse("New Load.a\nBatchEdit Load.[ab] kw=1\n").unwrap_err().to_string();
+        assert!(e.starts_with("t.dss:2:") && e.contains("`[` is not supported"), "{e}");
+        let e = parse("New Load.a\nAllocateLoads\n").unwrap_err().to_string();
+        assert!(e.starts_with("t.dss:2:") && e.contains("AllocateLoads"), "{e}");
     }
 
     /// The 8500-node feeder's switches read `R1=1 1 1 1`: r1, then x1, r0

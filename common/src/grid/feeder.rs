@@ -40,6 +40,9 @@ const SQRT3: f64 = 1.732_050_807_568_877_2;
 /// nothing but its anti-float admittance (a delta secondary).
 const TOLERANCE: f64 = 1e-8;
 const MAX_ITERATIONS: usize = 100;
+/// Past iterates Anderson mixing combines; 5 is where more stopped paying
+/// on IEEE 123 and 8500.
+const ANDERSON_DEPTH: usize = 5;
 
 pub(super) fn czero() -> c64 {
     c64::new(0.0, 0.0)
@@ -66,11 +69,18 @@ pub struct Element {
     pub open: bool,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum LoadModel {
     ConstantPower,
     ConstantImpedance,
     ConstantCurrent,
+    /// OpenDSS's model 4 (and model 3, the motor, as `watts = 0, vars = 2`):
+    /// within [vmin, vmax], P = P₀·vᵂ and Q = Q₀·vⱽ at per-unit voltage v;
+    /// outside, the constant-power load's impedances.
+    Exponential {
+        watts: f64,
+        vars: f64,
+    },
 }
 
 /// One load branch: between two nodes (wye: node and neutral/ground; delta: two phases).
@@ -90,6 +100,9 @@ pub struct LoadBranch {
     /// Whether the load multiplier scales it: OpenDSS's `status=variable`
     /// (the default), not `fixed` or `exempt`.
     pub scaled: bool,
+    /// This load's own multiplier ([`Feeder::set_load_factors`]), on top of
+    /// the global one; 1 as read.
+    pub factor: f64,
 }
 
 impl LoadBranch {
@@ -108,7 +121,7 @@ impl LoadBranch {
         // The current at the lower limit, per unit of the rated current.
         let at_vmin = match self.model {
             LoadModel::ConstantImpedance => return y * v,
-            LoadModel::ConstantPower => 1.0 / self.vmin,
+            LoadModel::ConstantPower | LoadModel::Exponential { .. } => 1.0 / self.vmin,
             LoadModel::ConstantCurrent => 1.0,
         };
         if vm <= self.vlow {
@@ -119,9 +132,14 @@ impl LoadBranch {
             return y * (i / vm) * v;
         }
         match self.model {
-            LoadModel::ConstantPower if vm > self.vmax => y / (self.vmax * self.vmax) * v,
+            LoadModel::ConstantPower | LoadModel::Exponential { .. } if vm > self.vmax => {
+                y / (self.vmax * self.vmax) * v
+            }
             LoadModel::ConstantCurrent if vm > self.vmax => y / self.vmax * v,
             LoadModel::ConstantPower => (self.s / v).conj(),
+            LoadModel::Exponential { watts, vars } => {
+                (c64::new(self.s.re * vm.powf(watts), self.s.im * vm.powf(vars)) / v).conj()
+            }
             _ => (self.s / v).conj() * vm,
         }
     }
@@ -144,6 +162,9 @@ pub struct Feeder {
     pub nodes: Vec<(usize, u8)>,
     pub elements: Vec<Element>,
     pub loads: Vec<LoadBranch>,
+    /// Each load, generator or PV system as the file names it (`load.x`),
+    /// with the range of its branches in [`Feeder::loads`].
+    pub load_groups: Vec<(String, std::ops::Range<usize>)>,
     pub transformers: Vec<Transformer>,
     pub regulators: Vec<Regulator>,
     pub capacitors: Vec<Capacitor>,
@@ -324,13 +345,19 @@ struct PerLength {
     z: Vec<c64>,
     c: Vec<f64>,
     unit: Option<f64>,
+    /// r1 x1 r0 x0 c1 c0, when the data came from sequence components: a
+    /// line of another phase count then recomputes its matrices from them.
+    seq: Option<[f64; 6]>,
 }
 
 /// Reads impedance data from a linecode or a line's own properties, in order,
 /// as OpenDSS does (a later `r1` overrides an earlier matrix and vice versa).
 fn per_length(obj: &Object, phases: usize, base: Option<&PerLength>) -> Result<PerLength> {
-    let mut n = base.map_or(phases, |b| b.phases);
-    let (mut seq, mut r, mut x, mut c) = ([0.058, 0.1206, 0.1784, 0.4047, 3.4, 1.6], None, None, None);
+    // A sequence-data line code takes the line's phase count (OpenDSS
+    // recomputes its matrices); a matrix line code keeps its own.
+    let mut n = base.map_or(phases, |b| if b.seq.is_some() { phases } else { b.phases });
+    let seq0 = base.and_then(|b| b.seq).unwrap_or([0.058, 0.1206, 0.1784, 0.4047, 3.4, 1.6]);
+    let (mut seq, mut r, mut x, mut c) = (seq0, None, None, None);
     let mut seq_given = base.is_none();
     let mut unit = base.and_then(|b| b.unit);
     for p in &obj.props {
@@ -370,17 +397,26 @@ fn per_length(obj: &Object, phases: usize, base: Option<&PerLength>) -> Result<P
                 }
             }
         }
-        return Ok(PerLength { phases: n, z, c: cap, unit });
+        return Ok(PerLength { phases: n, z, c: cap, unit, seq: None });
     }
-    if let Some(b) = base.filter(|_| !seq_given) {
-        return Ok(PerLength { phases: b.phases, z: b.z.clone(), c: b.c.clone(), unit: b.unit });
+    // OpenDSS gives a one-phase line with sequence data its positive-sequence
+    // impedance Z1 and C1, not (2·Z1 + Z0)/3; a wider line from a one-phase
+    // sequence code grows that 1 × 1 matrix with Z1 on the new diagonal and
+    // no mutual terms (checked against dss-python 0.15.7).
+    let line = obj.class == "line";
+    let from_one_phase_code = !seq_given && base.is_some_and(|b| b.phases == 1 && b.seq.is_some());
+    if let Some(b) = base.filter(|b| !seq_given && (b.seq.is_none() || (b.phases == n && !(line && n == 1)))) {
+        return Ok(PerLength { phases: b.phases, z: b.z.clone(), c: b.c.clone(), unit: b.unit, seq: b.seq });
     }
     let (z1, z0) = (c64::new(seq[0], seq[1]), c64::new(seq[2], seq[3]));
-    let (zs, zm) = ((z1 * 2.0 + z0) / 3.0, (z0 - z1) / 3.0);
-    let (cs, cm) = ((2.0 * seq[4] + seq[5]) / 3.0, (seq[5] - seq[4]) / 3.0);
+    let (zs, zm, cs, cm) = if line && (n == 1 || from_one_phase_code) {
+        (z1, czero(), seq[4], 0.0)
+    } else {
+        ((z1 * 2.0 + z0) / 3.0, (z0 - z1) / 3.0, (2.0 * seq[4] + seq[5]) / 3.0, (seq[5] - seq[4]) / 3.0)
+    };
     let z = (0..n * n).map(|k| if k / n == k % n { zs } else { zm }).collect();
     let cap = (0..n * n).map(|k| if k / n == k % n { cs } else { cm }).collect();
-    Ok(PerLength { phases: n, z, c: cap, unit })
+    Ok(PerLength { phases: n, z, c: cap, unit, seq: Some(seq) })
 }
 
 /// The impedance a line takes from `geometry=` or `spacing=` + `wires=`,
@@ -425,7 +461,7 @@ fn line_geometry(
     }
     let model = o.get("earthmodel").map_or(Ok(geometry::EarthModel::Deri), geometry::EarthModel::parse)?;
     let (phases, z, c) = geometry::per_metre(&g, frequency, rho, model);
-    Ok(Some(PerLength { phases, z, c, unit: Some(1.0) }))
+    Ok(Some(PerLength { phases, z, c, unit: Some(1.0), seq: None }))
 }
 
 impl Feeder {
@@ -483,6 +519,7 @@ impl Feeder {
         let (mut elements, mut loads, mut transformers, mut regulators) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut capacitors, mut capcontrols) = (Vec::new(), Vec::new());
+        let mut load_groups = Vec::new();
         let mut source = None;
         let mut name = String::from("circuit");
         for o in &objects {
@@ -587,8 +624,11 @@ impl Feeder {
                     });
                     transformers.push(t);
                 }
-                "load" => loads.extend(build_load(o, &mut b)?),
-                "generator" | "pvsystem" => loads.extend(build_injection(o, &mut b)?),
+                "load" | "generator" | "pvsystem" => {
+                    let start = loads.len();
+                    loads.extend(if o.class == "load" { build_load(o, &mut b)? } else { build_injection(o, &mut b)? });
+                    load_groups.push((format!("{}.{}", o.class, o.name), start..loads.len()));
+                }
                 "capacitor" => {
                     let (element, cap) = build_capacitor(o, &mut b, elements.len())?;
                     elements.push(element);
@@ -635,6 +675,7 @@ impl Feeder {
             nodes: b.nodes,
             elements,
             loads,
+            load_groups,
             transformers,
             regulators,
             capacitors,
@@ -685,6 +726,58 @@ impl Feeder {
             return Err(Error::config("load multiplier", format!("must be finite and ≥ 0, got {m}")));
         }
         self.load_multiplier = m;
+        Ok(())
+    }
+
+    /// Gives every load its own multiplier, one per [`Feeder::load_groups`]
+    /// entry, on P and Q alike, on top of the global multiplier (which
+    /// still skips `fixed` loads). The same as setting each load's `kW` and
+    /// `kvar` to `factor` times the file's in OpenDSS. Y keeps the rated
+    /// admittances, so nothing is refactored.
+    pub fn set_load_factors(&mut self, factors: &[f64]) -> Result<()> {
+        if factors.len() != self.load_groups.len() {
+            return Err(Error::config(
+                "load factors",
+                format!("{} factors for {} loads", factors.len(), self.load_groups.len()),
+            ));
+        }
+        if let Some((k, f)) = factors.iter().enumerate().find(|(_, f)| !(f.is_finite() && **f >= 0.0)) {
+            return Err(Error::config(
+                "load factors",
+                format!("{}: must be finite and ≥ 0, got {f}", self.load_groups[k].0),
+            ));
+        }
+        for ((_, range), &f) in self.load_groups.iter().zip(factors) {
+            self.loads[range.clone()].iter_mut().for_each(|l| l.factor = f);
+        }
+        Ok(())
+    }
+
+    /// The multiplier on branch `l`'s rated current: its own factor, times
+    /// the global multiplier unless it is fixed.
+    fn scale(&self, l: &LoadBranch) -> f64 {
+        l.factor * if l.scaled { self.load_multiplier } else { 1.0 }
+    }
+
+    /// The solution the next solve starts from (the last one, as OpenDSS's
+    /// does), or `None` for a cold start from the unloaded network.
+    pub fn warm_start(&self) -> Option<&[c64]> {
+        self.last.as_deref()
+    }
+
+    /// Sets where the next solve starts: node voltages in volts (a stored
+    /// solution), or `None` for a cold start. The solution does not depend
+    /// on it, only the iterations do.
+    pub fn set_warm_start(&mut self, v: Option<Vec<c64>>) -> Result<()> {
+        if let Some(v) = &v
+            && (v.len() != self.nodes.len() || v.iter().any(|x| !(x.re.is_finite() && x.im.is_finite())))
+        {
+            return Err(Error::config(
+                "warm start",
+                format!("needs {} finite node voltages, got {}", self.nodes.len(), v.len()),
+            ));
+        }
+        self.last = v;
         Ok(())
     }
 
@@ -900,13 +993,23 @@ impl Feeder {
         if loads.is_empty() && start.is_none() {
             return Ok((v, 1));
         }
+        // The plain map x = Y⁻¹(I_src + Y_load·v − I(v)) contracts slowly
+        // on heavily loaded feeders (54 iterations on IEEE 8500), so it is
+        // accelerated by Anderson mixing over the last few iterates: the
+        // next iterate combines past map values so that the combined
+        // residual x − v is least in the weighted 2-norm. Every iteration
+        // still applies the map once, and convergence is judged on the map's
+        // own step, so the fixed point and the tolerance are the plain map's.
+        let weight: Vec<f64> = v.iter().map(|x| 1.0 / x.norm().max(1.0)).collect();
+        let mut anderson = Anderson::new(ANDERSON_DEPTH);
         let mut worst = f64::NAN;
+        let mut rhs = vec![czero(); n];
         for iteration in 1..=MAX_ITERATIONS {
-            let mut rhs = i_src.clone();
+            rhs.copy_from_slice(&i_src);
             for l in loads {
                 let vb = volt(&v, l.from) - volt(&v, l.to);
                 // Compensation: the load's admittance is in Y, so inject Y_rated·V − I(V).
-                let comp = l.y_rated() * vb - l.current(vb) * if l.scaled { self.load_multiplier } else { 1.0 };
+                let comp = l.y_rated() * vb - l.current(vb) * self.scale(l);
                 if let Some(a) = l.from {
                     rhs[a] += comp;
                 }
@@ -915,33 +1018,32 @@ impl Feeder {
                 }
             }
             let x = lu.solve(faer::col::ColRef::from_slice(&rhs));
-            worst = 0.0f64;
-            for k in 0..n {
-                let scale = v[k].norm().max(1.0);
-                worst = worst.max((x[k] - v[k]).norm() / scale);
-                v[k] = x[k];
-            }
+            let x: Vec<c64> = (0..n).map(|k| x[k]).collect();
+            worst = (0..n).map(|k| (x[k] - v[k]).norm() * weight[k]).fold(0.0, f64::max);
             if !worst.is_finite() {
                 break;
             }
             if worst < TOLERANCE {
-                return Ok((v, iteration));
+                return Ok((x, iteration));
             }
+            v = anderson.next(&v, x, &weight);
         }
         Err(Error::NoConvergence { method: "current injection", iterations: MAX_ITERATIONS, mismatch: worst })
     }
 
-    /// The sparse LU of Y (the network, the source and, `with_loads`, the
-    /// loads' rated admittances).
-    fn factor(&self, with_loads: bool) -> Result<Lu<usize, c64>> {
+    /// The node admittance matrix Y as triplets (repeats add up): the
+    /// network's closed elements, the source's Thévenin admittance, with
+    /// `with_loads` the loads' rated admittances, and 1e-12 S from every
+    /// node to ground, which keeps Y regular where a node would float.
+    pub fn admittance(&self, with_loads: bool) -> Vec<(usize, usize, c64)> {
         let n = self.nodes.len();
-        let mut triplets: Vec<Triplet<usize, usize, c64>> = Vec::new();
+        let mut triplets = Vec::new();
         let mut stamp = |nodes: &[Node], y: &[c64]| {
             let m = nodes.len();
             for (i, ni) in nodes.iter().enumerate() {
                 for (j, nj) in nodes.iter().enumerate() {
                     if let (Some(a), Some(c)) = (ni, nj) {
-                        triplets.push(Triplet::new(*a, *c, y[i * m + j]));
+                        triplets.push((*a, *c, y[i * m + j]));
                     }
                 }
             }
@@ -955,13 +1057,87 @@ impl Feeder {
             let y = l.y_rated();
             stamp(&[l.from, l.to], &[y, -y, -y, y]);
         }
-        // Every node needs a path to ground or it floats; a tiny admittance keeps Y regular.
-        for i in 0..n {
-            triplets.push(Triplet::new(i, i, c64::new(1e-12, 0.0)));
-        }
+        triplets.extend((0..n).map(|i| (i, i, c64::new(1e-12, 0.0))));
+        triplets
+    }
+
+    /// The sparse LU of [`Feeder::admittance`].
+    fn factor(&self, with_loads: bool) -> Result<Lu<usize, c64>> {
+        let n = self.nodes.len();
+        let triplets: Vec<Triplet<usize, usize, c64>> =
+            self.admittance(with_loads).into_iter().map(|(a, c, y)| Triplet::new(a, c, y)).collect();
         let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
             .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
         y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))
+    }
+}
+
+/// Anderson mixing (type II, Walker and Ni 2011) for a fixed point
+/// x = G(v): keeps the differences of the last `depth` residuals f = G(v) − v
+/// and map values, and returns G(v) − ΔG·γ with γ the weighted
+/// least-squares fit of f by ΔF. When a step makes the residual grow
+/// it forgets its history and takes the plain step.
+#[derive(Debug)]
+struct Anderson {
+    depth: usize,
+    /// Last residual and map value.
+    last: Option<(Vec<c64>, Vec<c64>)>,
+    last_norm: f64,
+    df: std::collections::VecDeque<Vec<c64>>,
+    dg: std::collections::VecDeque<Vec<c64>>,
+}
+
+impl Anderson {
+    fn new(depth: usize) -> Self {
+        Self { depth, last: None, last_norm: f64::INFINITY, df: Default::default(), dg: Default::default() }
+    }
+
+    fn next(&mut self, v: &[c64], g: Vec<c64>, w: &[f64]) -> Vec<c64> {
+        let f: Vec<c64> = g.iter().zip(v).map(|(g, v)| g - v).collect();
+        let norm: f64 = f.iter().zip(w).map(|(f, w)| f.norm_sqr() * w * w).sum();
+        if norm > self.last_norm {
+            self.df.clear();
+            self.dg.clear();
+        } else if let Some((f0, g0)) = &self.last {
+            self.df.push_back(f.iter().zip(f0).map(|(a, b)| a - b).collect());
+            self.dg.push_back(g.iter().zip(g0).map(|(a, b)| a - b).collect());
+            if self.df.len() > self.depth {
+                self.df.pop_front();
+                self.dg.pop_front();
+            }
+        }
+        self.last_norm = norm;
+        let m = self.df.len();
+        let mut out = g.clone();
+        if m > 0 {
+            // Normal equations (ΔFᴴW²ΔF)γ = ΔFᴴW²f, m ≤ depth, lightly regularised.
+            let dot = |a: &[c64], b: &[c64]| -> c64 {
+                a.iter().zip(b).zip(w).map(|((a, b), w)| a.conj() * b * (w * w)).sum()
+            };
+            let mut a = vec![czero(); m * m];
+            for i in 0..m {
+                for j in 0..m {
+                    a[i * m + j] = dot(&self.df[i], &self.df[j]);
+                }
+            }
+            let trace: f64 = (0..m).map(|i| a[i * m + i].re).sum();
+            (0..m).for_each(|i| a[i * m + i] += c64::new(1e-12 * trace + 1e-300, 0.0));
+            let rhs: Vec<c64> = (0..m).map(|i| dot(&self.df[i], &f)).collect();
+            match invert(m, &a) {
+                Some(inv) => {
+                    let gamma: Vec<c64> = (0..m).map(|i| (0..m).map(|j| inv[i * m + j] * rhs[j]).sum()).collect();
+                    for (i, gi) in gamma.iter().enumerate() {
+                        out.iter_mut().zip(&self.dg[i]).for_each(|(o, d)| *o -= gi * d);
+                    }
+                }
+                None => {
+                    self.df.clear();
+                    self.dg.clear();
+                }
+            }
+        }
+        self.last = Some((f, g));
+        out
     }
 }
 
@@ -997,18 +1173,12 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
     let phases = num(o, "phases", 3.0)? as usize;
     let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
     let kv = num(o, "kv", 12.47)?;
-    let kw = num(o, "kw", 10.0)?;
-    let kvar = match (o.get("kvar"), o.get("pf")) {
-        (Some(p), _) => dss::number(p)?,
-        (None, Some(p)) => {
-            let pf = dss::number(p)?;
-            kw * (1.0 / (pf * pf) - 1.0).max(0.0).sqrt() * pf.signum()
-        }
-        (None, None) => kw * (1.0 / (0.88f64 * 0.88) - 1.0).sqrt(),
-    };
+    let (kw, kvar) = load_power(o)?;
     let model = match num(o, "model", 1.0)? as i64 {
         1 => LoadModel::ConstantPower,
         2 => LoadModel::ConstantImpedance,
+        3 => LoadModel::Exponential { watts: 0.0, vars: 2.0 },
+        4 => LoadModel::Exponential { watts: num(o, "cvrwatts", 1.0)?, vars: num(o, "cvrvars", 2.0)? },
         5 => LoadModel::ConstantCurrent,
         m => {
             b.note(
@@ -1085,11 +1255,66 @@ impl Terminal {
                     vmax: self.vmax,
                     vlow: self.vlow,
                     scaled: self.scaled,
+                    factor: 1.0,
                 }
             })
             .collect();
         Ok(branches)
     }
+}
+
+/// A load's rated kW and kvar as OpenDSS derives them: the way given last
+/// wins. `kW` with `pf` (the default, 10 kW at 0.88), `kW` with `kvar`,
+/// `kVA` with `pf`, or allocated: `xfkVA × AllocationFactor` (0.5 unless
+/// set) as kVA, with `pf`. A `pf` given later keeps the way and changes the
+/// kvar, except after `kvar`.
+fn load_power(o: &Object) -> Result<(f64, f64)> {
+    #[derive(PartialEq)]
+    enum Spec {
+        KwPf,
+        KwKvar,
+        KvaPf,
+        Allocated,
+    }
+    let mut spec = Spec::KwPf;
+    let (mut kw, mut kvar, mut kva, mut pf, mut xfkva, mut factor) = (10.0, 5.0, None, 0.88, 0.0, 0.5);
+    for p in &o.props {
+        match p.key.as_str() {
+            "kw" => (kw, spec) = (dss::number(p)?, Spec::KwPf),
+            "kvar" => (kvar, spec) = (dss::number(p)?, Spec::KwKvar),
+            "kva" => (kva, spec) = (Some(dss::number(p)?), Spec::KvaPf),
+            "pf" => pf = dss::number(p)?,
+            "xfkva" => (xfkva, spec) = (dss::number(p)?, Spec::Allocated),
+            "allocationfactor" => {
+                factor = dss::number(p)?;
+                if xfkva > 0.0 {
+                    spec = Spec::Allocated;
+                }
+            }
+            "kwh" | "kwhdays" | "cfactor" => {
+                return Err(err(
+                    &p.at,
+                    format!(
+                        "load.{}: `{}=` (a load given by energy) is not supported; give kW or xfkVA",
+                        o.name, p.key
+                    ),
+                ));
+            }
+            _ => {}
+        }
+    }
+    if spec == Spec::KwKvar {
+        return Ok((kw, kvar));
+    }
+    if pf == 0.0 || pf.abs() > 1.0 {
+        return Err(err(&o.at, format!("load.{}: pf={pf}, expected 0 < |pf| ≤ 1", o.name)));
+    }
+    let kw = match spec {
+        Spec::KvaPf => kva.unwrap_or_default() * pf.abs(),
+        Spec::Allocated => xfkva * factor * pf.abs(),
+        _ => kw,
+    };
+    Ok((kw, kw * (1.0 / (pf * pf) - 1.0).max(0.0).sqrt() * pf.signum()))
 }
 
 /// `Generator` (model 1) and `PVSystem` as fixed injections: constant
@@ -1389,6 +1614,7 @@ mod tests {
             vmax: 1.05,
             vlow: 0.5,
             scaled: true,
+            factor: 1.0,
         };
         let p = |l: &LoadBranch, pu: f64| {
             let v = c64::from_polar(pu * 120.0, 0.3);
@@ -1410,6 +1636,86 @@ mod tests {
             assert!((p(&current, knee - 1e-9) - p(&current, knee + 1e-9)).abs() < 1e-6, "jump at {knee}");
         }
         assert!((p(&mk(LoadModel::ConstantImpedance), 0.8) - 0.64).abs() < 1e-12);
+    }
+
+    /// Per-load factors all equal to m are the global multiplier m (a
+    /// second path through the code); the solution does not depend on
+    /// where the solve starts: warm from another load level, or cold.
+    #[test]
+    fn load_factors_and_warm_start() {
+        let mut f = ieee123();
+        f.controls_off = true;
+        f.set_load_multiplier(1.1).unwrap();
+        let global = f.solve().unwrap().v;
+        f.set_load_multiplier(1.0).unwrap();
+        f.set_load_factors(&vec![1.1; f.load_groups.len()]).unwrap();
+        f.set_warm_start(None).unwrap();
+        let per_load = f.solve().unwrap();
+        let worst =
+            |a: &[c64], b: &[c64]| a.iter().zip(b).map(|(x, y)| (x - y).norm() / y.norm().max(1.0)).fold(0.0, f64::max);
+        // Two solves converged to 1e-8 from different starts agree to about that.
+        assert!(worst(&per_load.v, &global) < 1e-7, "{}", worst(&per_load.v, &global));
+        // Uneven factors, from a cold start and from the uniform solution.
+        let factors: Vec<f64> = (0..f.load_groups.len()).map(|k| 0.6 + 0.8 * ((k * 37) % 11) as f64 / 10.0).collect();
+        f.set_load_factors(&factors).unwrap();
+        let warm = f.solve().unwrap();
+        f.set_warm_start(None).unwrap();
+        let cold = f.solve().unwrap();
+        assert!(worst(&warm.v, &cold.v) < 1e-7, "{}", worst(&warm.v, &cold.v));
+        assert!(worst(&warm.v, &global) > 1e-3, "the factors changed nothing");
+        assert!(f.set_load_factors(&factors[1..]).is_err());
+        let mut bad = factors.clone();
+        bad[3] = f64::NAN;
+        let e = f.set_load_factors(&bad).unwrap_err().to_string();
+        assert!(e.contains(&f.load_groups[3].0), "{e}");
+        assert!(f.set_warm_start(Some(vec![c64::new(1.0, 0.0); 3])).is_err());
+    }
+
+    /// A load's kW and kvar follow the way given last, and an allocated
+    /// load draws xfkVA × AllocationFactor; a one-phase line with sequence
+    /// data takes Z1 and C1, and a two-phase line from a one-phase sequence
+    /// code Z1 on the diagonal. Every expected number is dss-python
+    /// 0.15.7's (`Loads.kW`/`kvar`, `Lines.Rmatrix`/`Xmatrix`).
+    #[test]
+    fn loads_and_lines_read_as_opendss_reads_them() {
+        let s = Script::parse(
+            "New Circuit.c basekv=12.47\n\
+             New Load.a bus1=sourcebus kv=12.47 kw=0.0001 pf=0.9 model=4 cvrwatts=0.8 cvrvars=3 xfkva=50\n\
+             Load.a.AllocationFactor=0.36956\n\
+             New Load.b bus1=sourcebus kv=12.47 kvar=10 kw=20\n\
+             New Load.c bus1=sourcebus kv=12.47 kw=20 kvar=10 pf=0.8\n\
+             New Load.d bus1=sourcebus kv=12.47 kva=30 pf=-0.8\n\
+             New Linecode.a nphases=1 r1=1 x1=2 r0=4 x0=8 c1=3 c0=1 units=m\n\
+             New Line.l1 bus1=sourcebus.1 bus2=x.1 linecode=a phases=1 length=1 units=m\n\
+             New Line.l2 bus1=sourcebus.1.2 bus2=y.1.2 linecode=a phases=2 length=1 units=m\n",
+            "t.dss",
+            Path::new("."),
+        )
+        .unwrap();
+        let f = Feeder::from_script(&s).unwrap();
+        let power = |name: &str| -> c64 {
+            let (_, r) = f.load_groups.iter().find(|(n, _)| n == name).unwrap();
+            f.loads[r.clone()].iter().map(|l| l.s).sum::<c64>() / 1e3
+        };
+        for (name, kw, kvar) in [
+            ("load.a", 16.6302, 8.054373467874456),
+            ("load.b", 20.0, 10.794856442761745),
+            ("load.c", 20.0, 10.0),
+            ("load.d", 24.0, -18.0),
+        ] {
+            let s = power(name);
+            assert!((s.re - kw).abs() < 1e-9 && (s.im - kvar).abs() < 1e-9, "{name}: {s}");
+        }
+        let a = &f.loads[f.load_groups[0].1.start];
+        assert_eq!(a.model, LoadModel::Exponential { watts: 0.8, vars: 3.0 });
+        // Series admittance of a 1 m line: the inverse of Z1 = 1 + 2j Ω.
+        let y = |name: &str| f.elements.iter().find(|e| e.name == name).unwrap().y.clone();
+        let y1 = c64::new(1.0, 0.0) / c64::new(1.0, 2.0);
+        let l1 = y("line.l1");
+        assert!((l1[1] + y1).norm() < 1e-12, "{:?}", l1[1]);
+        let l2 = y("line.l2");
+        // 4 × 4 over (y.1, y.2 | x.1, x.2): no mutual term, Z1 on each phase.
+        assert!((l2[2] + y1).norm() < 1e-12 && l2[1].norm() < 1e-12 && l2[3].norm() < 1e-12, "{l2:?}");
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub mod control;
 pub mod dss;
 pub mod feeder;
 pub mod geometry;
+pub mod kron;
 pub mod matpower;
 pub mod measure;
 pub mod observe;
