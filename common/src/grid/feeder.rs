@@ -245,8 +245,10 @@ impl Builder {
         Some(self.nodes.len() - 1)
     }
 
-    /// `name.1.2.3`: the bus and its conductors' nodes; with no nodes given,
-    /// phases 1..=n and then zeros (ground) for any extra conductors.
+    /// `name.1.2.3`: the bus and its conductors' nodes. A conductor not
+    /// named takes its default, as in OpenDSS: its own number up to the
+    /// phase count, ground (0) beyond it, so `bus2=x.1.2` on a three-phase
+    /// line is `x.1.2.3` (dss-python's `NodeOrder`), not a grounded phase.
     pub(super) fn terminal(&mut self, spec: &Prop, conductors: usize, phases: usize) -> Result<(usize, Vec<Node>)> {
         let mut parts = spec.value.split('.');
         let name = parts.next().unwrap_or_default();
@@ -263,7 +265,7 @@ impl Builder {
         let phases: Vec<u8> = (0..conductors)
             .map(|k| match given.get(k) {
                 Some(&p) => p,
-                None if given.is_empty() && k < phases => k as u8 + 1,
+                None if k < phases => k as u8 + 1,
                 None => 0,
             })
             .collect();
@@ -497,6 +499,10 @@ impl Feeder {
         let omega = 2.0 * std::f64::consts::PI * frequency;
         let mut codes: BTreeMap<String, PerLength> = BTreeMap::new();
         for o in objects.iter().filter(|o| o.class == "linecode") {
+            for p in ["b1", "b0"].iter().filter_map(|k| o.get(k)) {
+                let text = format!("{}: linecode `{}=` (susceptance) is not modelled; give c1/c0 in nF", p.at, p.key);
+                b.note("line b1", text);
+            }
             codes.insert(o.name.clone(), per_length(o, 3, None)?);
         }
         let wires = objects
@@ -538,6 +544,11 @@ impl Feeder {
                 }
                 "linecode" | "xfmrcode" | "wiredata" | "linespacing" | "linegeometry" => {}
                 "line" => {
+                    for p in ["b1", "b0"].iter().filter_map(|k| o.get(k)) {
+                        let text =
+                            format!("{}: line `{}=` (susceptance) is not modelled; give c1/c0 in nF", p.at, p.key);
+                        b.note("line b1", text);
+                    }
                     let code = match o.get("linecode") {
                         Some(p) => Some(
                             codes
@@ -1174,6 +1185,11 @@ fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {
     let delta = o.get("conn").is_some_and(|p| p.value.to_ascii_lowercase().starts_with('d'));
     let kv = num(o, "kv", 12.47)?;
     let (kw, kvar) = load_power(o)?;
+    // A wye load's neutral is open unless rneut ≥ 0 grounds it through rneut + j·xneut.
+    if let Some(p) = o.get("rneut").filter(|p| dss::number(p).is_ok_and(|r| r >= 0.0)) {
+        let text = format!("{}: load `rneut=` (a grounded neutral impedance) is not modelled: solved as open", p.at);
+        b.note("load rneut", text);
+    }
     let model = match num(o, "model", 1.0)? as i64 {
         1 => LoadModel::ConstantPower,
         2 => LoadModel::ConstantImpedance,
@@ -1267,7 +1283,7 @@ impl Terminal {
 /// wins. `kW` with `pf` (the default, 10 kW at 0.88), `kW` with `kvar`,
 /// `kVA` with `pf`, or allocated: `xfkVA × AllocationFactor` (0.5 unless
 /// set) as kVA, with `pf`. A `pf` given later keeps the way and changes the
-/// kvar, except after `kvar`.
+/// kvar, except after `kvar`. An allocated load with `xfkVA=0` keeps its kW.
 fn load_power(o: &Object) -> Result<(f64, f64)> {
     #[derive(PartialEq)]
     enum Spec {
@@ -1311,7 +1327,9 @@ fn load_power(o: &Object) -> Result<(f64, f64)> {
     }
     let kw = match spec {
         Spec::KvaPf => kva.unwrap_or_default() * pf.abs(),
-        Spec::Allocated => xfkva * factor * pf.abs(),
+        Spec::Allocated if xfkva > 0.0 => xfkva * factor * pf.abs(),
+        // OpenDSS allocates nothing to `xfkVA=0` and keeps the kW it had
+        // (10 by default): ckt24 has 54 such loads.
         _ => kw,
     };
     Ok((kw, kw * (1.0 / (pf * pf) - 1.0).max(0.0).sqrt() * pf.signum()))
@@ -1685,6 +1703,11 @@ mod tests {
              New Load.b bus1=sourcebus kv=12.47 kvar=10 kw=20\n\
              New Load.c bus1=sourcebus kv=12.47 kw=20 kvar=10 pf=0.8\n\
              New Load.d bus1=sourcebus kv=12.47 kva=30 pf=-0.8\n\
+             New Load.e bus1=sourcebus kv=12.47 xfkva=0 pf=0.98\n\
+             Load.e.AllocationFactor=0.81\n\
+             New Line.pa bus1=sourcebus.1.2.3 bus2=px.1.2 phases=3\n\
+             New Line.pb bus1=sourcebus.2.3 bus2=py phases=3\n\
+             New Line.pc bus1=sourcebus.3.1.2 bus2=pw.2 phases=3\n\
              New Linecode.a nphases=1 r1=1 x1=2 r0=4 x0=8 c1=3 c0=1 units=m\n\
              New Line.l1 bus1=sourcebus.1 bus2=x.1 linecode=a phases=1 length=1 units=m\n\
              New Line.l2 bus1=sourcebus.1.2 bus2=y.1.2 linecode=a phases=2 length=1 units=m\n",
@@ -1702,12 +1725,21 @@ mod tests {
             ("load.b", 20.0, 10.794856442761745),
             ("load.c", 20.0, 10.0),
             ("load.d", 24.0, -18.0),
+            ("load.e", 10.0, 2.030586606340042),
         ] {
             let s = power(name);
             assert!((s.re - kw).abs() < 1e-9 && (s.im - kvar).abs() < 1e-9, "{name}: {s}");
         }
         let a = &f.loads[f.load_groups[0].1.start];
         assert_eq!(a.model, LoadModel::Exponential { watts: 0.8, vars: 3.0 });
+        // Conductors not named take their defaults (dss-python's NodeOrder).
+        let order = |name: &str| -> Vec<u8> {
+            let e = f.elements.iter().find(|e| e.name == name).unwrap();
+            e.nodes.iter().map(|n| n.map_or(0, |k| f.nodes[k].1)).collect()
+        };
+        assert_eq!(order("line.pa"), [1, 2, 3, 1, 2, 3]);
+        assert_eq!(order("line.pb"), [2, 3, 3, 1, 2, 3]);
+        assert_eq!(order("line.pc"), [3, 1, 2, 2, 2, 3]);
         // Series admittance of a 1 m line: the inverse of Z1 = 1 + 2j Ω.
         let y = |name: &str| f.elements.iter().find(|e| e.name == name).unwrap().y.clone();
         let y1 = c64::new(1.0, 0.0) / c64::new(1.0, 2.0);
