@@ -13,9 +13,13 @@
 //!
 //! Modelled: `Vsource`/`Circuit`, `Line` (line codes with matrix or
 //! sequence data, `units`, `switch=yes`), `Transformer` (wye/delta, taps,
-//! `wdg=`, `buses=[…]`-style arrays), `Load` (models 1, 2 and 5; others as
-//! constant power, with a note), `Capacitor`, `RegControl`. Elements it does
-//! not model are listed in [`Feeder::notes`] with file:line, once per class.
+//! `wdg=`, `buses=[…]`-style arrays), `Load` (models 1–5: constant power,
+//! impedance and current, the motor and CVR models; kW given by kW and pf,
+//! kW and kvar, kVA and pf, or allocated as `xfkVA × AllocationFactor`;
+//! others as constant power, with a note), `Capacitor`, `RegControl`.
+//! Every load can carry its own multiplier ([`Feeder::set_load_factors`]).
+//! Elements it does not model are listed in [`Feeder::notes`] with
+//! file:line, once per class.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -40,9 +44,6 @@ const SQRT3: f64 = 1.732_050_807_568_877_2;
 /// nothing but its anti-float admittance (a delta secondary).
 const TOLERANCE: f64 = 1e-8;
 const MAX_ITERATIONS: usize = 100;
-/// Past iterates Anderson mixing combines; 5 is where more stopped paying
-/// on IEEE 123 and 8500.
-const ANDERSON_DEPTH: usize = 5;
 
 pub(super) fn czero() -> c64 {
     c64::new(0.0, 0.0)
@@ -1004,15 +1005,6 @@ impl Feeder {
         if loads.is_empty() && start.is_none() {
             return Ok((v, 1));
         }
-        // The plain map x = Y⁻¹(I_src + Y_load·v − I(v)) contracts slowly
-        // on heavily loaded feeders (54 iterations on IEEE 8500), so it is
-        // accelerated by Anderson mixing over the last few iterates: the
-        // next iterate combines past map values so that the combined
-        // residual x − v is least in the weighted 2-norm. Every iteration
-        // still applies the map once, and convergence is judged on the map's
-        // own step, so the fixed point and the tolerance are the plain map's.
-        let weight: Vec<f64> = v.iter().map(|x| 1.0 / x.norm().max(1.0)).collect();
-        let mut anderson = Anderson::new(ANDERSON_DEPTH);
         let mut worst = f64::NAN;
         let mut rhs = vec![czero(); n];
         for iteration in 1..=MAX_ITERATIONS {
@@ -1029,15 +1021,18 @@ impl Feeder {
                 }
             }
             let x = lu.solve(faer::col::ColRef::from_slice(&rhs));
-            let x: Vec<c64> = (0..n).map(|k| x[k]).collect();
-            worst = (0..n).map(|k| (x[k] - v[k]).norm() * weight[k]).fold(0.0, f64::max);
+            worst = 0.0f64;
+            for k in 0..n {
+                let scale = v[k].norm().max(1.0);
+                worst = worst.max((x[k] - v[k]).norm() / scale);
+                v[k] = x[k];
+            }
             if !worst.is_finite() {
                 break;
             }
             if worst < TOLERANCE {
-                return Ok((x, iteration));
+                return Ok((v, iteration));
             }
-            v = anderson.next(&v, x, &weight);
         }
         Err(Error::NoConvergence { method: "current injection", iterations: MAX_ITERATIONS, mismatch: worst })
     }
@@ -1080,75 +1075,6 @@ impl Feeder {
         let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
             .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
         y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))
-    }
-}
-
-/// Anderson mixing (type II, Walker and Ni 2011) for a fixed point
-/// x = G(v): keeps the differences of the last `depth` residuals f = G(v) − v
-/// and map values, and returns G(v) − ΔG·γ with γ the weighted
-/// least-squares fit of f by ΔF. When a step makes the residual grow
-/// it forgets its history and takes the plain step.
-#[derive(Debug)]
-struct Anderson {
-    depth: usize,
-    /// Last residual and map value.
-    last: Option<(Vec<c64>, Vec<c64>)>,
-    last_norm: f64,
-    df: std::collections::VecDeque<Vec<c64>>,
-    dg: std::collections::VecDeque<Vec<c64>>,
-}
-
-impl Anderson {
-    fn new(depth: usize) -> Self {
-        Self { depth, last: None, last_norm: f64::INFINITY, df: Default::default(), dg: Default::default() }
-    }
-
-    fn next(&mut self, v: &[c64], g: Vec<c64>, w: &[f64]) -> Vec<c64> {
-        let f: Vec<c64> = g.iter().zip(v).map(|(g, v)| g - v).collect();
-        let norm: f64 = f.iter().zip(w).map(|(f, w)| f.norm_sqr() * w * w).sum();
-        if norm > self.last_norm {
-            self.df.clear();
-            self.dg.clear();
-        } else if let Some((f0, g0)) = &self.last {
-            self.df.push_back(f.iter().zip(f0).map(|(a, b)| a - b).collect());
-            self.dg.push_back(g.iter().zip(g0).map(|(a, b)| a - b).collect());
-            if self.df.len() > self.depth {
-                self.df.pop_front();
-                self.dg.pop_front();
-            }
-        }
-        self.last_norm = norm;
-        let m = self.df.len();
-        let mut out = g.clone();
-        if m > 0 {
-            // Normal equations (ΔFᴴW²ΔF)γ = ΔFᴴW²f, m ≤ depth, lightly regularised.
-            let dot = |a: &[c64], b: &[c64]| -> c64 {
-                a.iter().zip(b).zip(w).map(|((a, b), w)| a.conj() * b * (w * w)).sum()
-            };
-            let mut a = vec![czero(); m * m];
-            for i in 0..m {
-                for j in 0..m {
-                    a[i * m + j] = dot(&self.df[i], &self.df[j]);
-                }
-            }
-            let trace: f64 = (0..m).map(|i| a[i * m + i].re).sum();
-            (0..m).for_each(|i| a[i * m + i] += c64::new(1e-12 * trace + 1e-300, 0.0));
-            let rhs: Vec<c64> = (0..m).map(|i| dot(&self.df[i], &f)).collect();
-            match invert(m, &a) {
-                Some(inv) => {
-                    let gamma: Vec<c64> = (0..m).map(|i| (0..m).map(|j| inv[i * m + j] * rhs[j]).sum()).collect();
-                    for (i, gi) in gamma.iter().enumerate() {
-                        out.iter_mut().zip(&self.dg[i]).for_each(|(o, d)| *o -= gi * d);
-                    }
-                }
-                None => {
-                    self.df.clear();
-                    self.dg.clear();
-                }
-            }
-        }
-        self.last = Some((f, g));
-        out
     }
 }
 
