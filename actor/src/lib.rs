@@ -52,7 +52,7 @@ fn random(env: &str, episodes: usize, num_envs: usize, seed: u64) -> Result<()> 
     let mut done = Vec::with_capacity(episodes);
     while done.len() < episodes {
         let actions: Vec<usize> = (0..num_envs).map(|_| rng.random_range(0..n)).collect();
-        done.extend_from_slice(&venv.step(&actions).finished);
+        done.extend_from_slice(&venv.step(&actions)?.finished);
     }
     done.truncate(episodes);
     let k = done.len() as f64;

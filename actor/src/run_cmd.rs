@@ -291,7 +291,7 @@ impl Rollouts {
                 continue;
             }
 
-            collector.collect(&agent, cfg.rollout_len, &mut rollout);
+            collector.collect(&agent, cfg.rollout_len, &mut rollout)?;
             intrinsic::score(module.as_mut(), &mut rollout);
             steps += rollout.steps() as u64;
             recent.extend_from_slice(&rollout.episodes);

@@ -265,7 +265,7 @@ impl Collector {
     }
 
     /// Fills `out` with `len` steps of every environment under `agent`.
-    pub fn collect(&mut self, agent: &ActorCritic, len: usize, out: &mut Rollout) {
+    pub fn collect(&mut self, agent: &ActorCritic, len: usize, out: &mut Rollout) -> Result<()> {
         let m = self.venv.num_envs();
         *out = Rollout { num_envs: m, len, obs_dim: self.venv.obs_dim(), ..std::mem::take(out) };
         out.clear();
@@ -278,7 +278,7 @@ impl Collector {
             out.behaviour_logp.extend_from_slice(&self.logp);
             self.step_actions.clear();
             self.step_actions.extend(self.actions.iter().map(|&a| a as usize));
-            let s = self.venv.step(&self.step_actions);
+            let s = self.venv.step(&self.step_actions)?;
             out.rewards.extend_from_slice(&s.rewards);
             out.terminated.extend_from_slice(&s.terminated);
             out.truncated.extend_from_slice(&s.truncated);
@@ -290,6 +290,7 @@ impl Collector {
             out.episodes.extend_from_slice(&s.finished);
         }
         out.bootstrap_obs.extend_from_slice(self.venv.obs());
+        Ok(())
     }
 }
 
@@ -573,7 +574,7 @@ pub fn train_learner(
     let mut summary = TrainSummary { env_steps: 0, updates: 0, episodes: Vec::new(), reached_target_at: None };
     let start = Instant::now();
     while summary.env_steps < cfg.total_steps {
-        collector.collect(&learner.agent, cfg.rollout_len, &mut rollout);
+        collector.collect(&learner.agent, cfg.rollout_len, &mut rollout)?;
         learner.set_progress(summary.env_steps);
         // One process: the learner's module scores, as an actor's copy would.
         intrinsic::score(learner.module.as_mut(), &mut rollout);
@@ -645,7 +646,7 @@ mod tests {
             let mut r = Rollout::default();
             let (mut first, mut last, mut peak) = (None, 0.0, 0.0f64);
             for _ in 0..300 {
-                collector.collect(&l.agent, cfg.rollout_len, &mut r);
+                collector.collect(&l.agent, cfg.rollout_len, &mut r).unwrap();
                 let s = l.update(&r);
                 first.get_or_insert(s.loss.entropy);
                 (last, peak) = (s.loss.entropy, peak.max(s.ent_floor_weight));
@@ -689,7 +690,7 @@ mod tests {
         let mut twice = Learner::new(&TrainConfig { epochs: 2, ..cfg.clone() }).unwrap();
         let mut collector = Collector::new(&cfg.env, cfg.num_envs, 1, 1).unwrap();
         let mut r = Rollout::default();
-        collector.collect(&once.agent, cfg.rollout_len, &mut r);
+        collector.collect(&once.agent, cfg.rollout_len, &mut r).unwrap();
         let first = once.update(&r);
         let after_one = once.agent.params.values.clone();
         once.update(&r);
@@ -722,7 +723,7 @@ mod tests {
         let mut learner = Learner::new(&cfg).unwrap();
         let mut collector = Collector::new(&cfg.env, cfg.num_envs, 1, 1).unwrap();
         let mut good = Rollout::default();
-        collector.collect(&learner.agent, cfg.rollout_len, &mut good);
+        collector.collect(&learner.agent, cfg.rollout_len, &mut good).unwrap();
         assert!(!learner.update(&good).skipped);
         let before = learner.agent.params.values.clone();
         // Finite inputs whose activations overflow f32 (the worked example of the issue).

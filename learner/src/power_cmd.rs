@@ -20,10 +20,10 @@ impl Operator for Trained {
     fn name(&self) -> &'static str {
         "checkpoint"
     }
-    fn act(&mut self, env: &PowerEnv) -> usize {
+    fn act(&mut self, env: &PowerEnv) -> imsm_common::Result<usize> {
         self.1.resize(env.layout().len(), 0.0);
         env.write_obs(&mut self.1);
-        self.0.act_on(&self.1)
+        Ok(self.0.act_on(&self.1))
     }
 }
 
@@ -71,7 +71,7 @@ pub fn eval(
         serde_json::json!({
             "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
             "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
-            "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered,
+            "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered, "redraws": e.redraws,
             "buses": buses, "sensors": sensors, "obs_dim": l.len(), "actions": l.actions(),
         })
     );
@@ -104,7 +104,7 @@ pub fn render(
     let before = frame(&env);
     let mut ret = 0.0;
     loop {
-        let s = env.step(op.act(&env), &mut obs);
+        let s = env.step(op.act(&env)?, &mut obs);
         ret += f64::from(s.reward);
         if s.terminated || s.truncated {
             break;

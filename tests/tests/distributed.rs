@@ -174,7 +174,7 @@ fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
     let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
     let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
-    c.collect(&agent, 32, &mut rollout);
+    c.collect(&agent, 32, &mut rollout).unwrap();
     TrajectoryMsg {
         run: run.into(),
         actor: "evil".into(),

@@ -35,7 +35,7 @@ fn trajectory(run: &str, actor: &str, seq: u64, policy_version: u64) -> Trajecto
     let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
     let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0, seq).unwrap();
     let mut rollout = Rollout::default();
-    c.collect(&agent, 32, &mut rollout);
+    c.collect(&agent, 32, &mut rollout).unwrap();
     TrajectoryMsg {
         run: run.into(),
         actor: actor.into(),

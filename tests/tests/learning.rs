@@ -21,7 +21,7 @@ fn random_policy_mean(episodes: usize, seed: u64) -> f64 {
     let mut returns = Vec::new();
     while returns.len() < episodes {
         let actions: Vec<usize> = (0..8).map(|_| rng.random_range(0..2)).collect();
-        returns.extend(venv.step(&actions).finished.iter().map(|e| e.ret));
+        returns.extend(venv.step(&actions).unwrap().finished.iter().map(|e| e.ret));
     }
     returns.iter().take(episodes).sum::<f64>() / episodes as f64
 }
@@ -56,7 +56,7 @@ fn random_deep_sea_success(size: usize, episodes: usize) -> f64 {
     let mut done = Vec::new();
     while done.len() < episodes {
         let actions: Vec<usize> = (0..8).map(|_| rng.random_range(0..2)).collect();
-        done.extend(venv.step(&actions).finished.iter().map(|e| e.success));
+        done.extend(venv.step(&actions).unwrap().finished.iter().map(|e| e.success));
     }
     done.iter().take(episodes).filter(|s| **s).count() as f64 / episodes as f64
 }

@@ -92,7 +92,7 @@ fn wrong_credentials_deliver_nothing() {
     let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
     let mut collector = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
-    collector.collect(&agent, 32, &mut rollout);
+    collector.collect(&agent, 32, &mut rollout).unwrap();
     let version = last_update(&m).unwrap()["version"].as_u64().unwrap();
     for seq in 0..50 {
         let msg = TrajectoryMsg {

@@ -73,9 +73,21 @@ impl VecEnv {
         &self.obs
     }
 
-    /// Steps every environment; ended episodes are reset at once.
-    pub fn step(&mut self, actions: &[usize]) -> &VecStep {
-        assert_eq!(actions.len(), self.envs.len(), "one action per environment");
+    /// Steps every environment; ended episodes are reset at once. An action
+    /// outside the action space is an error, before any environment moves:
+    /// an environment never reinterprets one (as `finish`, say).
+    pub fn step(&mut self, actions: &[usize]) -> crate::Result<&VecStep> {
+        if actions.len() != self.envs.len() {
+            return Err(crate::Error::shape("VecEnv::step actions", self.envs.len(), actions.len()));
+        }
+        if let Space::Discrete(n) = self.envs[0].action_space()
+            && let Some((i, &a)) = actions.iter().enumerate().find(|&(_, &a)| a >= n)
+        {
+            return Err(crate::Error::config(
+                "action",
+                format!("environment {i}: action {a} is not below the action count {n}"),
+            ));
+        }
         let s = &mut self.step;
         s.rewards.clear();
         s.terminated.clear();
@@ -97,7 +109,7 @@ impl VecEnv {
                 env.reset(None, o);
             }
         }
-        &self.step
+        Ok(&self.step)
     }
 
     /// The state of every environment and of the running episode statistics.

@@ -32,7 +32,9 @@ use crate::grid::place::{self, Repair};
 pub trait Operator {
     fn name(&self) -> &'static str;
     fn reset(&mut self, _env: &PowerEnv) {}
-    fn act(&mut self, env: &PowerEnv) -> usize;
+    /// The next action; an error where the policy itself fails (Baseline 1's
+    /// integer program), never a silent `finish`.
+    fn act(&mut self, env: &PowerEnv) -> Result<usize>;
 }
 
 /// Uniform random actions, `finish` included.
@@ -49,8 +51,8 @@ impl Operator for RandomOperator {
     fn name(&self) -> &'static str {
         "random"
     }
-    fn act(&mut self, env: &PowerEnv) -> usize {
-        self.0.random_range(0..env.layout().actions())
+    fn act(&mut self, env: &PowerEnv) -> Result<usize> {
+        Ok(self.0.random_range(0..env.layout().actions()))
     }
 }
 
@@ -108,7 +110,7 @@ impl Operator for Baseline1 {
         self.tried = vec![0; env.sensors().len()];
     }
 
-    fn act(&mut self, env: &PowerEnv) -> usize {
+    fn act(&mut self, env: &PowerEnv) -> Result<usize> {
         let (model, index) = Self::model(env);
         let covers = |site: usize, full: bool| -> Vec<usize> {
             let i = index[site];
@@ -147,17 +149,17 @@ impl Operator for Baseline1 {
         options.retain(|_| *keep.next().unwrap_or(&false));
         let mut keep = affordable.iter();
         what.retain(|_| *keep.next().unwrap_or(&false));
-        let chosen = place::cheapest_repair(&model, env.config().zero_injection, &fixed, &options).unwrap_or_default();
+        let chosen = place::cheapest_repair(&model, env.config().zero_injection, &fixed, &options)?;
         for r in chosen {
             let (k, verb) = what[r];
             if let Some(slot) = env.work_list().iter().position(|&w| w == k) {
                 if verb < PowerEnv::relocate_verb(0) {
                     self.tried[k] += 1;
                 }
-                return env.action(slot, verb);
+                return Ok(env.action(slot, verb));
             }
         }
-        env.finish_action()
+        Ok(env.finish_action())
     }
 }
 
@@ -170,6 +172,8 @@ pub struct Evaluation {
     pub mean_cost: f64,
     /// Buses observable at the end minus after the attack, on average.
     pub mean_recovered: f64,
+    /// Attack draws discarded because they left the network observable.
+    pub redraws: u64,
 }
 
 /// Runs `policy` for `episodes` episodes, the i-th seeded `seed + i`.
@@ -181,7 +185,7 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
         env.reset(Some(seed + i as u64), &mut obs);
         policy.reset(&env);
         loop {
-            let s = env.step(policy.act(&env), &mut obs);
+            let s = env.step(policy.act(&env)?, &mut obs);
             ret += f64::from(s.reward);
             if s.terminated || s.truncated {
                 break;
@@ -198,5 +202,6 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
         mean_return: ret / n,
         mean_cost: cost / n,
         mean_recovered: rec / n,
+        redraws: env.redraws(),
     })
 }

@@ -194,6 +194,15 @@ impl PowerConfig {
                 return f(&format!("attack.{name}"), format!("a probability in [0, 1], got {v}"));
             }
         }
+        if self.channels == 1 && a.jam > 0.0 {
+            return f(
+                "attack.jam",
+                format!(
+                    "is {} with one channel, where no channel change can escape the jam: set channels >= 2 or jam = 0",
+                    a.jam
+                ),
+            );
+        }
         let m = a.mix;
         if [m.silence, m.false_data, m.ct_fault].iter().any(|w| !(*w >= 0.0 && w.is_finite())) {
             return f("attack.mix", "weights must be finite and >= 0".into());

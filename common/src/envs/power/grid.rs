@@ -130,6 +130,25 @@ impl Grid {
                 }
                 d.push(b);
             }
+            // Success means the whole network observable again: a deployment
+            // that cannot observe it when sound makes every episode a loss.
+            let seen = crate::grid::observe::numerical(&g.net, &d, cfg.zero_injection);
+            let dark: Vec<&str> = (0..seen.len()).filter(|&b| !seen[b]).map(|b| g.net.names[b].as_str()).collect();
+            if !dark.is_empty() {
+                let shown = dark.iter().take(8).copied().collect::<Vec<_>>().join(", ");
+                return Err(Error::config(
+                    "env.sensors",
+                    format!(
+                        "these {} sensors leave {} of {} buses of {} unobservable ({shown}{}); \
+                         leave `sensors` empty for a minimum placement",
+                        d.len(),
+                        dark.len(),
+                        seen.len(),
+                        path.display(),
+                        if dark.len() > 8 { ", …" } else { "" }
+                    ),
+                ));
+            }
             d
         };
         g.max_rows = g.rows.iter().map(|r| r.rows.len()).max().unwrap_or(0);

@@ -67,6 +67,11 @@ use grid::Grid;
 /// rejects episodes outside the bound).
 pub const MAX_BUSES: usize = 1_000_000;
 
+/// Attacks drawn at construction to check that some leave the network
+/// unobservable, and the most one reset draws before it gives up.
+const PROBE_DRAWS: usize = 256;
+const MAX_DRAWS: usize = 4096;
+
 /// Verbs before the relocations, per slot.
 const REENABLE: usize = 0;
 const CHANNEL: usize = 1;
@@ -184,6 +189,8 @@ struct State {
     done: bool,
     /// Seeds this step's reading noise.
     noise_seed: u64,
+    /// Attack draws discarded because they left the network observable.
+    redraws: u64,
 }
 
 pub struct PowerEnv {
@@ -216,6 +223,12 @@ impl PowerEnv {
         if cfg.attack.line_outage > 0.0 && grid.outages.is_empty() {
             tracing::debug!(case = %cfg.case, "no branch can go out without islanding buses: line outages are off");
         }
+        if cfg.attack.sensors > grid.deployment.len() {
+            return Err(Error::config(
+                "env.attack.sensors",
+                format!("is {}, but {} carries only {} sensors", cfg.attack.sensors, grid.name, grid.deployment.len()),
+            ));
+        }
         let layout = ObsLayout {
             slots: cfg.candidates.min(grid.deployment.len()),
             channels: cfg.channels,
@@ -233,6 +246,7 @@ impl PowerEnv {
             count: 0,
             done: true,
             noise_seed: 0,
+            redraws: 0,
         };
         let net = grid.net.clone();
         let n = grid.net.len();
@@ -250,7 +264,38 @@ impl PowerEnv {
             physics,
         };
         env.rebuild()?;
+        env.check_attackable()?;
         Ok(env)
+    }
+
+    /// A probe of [`PROBE_DRAWS`] attacks, from an RNG of its own: if none
+    /// leaves the network unobservable, every episode would be a free
+    /// success, so the configuration is refused.
+    fn check_attackable(&mut self) -> Result<()> {
+        let saved = self.state.clone();
+        self.state.rng = ChaCha8Rng::seed_from_u64(0x9e37_79b9);
+        let mut found = false;
+        for _ in 0..PROBE_DRAWS {
+            self.draw_attack()?;
+            if self.state.count < self.net.len() {
+                found = true;
+                break;
+            }
+        }
+        self.state = saved;
+        self.rebuild()?;
+        if found {
+            Ok(())
+        } else {
+            Err(Error::config(
+                "env.attack",
+                format!(
+                    "{PROBE_DRAWS} draws of this attack all leave {} observable (its sensors are redundant enough): \
+                     raise attack.sensors or attack.jam",
+                    self.grid.name
+                ),
+            ))
+        }
     }
 
     pub fn layout(&self) -> ObsLayout {
@@ -400,52 +445,71 @@ impl PowerEnv {
         out
     }
 
-    /// Samples the episode's attack until it leaves the network unobservable
-    /// (32 tries; the last draw stands if none does).
+    /// Draws attacks until one leaves the network unobservable, so that no
+    /// episode is a free success; each extra draw is counted in
+    /// [`PowerEnv::redraws`]. The construction's probe has shown that such
+    /// draws exist; if [`MAX_DRAWS`] in a row still miss, that is an error.
     fn sample_attack(&mut self) -> Result<Attack> {
-        let (cfg, grid) = (self.cfg.clone(), self.grid.clone());
-        let mut last = None;
-        for _ in 0..32 {
-            let rng = &mut self.state.rng;
-            let snapshot = rng.random_range(0..grid.snapshots.len());
-            let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
-                .then(|| rng.random_range(0..grid.outages.len()));
-            let jammed = rng.random_bool(cfg.attack.jam).then(|| rng.random_range(0..cfg.channels));
-            let k = cfg.attack.sensors.min(grid.deployment.len());
-            let m = cfg.attack.mix;
-            let mut faults: Vec<(usize, Fault, (f64, f64))> = sample(rng, grid.deployment.len(), k)
-                .into_iter()
-                .map(|i| {
-                    let u = rng.random::<f64>() * (m.silence + m.false_data + m.ct_fault);
-                    let fault = if u < m.silence {
-                        Fault::Silenced
-                    } else if u < m.silence + m.false_data {
-                        Fault::FalseData
-                    } else {
-                        Fault::CtFault
-                    };
-                    // False data is plausible, within ±30% and ±0.3 rad;
-                    // a false CT can be anything.
-                    let (mag, ang) = match fault {
-                        Fault::CtFault => (rng.random_range(0.2..3.0), rng.random_range(-3.1..3.1)),
-                        _ => (rng.random_range(0.7..1.3), rng.random_range(-0.3..0.3)),
-                    };
-                    (i, fault, (mag * f64::cos(ang), mag * f64::sin(ang)))
-                })
-                .collect();
-            faults.sort_by_key(|f| f.0);
-            let mut attack = Attack { snapshot, outage, jammed, faults };
-            if self.apply(attack.clone()).is_err() {
-                // An outage whose power flow diverges: keep the rest of the attack.
-                attack.outage = None;
-                self.apply(attack.clone())?;
-            }
+        for i in 0..MAX_DRAWS {
+            let attack = self.draw_attack()?;
             if self.state.count < self.net.len() {
+                self.state.redraws += i as u64;
                 return Ok(attack);
             }
-            last = Some(attack);
         }
-        Ok(last.expect("32 tries"))
+        Err(Error::config(
+            "env.attack",
+            format!(
+                "{MAX_DRAWS} draws in a row left {} observable: raise attack.sensors or attack.jam",
+                self.grid.name
+            ),
+        ))
+    }
+
+    /// Draws one attack and starts an episode under it.
+    fn draw_attack(&mut self) -> Result<Attack> {
+        let (cfg, grid) = (self.cfg.clone(), self.grid.clone());
+        let rng = &mut self.state.rng;
+        let snapshot = rng.random_range(0..grid.snapshots.len());
+        let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
+            .then(|| rng.random_range(0..grid.outages.len()));
+        let jammed = rng.random_bool(cfg.attack.jam).then(|| rng.random_range(0..cfg.channels));
+        let k = cfg.attack.sensors;
+        let m = cfg.attack.mix;
+        let mut faults: Vec<(usize, Fault, (f64, f64))> = sample(rng, grid.deployment.len(), k)
+            .into_iter()
+            .map(|i| {
+                let u = rng.random::<f64>() * (m.silence + m.false_data + m.ct_fault);
+                let fault = if u < m.silence {
+                    Fault::Silenced
+                } else if u < m.silence + m.false_data {
+                    Fault::FalseData
+                } else {
+                    Fault::CtFault
+                };
+                // False data is plausible, within ±30% and ±0.3 rad;
+                // a false CT can be anything.
+                let (mag, ang) = match fault {
+                    Fault::CtFault => (rng.random_range(0.2..3.0), rng.random_range(-3.1..3.1)),
+                    _ => (rng.random_range(0.7..1.3), rng.random_range(-0.3..0.3)),
+                };
+                (i, fault, (mag * f64::cos(ang), mag * f64::sin(ang)))
+            })
+            .collect();
+        faults.sort_by_key(|f| f.0);
+        let mut attack = Attack { snapshot, outage, jammed, faults };
+        if self.apply(attack.clone()).is_err() {
+            // An outage whose power flow diverges: keep the rest of the attack.
+            attack.outage = None;
+            self.apply(attack.clone())?;
+        }
+        Ok(attack)
+    }
+
+    /// Attack draws discarded so far because they left the network
+    /// observable (over every episode since the seed).
+    pub fn redraws(&self) -> u64 {
+        self.state.redraws
     }
 
     /// Starts an episode under `attack`.
@@ -610,17 +674,25 @@ impl Env for PowerEnv {
         }
         // The grid's snapshots were solved when the environment was made,
         // and an outage that diverges is dropped, so sampling cannot fail.
-        let attack = self.sample_attack().expect("a scenario that solved at construction");
-        self.apply(attack).expect("a sampled attack fits");
+        // The construction's probe found attacks that leave the network
+        // unobservable, so 4096 misses in a row do not happen in practice;
+        // if they do, the episode starts from the last draw, logged loudly.
+        if let Err(e) = self.sample_attack() {
+            tracing::error!(case = %self.cfg.case, "{e}");
+        }
         self.write_obs(obs);
     }
 
     fn step(&mut self, action: usize, obs: &mut [f32]) -> Step {
         let (verbs, before) = (self.layout.verbs(), self.state.count);
         self.state.steps += 1;
-        let finish = action >= self.finish_action();
+        // An index past `finish` is refused like an unaffordable action (it
+        // only uses a step); `VecEnv::step` rejects one before it gets here.
+        let finish = action == self.finish_action();
         let spent = self.state.spent;
-        if !finish && let Some(&k) = self.list.get(action / verbs) {
+        if action < self.finish_action()
+            && let Some(&k) = self.list.get(action / verbs)
+        {
             self.act(k, action % verbs);
         }
         let cost = self.state.spent - spent;

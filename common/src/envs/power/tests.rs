@@ -1,5 +1,5 @@
 use super::*;
-use crate::env::Env;
+use crate::env::{Env, Space};
 
 fn case14() -> PowerConfig {
     PowerConfig {
@@ -45,7 +45,7 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     b1.reset(&env);
     let (mut ret, mut steps) = (0.0, 0);
     loop {
-        let s = env.step(b1.act(&env), &mut obs);
+        let s = env.step(b1.act(&env).unwrap(), &mut obs);
         ret += f64::from(s.reward);
         steps += 1;
         if s.terminated || s.truncated {
@@ -168,6 +168,17 @@ fn malformed_configs_name_the_field() {
         ("case = \"case14\"\n[attack]\njam = 2.0", "env.attack.jam"),
         ("case = \"case14\"\nchannels = 0", "env.channels"),
         ("case = \"case14\"\nsensors = [\"2\", \"99\"]", "env.sensors"),
+        // One PMU cannot observe IEEE 14.
+        ("case = \"case14\"\nsensors = [\"2\"]", "env.sensors"),
+        ("case = \"case14\"\nchannels = 1\n[attack]\njam = 0.5", "env.attack.jam"),
+        ("case = \"case14\"\n[attack]\nsensors = 40", "env.attack.sensors"),
+        // A PMU on every bus: one silenced sensor never darkens a bus, so
+        // every episode would be a free success.
+        (
+            "case = \"case14\"\nsensors = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\", \"9\", \"10\", \"11\", \"12\", \"13\", \"14\"]\n\
+             [attack]\nsensors = 1\njam = 0.0\nline_outage = 0.0\n[attack.mix]\nfalse_data = 0.0\nct_fault = 0.0",
+            "env.attack",
+        ),
     ] {
         let cfg: PowerConfig = toml::from_str(toml).unwrap();
         let e = PowerEnv::new(cfg).unwrap_err().to_string();
@@ -178,4 +189,28 @@ fn malformed_configs_name_the_field() {
     let e = PowerEnv::new(PowerConfig::with_case("ieee123.txt")).unwrap_err().to_string();
     assert!(e.contains("env.case"), "{e}");
     assert!(toml::from_str::<PowerConfig>("case = \"case14\"\nbudjet = 3").unwrap_err().to_string().contains("budjet"));
+    // The rows above reach `PowerEnv::new`; an action index, the vectorised step.
+    let mut venv = crate::env::VecEnv::new(vec![Box::new(PowerEnv::new(PowerConfig::with_case("case14")).unwrap())], 1);
+    let Space::Discrete(n) = venv.action_space() else { unreachable!() };
+    let e = venv.step(&[n]).unwrap_err().to_string();
+    assert!(e.contains("action") && e.contains(&n.to_string()), "{e}");
+}
+
+/// An attack draw that leaves the network observable is drawn again, and
+/// counted: no episode starts as a free success.
+#[test]
+fn observable_draws_are_redrawn_and_counted() {
+    // Silencing the PMU at 7 of 2, 6, 7 and 9 leaves IEEE 14 observable:
+    // 8 follows from bus 7's zero injection (see `case14`).
+    let mix = AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 };
+    let cfg = PowerConfig { attack: AttackConfig { sensors: 1, mix, ..case14().attack }, ..case14() };
+    let mut env = PowerEnv::new(cfg).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    for seed in 0..50 {
+        env.reset(Some(seed), &mut obs);
+        assert!(env.base_count() < env.network().len(), "seed {seed} starts observable");
+        env.step(env.finish_action(), &mut obs);
+        assert!(!env.success(), "seed {seed}: finish at once succeeded");
+    }
+    assert!(env.redraws() > 0, "no draw was observable, so the test shows nothing");
 }
