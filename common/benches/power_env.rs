@@ -6,10 +6,16 @@
 //!   scratch on the same states (the check every step makes);
 //! - `<feeder>_obs_us`: writing one observation (readings, noise, relocation
 //!   targets of every work-list slot);
-//! - `<feeder>_reset_us`: one reset (attack sampling, each try checked).
+//! - `<feeder>_reset_us`: one reset (a time and a factor per load drawn,
+//!   the power flow solved with controls, attack sampling, each try checked).
 //!
-//! Each is measured in 5 rounds, the four interleaved within a round, and
-//! printed as the median (range). Run: `cargo bench -p imsm-common --bench power_env`.
+//! On IEEE 123, EPRI's ckt7 and IEEE 8500, at the default configuration
+//! (a varying state: the flow solved at every reset, controls acting),
+//! with `drift` off and then on (`<feeder>_drift_…`: a re-solve every
+//! step), and both again with the controls held (`…_held`). A case name as
+//! the argument runs that case alone. Each is measured in
+//! 5 rounds, the four interleaved within a round, and printed as the
+//! median (range). Run: `cargo bench -p imsm-common --bench power_env`.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -27,8 +33,21 @@ fn spread(mut t: Vec<f64>) -> String {
 }
 
 fn main() {
-    for (name, steps) in [("ieee123", 20_000), ("ieee8500", 2_000)] {
-        let mut env = PowerEnv::new(PowerConfig::with_case(name)).expect("env");
+    let only = std::env::args().nth(1).filter(|a| !a.starts_with('-'));
+    for (case, steps) in [("ieee123", 4_000), ("ckt7", 1_000), ("ieee8500", 100)] {
+        if only.as_ref().is_some_and(|o| o != case) {
+            continue;
+        }
+        for (drift, controls) in [(false, true), (true, true), (false, false), (true, false)] {
+            let name = format!("{case}{}{}", if drift { "_drift" } else { "" }, if controls { "" } else { "_held" });
+            bench(&name, PowerConfig { drift, controls, ..PowerConfig::with_case(case) }, steps);
+        }
+    }
+}
+
+fn bench(name: &str, cfg: PowerConfig, steps: usize) {
+    {
+        let mut env = PowerEnv::new(cfg).expect("env");
         let mut obs = vec![0.0; env.layout().len()];
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let actions = env.layout().actions();
@@ -44,7 +63,7 @@ fn main() {
             }
             step.push(t0.elapsed().as_secs_f64() * 1e6 / steps as f64);
 
-            let reps = steps / 10;
+            let reps = (steps / 10).max(10);
             let t0 = Instant::now();
             for _ in 0..reps {
                 black_box(numerical_from(env.network(), env.direct(), env.config().zero_injection));
@@ -69,5 +88,6 @@ fn main() {
         println!("{name}_step_over_observe={}", spread(ratio));
         println!("{name}_obs_us={}", spread(write));
         println!("{name}_reset_us={}", spread(reset));
+        println!("{name}_held_solves={}", env.held_solves());
     }
 }

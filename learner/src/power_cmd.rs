@@ -42,6 +42,64 @@ fn operator(
     })
 }
 
+/// The first episode's loads and readings, as `--dump-readings` describes.
+pub fn dump_readings(cfg: &TrainConfig, p: &PowerConfig, dir: &Path) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut env = PowerEnv::new(p.clone())?;
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(cfg.seed), &mut obs);
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let g = env.grid();
+    let mut loads = format!("load,factor\nloadmult,{:e}\n", env.load_multiplier());
+    for (name, f) in g.load_names.iter().zip(&env.loads().factors) {
+        writeln!(loads, "{name},{f:e}")?;
+    }
+    let table = |env: &PowerEnv, obs: &[f32]| -> Result<(String, usize)> {
+        let g = env.grid();
+        let mut out = String::from("bus,quantity,node,element,re,im\n");
+        let readings = env.readings(obs);
+        for (bus, row, v) in &readings {
+            let node = row.node.map_or(String::new(), |n| g.node_names[n].clone());
+            let element = row.branch.map_or(String::new(), |k| g.branch_names[k].clone());
+            let kind = if row.towards.is_some() { "I" } else { "V" };
+            writeln!(out, "{},{kind},{node},{element},{:e},{:e}", g.net.names[*bus], v.re, v.im)?;
+        }
+        Ok((out, readings.len()))
+    };
+    let (first, count) = table(&env, &obs)?;
+    // Then every other slot of the work list switched to voltage only (as
+    // far as budget and steps allow), for the voltage-only sensors' rows.
+    let mut toggled = 0;
+    for slot in (0..env.layout().slots).step_by(2) {
+        let s = &env.sensors()[env.work_list()[slot]];
+        if toggled + 1 >= p.max_steps {
+            break;
+        }
+        if env.silent(s) || !s.full || env.budget_left() < env.cost(PowerEnv::mode_verb()) {
+            continue;
+        }
+        let step = env.step(env.action(slot, PowerEnv::mode_verb()), &mut obs);
+        toggled += 1;
+        if step.terminated || step.truncated {
+            bail!("the episode ended after {toggled} mode changes: raise max_steps");
+        }
+    }
+    let (mixed, _) = table(&env, &obs)?;
+    let g = env.grid();
+    for (file, text) in [("loads.csv", loads), ("readings.csv", first), ("readings-voltage-only.csv", mixed)] {
+        let path = dir.join(file);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "case": p.case, "seed": cfg.seed, "readings": count, "voltage_only": toggled, "loadmult": env.load_multiplier(),
+            "loads": g.load_names.len(), "held_solves": env.held_solves(), "dir": dir.display().to_string(),
+        })
+    );
+    Ok(())
+}
+
 pub fn eval(
     cfg: &TrainConfig,
     p: &PowerConfig,

@@ -41,6 +41,13 @@ pub struct EvalArgs {
     policy: PolicyArgs,
     #[arg(long, default_value_t = 20)]
     episodes: usize,
+    /// Power only: write the first episode's state to this directory and
+    /// stop: `loads.csv` (`load,factor`, and the profile's `loadmult`) and
+    /// `readings.csv` (each reading of its first observation in volts and
+    /// amperes, with its bus, node and element), for a reference to check.
+    /// Set `noise_std=0` and `outlier_prob=0` for the noise-free readings.
+    #[arg(long)]
+    dump_readings: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -153,7 +160,13 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     let (cfg, ck) = resolve(&a.policy)?;
     if let EnvConfig::Power(p) = &cfg.env {
+        if let Some(dir) = &a.dump_readings {
+            return crate::power_cmd::dump_readings(&cfg, p, dir);
+        }
         return crate::power_cmd::eval(&cfg, p, &a.policy, ck, a.episodes);
+    }
+    if a.dump_readings.is_some() {
+        bail!("--dump-readings applies to the power environment");
     }
     let (cfg, seed, mut policy) = setup(cfg, ck, &a.policy)?;
     let e = planner::evaluate(&cfg, policy.as_mut(), a.episodes, seed)?;

@@ -21,8 +21,9 @@
 //! Elements it does not model are listed in [`Feeder::notes`] with
 //! file:line, once per class.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use faer::c64;
 use faer::linalg::solvers::Solve;
@@ -154,6 +155,29 @@ pub struct Source {
     pub e: Vec<c64>,
 }
 
+/// The control state a factor was made at, and whether Y holds the loads.
+type FactorKey = (Vec<u64>, bool);
+
+/// LU factors by [`FactorKey`], oldest first.
+#[derive(Default)]
+struct FactorCache {
+    entries: VecDeque<(FactorKey, Arc<Lu<usize, c64>>)>,
+}
+
+impl FactorCache {
+    /// Factors kept for a feeder of `nodes` nodes: about 256 k nodes' worth
+    /// (30 of IEEE 8500's, a few MB each; the 1024 most on small feeders).
+    fn capacity(nodes: usize) -> usize {
+        (262_144 / nodes.max(1)).clamp(8, 1024)
+    }
+}
+
+impl std::fmt::Debug for FactorCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FactorCache").field("entries", &self.entries.len()).finish()
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Feeder {
     pub name: String,
@@ -180,7 +204,11 @@ pub struct Feeder {
     /// `Set ControlMode=Off`: solve at the present taps and capacitor states.
     pub controls_off: bool,
     /// LU factors of Y without and with the loads' admittances, kept until a tap moves.
-    factors: [Option<Lu<usize, c64>>; 2],
+    factors: [Option<Arc<Lu<usize, c64>>>; 2],
+    /// Factors by the control state they were made at, shared by clones:
+    /// regulators revisit the same taps, so a solve after a load change
+    /// mostly finds its factors here rather than refactoring.
+    factor_cache: Arc<Mutex<FactorCache>>,
     /// The last solution, where the next solve starts (as OpenDSS's does).
     last: Option<Vec<c64>>,
     /// Each bus's voltage base, kV line to line, fixed at the first solve.
@@ -700,6 +728,7 @@ impl Feeder {
             max_control_iterations,
             controls_off,
             factors: [None, None],
+            factor_cache: Arc::default(),
             last: None,
             bus_kv: None,
             load_multiplier,
@@ -728,6 +757,29 @@ impl Feeder {
     /// Drops the LU factors after Y changed (a tap moved, a capacitor switched).
     pub(super) fn invalidate_factors(&mut self) {
         self.factors = [None, None];
+    }
+
+    /// What Y depends on that solving changes: every winding's tap and
+    /// every capacitor's closed steps.
+    fn control_key(&self) -> Vec<u64> {
+        let taps = self.transformers.iter().flat_map(|t| t.windings.iter().map(|w| w.tap.to_bits()));
+        taps.chain(self.capacitors.iter().map(|c| c.closed as u64)).collect()
+    }
+
+    /// The factors of Y (with or without the loads) at the present control
+    /// state: from the cache, or factored and kept there.
+    fn factors_now(&self, with_loads: bool) -> Result<Arc<Lu<usize, c64>>> {
+        let key = (self.control_key(), with_loads);
+        let mut cache = self.factor_cache.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, lu)) = cache.entries.iter().find(|(k, _)| *k == key) {
+            return Ok(lu.clone());
+        }
+        let lu = Arc::new(self.factor(with_loads)?);
+        if cache.entries.len() >= FactorCache::capacity(self.nodes.len()) {
+            cache.entries.pop_front();
+        }
+        cache.entries.push_back((key, lu.clone()));
+        Ok(lu)
     }
 
     /// Scales every load (one snapshot of a [`super::profile::Profile`]).
@@ -982,7 +1034,7 @@ impl Feeder {
     pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
         let slot = usize::from(with_loads);
         if self.factors[slot].is_none() {
-            self.factors[slot] = Some(self.factor(with_loads)?);
+            self.factors[slot] = Some(self.factors_now(with_loads)?);
         }
         let Some(lu) = self.factors[slot].as_ref() else { unreachable!("factored above") };
         let n = self.nodes.len();

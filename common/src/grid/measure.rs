@@ -86,6 +86,97 @@ pub struct Truth {
     pub value: c64,
 }
 
+/// One PMU reading as a linear function of the voltages (bus voltages in
+/// per unit for a MATPOWER case, node voltages in volts for a feeder):
+/// Σ coeff·V over `coeffs`. Every PMU reading is one, which is what makes
+/// a PMU's measurement model exact at every operating point.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PmuRow {
+    /// [`Quantity::Voltage`] or [`Quantity::Current`].
+    pub quantity: Quantity,
+    /// The branch (or element) a current flows into.
+    pub branch: Option<usize>,
+    /// A feeder's node; `None` for a MATPOWER bus.
+    pub node: Option<usize>,
+    pub coeffs: Vec<(usize, c64)>,
+}
+
+impl PmuRow {
+    pub fn value(&self, v: &[c64]) -> c64 {
+        self.coeffs.iter().map(|&(k, c)| c * v[k]).sum()
+    }
+
+    fn truth(&self, v: &[c64]) -> Truth {
+        truth(self.quantity, self.branch, self.node, self.value(v))
+    }
+}
+
+/// A PMU's rows at `bus` of a MATPOWER case: its voltage, then the current
+/// leaving it into each in-service branch, in branch order.
+pub fn pmu_rows(ybus: &Ybus, bus: usize) -> Vec<PmuRow> {
+    let voltage =
+        PmuRow { quantity: Quantity::Voltage, branch: None, node: None, coeffs: vec![(bus, c64::new(1.0, 0.0))] };
+    let currents = ybus.branches.iter().enumerate().filter(|(_, b)| b.from == bus || b.to == bus).map(|(k, b)| {
+        let coeffs =
+            if b.from == bus { vec![(b.from, b.yff), (b.to, b.yft)] } else { vec![(b.from, b.ytf), (b.to, b.ytt)] };
+        PmuRow { quantity: Quantity::Current, branch: Some(k), node: None, coeffs }
+    });
+    std::iter::once(voltage).chain(currents).collect()
+}
+
+/// The PMU rows at every bus of a feeder ([`FeederSnapshot::pmu`]'s
+/// readings), in one pass over its elements.
+pub fn feeder_pmu_rows(feeder: &Feeder) -> Vec<Vec<PmuRow>> {
+    let buses = feeder.buses.len();
+    let (mut nodes, mut elements) = (vec![Vec::new(); buses], vec![Vec::new(); buses]);
+    feeder.nodes.iter().enumerate().for_each(|(n, &(b, _))| nodes[b].push(n));
+    for (k, e) in feeder.elements.iter().enumerate() {
+        let mut at = e.buses.clone();
+        at.sort_unstable();
+        at.dedup();
+        if at.len() > 1 {
+            at.into_iter().for_each(|b| elements[b].push(k));
+        }
+    }
+    (0..buses).map(|b| rows_at(feeder, b, &nodes[b], &elements[b])).collect()
+}
+
+/// The PMU rows at one bus of a feeder.
+pub fn pmu_rows_at(feeder: &Feeder, bus: usize) -> Vec<PmuRow> {
+    let snap = FeederSnapshot { feeder, v: &[] };
+    let (nodes, elements): (Vec<usize>, Vec<usize>) = (snap.nodes(bus).collect(), snap.branches(bus).collect());
+    rows_at(feeder, bus, &nodes, &elements)
+}
+
+/// A PMU at `bus` with its `nodes` and the `elements` joining it to other
+/// buses: each node's voltage, then for each element (skipping opened
+/// ones, which carry nothing) the current into it from each node of the
+/// bus, its conductors on one node summed (a split-phase winding pair).
+fn rows_at(feeder: &Feeder, bus: usize, nodes: &[usize], elements: &[usize]) -> Vec<PmuRow> {
+    let mut out: Vec<PmuRow> = nodes
+        .iter()
+        .map(|&n| PmuRow {
+            quantity: Quantity::Voltage,
+            branch: None,
+            node: Some(n),
+            coeffs: vec![(n, c64::new(1.0, 0.0))],
+        })
+        .collect();
+    for &k in elements.iter().filter(|&&k| !feeder.elements[k].open) {
+        let e = &feeder.elements[k];
+        let mut on: Vec<usize> = e.nodes.iter().flatten().copied().filter(|&n| feeder.nodes[n].0 == bus).collect();
+        on.sort_unstable();
+        on.dedup();
+        out.extend(on.into_iter().map(|n| PmuRow {
+            quantity: Quantity::Current,
+            branch: Some(k),
+            node: Some(n),
+            coeffs: admittance_row(feeder, k, n),
+        }));
+    }
+    out
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reading {
     pub quantity: Quantity,
@@ -125,9 +216,7 @@ impl Snapshot<'_> {
 
     /// The true values a PMU at `bus` reads.
     pub fn pmu(&self, bus: usize) -> Vec<Truth> {
-        std::iter::once(truth(Quantity::Voltage, None, None, self.v[bus]))
-            .chain(self.incident(bus).map(|k| truth(Quantity::Current, Some(k), None, self.current(k, bus))))
-            .collect()
+        pmu_rows(self.ybus, bus).iter().map(|r| r.truth(self.v)).collect()
     }
 
     /// The true values SCADA at `bus` reads.
@@ -204,11 +293,8 @@ impl FeederSnapshot<'_> {
     }
 
     pub fn pmu(&self, bus: usize) -> Vec<Truth> {
-        let voltages = self.nodes(bus).map(|n| truth(Quantity::Voltage, None, Some(n), self.v[n]));
-        let currents = self.branches(bus).flat_map(|k| {
-            self.currents(k, bus).into_iter().map(move |(n, i)| truth(Quantity::Current, Some(k), Some(n), i))
-        });
-        voltages.chain(currents).collect()
+        let (nodes, elements): (Vec<usize>, Vec<usize>) = (self.nodes(bus).collect(), self.branches(bus).collect());
+        rows_at(self.feeder, bus, &nodes, &elements).iter().map(|r| r.truth(self.v)).collect()
     }
 
     pub fn scada(&self, bus: usize) -> Vec<Truth> {

@@ -78,7 +78,8 @@ impl Default for Costs {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PowerConfig {
-    /// `ieee123`, `ieee8500`, or a path to a MATPOWER `.m` or OpenDSS `.dss` file.
+    /// `ieee123`, `ieee8500`, EPRI's `ckt7` and `ckt24`, a bundled MATPOWER
+    /// case by name (`case14`), or a path to a `.m` or OpenDSS `.dss` file.
     pub case: String,
     /// The fraction of buses in the operator's system basis (see the module
     /// notes): in (0, 1].
@@ -107,11 +108,22 @@ pub struct PowerConfig {
     pub noise_std: f64,
     pub outlier_prob: f64,
     pub outlier_scale: [f64; 2],
-    /// Power-flow snapshots precomputed from the load profile, spread evenly
-    /// over its year; each episode draws one.
-    pub snapshots: usize,
+    /// The load multiplier over a year at 15-minute steps: a CSV file of
+    /// multipliers (see `grid::profile`), or empty (the default) for the
+    /// synthetic profile. Each episode draws a time from it.
+    pub profile: String,
     /// Seeds the synthetic load profile.
     pub profile_seed: u64,
+    /// Log-σ of each load's own lognormal factor (mean 1) on top of the
+    /// profile, drawn at every reset; 0 scales every load alike.
+    pub load_sigma: f64,
+    /// Each step advances the profile by one 15-minute interval and moves
+    /// each load's factor by an AR(1) step, and the flow is re-solved.
+    pub drift: bool,
+    /// Regulator and capacitor controls act in every episode's power flow;
+    /// `false` holds them at their nominal settings (an operator who locks
+    /// them), which is about 10× faster on IEEE 8500.
+    pub controls: bool,
 }
 
 impl Default for PowerConfig {
@@ -133,8 +145,11 @@ impl Default for PowerConfig {
             noise_std: 0.02,
             outlier_prob: 0.02,
             outlier_scale: [5.0, 10.0],
-            snapshots: 24,
+            profile: String::new(),
             profile_seed: 0,
+            load_sigma: 0.2,
+            drift: false,
+            controls: true,
         }
     }
 }
@@ -150,6 +165,8 @@ impl PowerConfig {
         match self.case.as_str() {
             "ieee123" => data.join("opendss/123Bus/IEEE123Master.dss"),
             "ieee8500" => data.join("opendss/8500-Node/Master.dss"),
+            "ckt7" => data.join("opendss/EPRI/ckt7/Master_ckt7.dss"),
+            "ckt24" => data.join("opendss/EPRI/ckt24/master_ckt24.dss"),
             other => match other.strip_prefix("case") {
                 // `case14`, `case_ieee30`, …: a bundled MATPOWER case by name.
                 Some(_) if !other.contains(['/', '.']) => data.join(format!("matpower/{other}.m")),
@@ -175,8 +192,8 @@ impl PowerConfig {
         if self.relocations > 16 {
             return f("relocations", format!("must be at most 16, got {}", self.relocations));
         }
-        if !(1..=4096).contains(&self.snapshots) {
-            return f("snapshots", format!("must be in 1..=4096, got {}", self.snapshots));
+        if !(self.load_sigma >= 0.0 && self.load_sigma <= 2.0) {
+            return f("load_sigma", format!("must be in [0, 2], got {}", self.load_sigma));
         }
         if !(self.budget >= 0.0 && self.budget.is_finite()) {
             return f("budget", format!("must be finite and >= 0, got {}", self.budget));

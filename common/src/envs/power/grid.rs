@@ -1,35 +1,43 @@
 //! What the power environment knows of its network, built once per case and
 //! shared by every instance: the topology, the PMU measurement model in per
-//! unit, a bank of solved power-flow snapshots, the covered region and the
-//! nominal sensor deployment.
+//! unit (from [`crate::grid::measure`], the model checked against OpenDSS),
+//! the load profile, the covered region and the nominal sensor deployment;
+//! and how one instance solves the network under an episode's loads.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::{Arc, Mutex, Weak};
 
 use faer::c64;
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
 
 use super::config::PowerConfig;
 use crate::grid::feeder::Feeder;
 use crate::grid::matpower::Case;
-use crate::grid::profile::{Profile, YEAR_STEPS};
+use crate::grid::measure::{self, PmuRow, Quantity};
+use crate::grid::profile::Profile;
 use crate::grid::ybus::Ybus;
 use crate::grid::{Network, pf, place};
 use crate::{Error, Result};
 
-/// Node voltages, shared.
-pub type Voltages = Arc<Vec<c64>>;
-
 /// One complex PMU reading as a linear function of the per-unit node
-/// voltages z: Σ coeff·z over `coeffs`.
+/// voltages z: Σ coeff·z over `coeffs`, a [`PmuRow`] in per unit.
 #[derive(Clone, Debug)]
 pub struct Row {
     pub coeffs: Vec<(u32, c64)>,
     /// A current row's far bus (the link it flows on); `None` for a voltage.
     pub towards: Option<usize>,
+    /// The reading in the file's units (V, A; per unit for MATPOWER) is
+    /// the per-unit one times `base`.
+    pub base: f64,
+    /// The feeder node it reads (a voltage) or the current leaves from.
+    pub node: Option<usize>,
+    /// The branch or element a current flows into.
+    pub branch: Option<usize>,
 }
 
 /// What a PMU at a bus reads: first its voltage rows, then its current rows.
@@ -39,10 +47,24 @@ pub struct BusRows {
     pub voltages: usize,
 }
 
-/// Where the case came from, for re-solving it under an outage.
-enum Source {
-    Matpower(Box<Case>),
-    Feeder,
+/// The network model the power flow runs on.
+enum Model {
+    Matpower {
+        case: Box<Case>,
+        ybus: Ybus,
+        load_buses: Vec<usize>,
+    },
+    /// At its nominal solution: controls at their settings there.
+    Feeder(Box<Feeder>),
+}
+
+/// An episode's loads: a time on the profile and a factor per load.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Loads {
+    /// A step of the profile (15 minutes each).
+    pub time: usize,
+    /// One per [`Grid::load_names`], on P and Q, on top of the profile's multiplier.
+    pub factors: Vec<f64>,
 }
 
 pub struct Grid {
@@ -51,15 +73,21 @@ pub struct Grid {
     /// Complex states: a MATPOWER bus, or a feeder node (one phase of a bus).
     pub states: usize,
     pub bus_of_state: Vec<usize>,
-    /// |V| of each state at the nominal snapshot: z = V / vbase.
+    /// |V| of each state at the nominal solution: z = V / vbase.
     pub vbase: Vec<f64>,
     pub rows: Vec<BusRows>,
     /// The most readings any bus's PMU has: the observation's slot width.
     pub max_rows: usize,
-    /// Node voltages (the file's units) of each precomputed snapshot.
-    pub snapshots: Vec<Arc<Vec<c64>>>,
-    /// The load multiplier each snapshot was solved at.
-    pub multipliers: Vec<f64>,
+    /// Node voltages (the file's units) at nominal load: every solve starts here.
+    pub nominal: Vec<c64>,
+    /// The load multiplier over the year.
+    pub profile: Profile,
+    /// The loads that get factors: a feeder's `load.name`s, or a MATPOWER
+    /// case's buses with demand (by bus number).
+    pub load_names: Vec<String>,
+    /// `bus.phase` of each feeder node, and each branch's (element's) name.
+    pub node_names: Vec<String>,
+    pub branch_names: Vec<String>,
     /// Links whose loss leaves the network connected (candidate outages).
     pub outages: Vec<(usize, usize)>,
     pub source_bus: usize,
@@ -67,9 +95,7 @@ pub struct Grid {
     pub covered: Vec<bool>,
     /// The nominal deployment: a minimum PMU placement without zero injection.
     pub deployment: Vec<usize>,
-    source: Source,
-    /// Voltages under an outage, by (snapshot, outage).
-    outage_cache: Mutex<HashMap<(usize, usize), Voltages>>,
+    model: Model,
 }
 
 impl std::fmt::Debug for Grid {
@@ -83,13 +109,14 @@ impl std::fmt::Debug for Grid {
 pub fn shared(cfg: &PowerConfig) -> Result<Arc<Grid>> {
     static CACHE: Mutex<Vec<(String, Weak<Grid>)>> = Mutex::new(Vec::new());
     let key = format!(
-        "{}|{:?}|{}|{}|{}|{}",
+        "{}|{:?}|{}|{}|{}|{}|{}",
         cfg.case_path().display(),
         cfg.sensors,
         cfg.coverage,
         cfg.coverage_seed,
-        cfg.snapshots,
-        cfg.profile_seed
+        cfg.profile,
+        cfg.profile_seed,
+        cfg.zero_injection
     );
     let mut cache = CACHE.lock().unwrap_or_else(|p| p.into_inner());
     cache.retain(|(_, w)| w.strong_count() > 0);
@@ -105,9 +132,14 @@ impl Grid {
     pub fn build(cfg: &PowerConfig) -> Result<Self> {
         let path = cfg.case_path();
         let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        let profile = if cfg.profile.is_empty() {
+            Profile::synthetic_load(cfg.profile_seed)
+        } else {
+            Profile::from_csv(Path::new(&cfg.profile))?
+        };
         let mut g = match ext.as_deref() {
-            Some("m") => Self::from_matpower(&path, cfg)?,
-            Some("dss") => Self::from_feeder(&path, cfg)?,
+            Some("m") => Self::from_matpower(&path, profile)?,
+            Some("dss") => Self::from_feeder(&path, profile)?,
             _ => {
                 return Err(Error::config(
                     "env.case",
@@ -155,28 +187,24 @@ impl Grid {
         Ok(g)
     }
 
-    fn from_matpower(path: &Path, cfg: &PowerConfig) -> Result<Self> {
+    fn from_matpower(path: &Path, profile: Profile) -> Result<Self> {
         let case = Case::load(path)?;
         let net = Network::from_matpower(&case);
         let ybus = Ybus::from_case(&case);
         let n = case.buses.len();
-        let mut rows: Vec<BusRows> = (0..n)
-            .map(|b| BusRows {
-                rows: vec![Row { coeffs: vec![(b as u32, c64::new(1.0, 0.0))], towards: None }],
-                voltages: 1,
-            })
-            .collect();
-        for br in &ybus.branches {
-            let (f, t) = (br.from, br.to);
-            rows[f].rows.push(Row { coeffs: vec![(f as u32, br.yff), (t as u32, br.yft)], towards: Some(t) });
-            rows[t].rows.push(Row { coeffs: vec![(f as u32, br.ytf), (t as u32, br.ytt)], towards: Some(f) });
-        }
-        let multipliers = multipliers(cfg);
-        let snapshots =
-            multipliers.iter().map(|&m| solve_matpower(&case, m, None).map(Arc::new)).collect::<Result<Vec<_>>>()?;
-        let nominal = solve_matpower(&case, 1.0, None)?;
+        let pmu: Vec<Vec<PmuRow>> = (0..n).map(|b| measure::pmu_rows(&ybus, b)).collect();
+        let other = |b: usize, k: usize| {
+            let br = &ybus.branches[k];
+            if br.from == b { br.to } else { br.from }
+        };
+        let rows = bus_rows(&pmu, other);
+        let load_buses: Vec<usize> = (0..n).filter(|&b| case.buses[b].pd != 0.0 || case.buses[b].qd != 0.0).collect();
+        let load_names = load_buses.iter().map(|&b| case.buses[b].id.to_string()).collect();
+        let nominal = solve_matpower(&case, &ybus, &load_buses, 1.0, None, None)?;
         let source_bus = case.buses.iter().position(|b| b.kind == crate::grid::matpower::BusKind::Ref).unwrap_or(0);
         let outages = non_bridges(&net);
+        let branch_names =
+            ybus.branches.iter().map(|b| format!("{}-{}", case.buses[b.from].id, case.buses[b.to].id)).collect();
         let mut g = Self {
             name: case.name.clone(),
             net,
@@ -185,91 +213,31 @@ impl Grid {
             vbase: vec![1.0; n],
             rows,
             max_rows: 0,
-            snapshots,
-            multipliers,
+            nominal: nominal.clone(),
+            profile,
+            load_names,
+            node_names: case.buses.iter().map(|b| b.id.to_string()).collect(),
+            branch_names,
             outages,
             source_bus,
             covered: Vec::new(),
             deployment: Vec::new(),
-            source: Source::Matpower(Box::new(case)),
-            outage_cache: Mutex::new(HashMap::new()),
+            model: Model::Matpower { case: Box::new(case), ybus, load_buses },
         };
         g.scale(&nominal);
         Ok(g)
     }
 
-    fn from_feeder(path: &Path, cfg: &PowerConfig) -> Result<Self> {
+    fn from_feeder(path: &Path, profile: Profile) -> Result<Self> {
         let mut f = Feeder::load(path)?;
         let net = Network::from_feeder(&f);
         let nodes = f.nodes.len();
         let bus_of_state: Vec<usize> = f.nodes.iter().map(|&(b, _)| b).collect();
-        let mut rows: Vec<BusRows> = vec![BusRows::default(); f.buses.len()];
-        for (n, &b) in bus_of_state.iter().enumerate() {
-            rows[b].rows.push(Row { coeffs: vec![(n as u32, c64::new(1.0, 0.0))], towards: None });
-            rows[b].voltages += 1;
-        }
-        for e in f.elements.iter().filter(|e| !e.open) {
-            let m = e.nodes.len();
-            let mut buses = e.buses.clone();
-            buses.sort_unstable();
-            buses.dedup();
-            if buses.len() < 2 {
-                continue;
-            }
-            for &b in &buses {
-                let towards = buses.iter().copied().find(|&o| o != b);
-                // The current into the element at each of b's nodes, its
-                // conductors on one node summed (a split-phase pair).
-                let mut at: Vec<(usize, Vec<(u32, c64)>)> = Vec::new();
-                for a in 0..m {
-                    let Some(node) = e.nodes[a].filter(|&k| bus_of_state[k] == b) else { continue };
-                    let slot = match at.iter().position(|(k, _)| *k == node) {
-                        Some(i) => i,
-                        None => {
-                            at.push((node, Vec::new()));
-                            at.len() - 1
-                        }
-                    };
-                    for j in 0..m {
-                        let (Some(col), y) = (e.nodes[j], e.y[a * m + j]) else { continue };
-                        let c = &mut at[slot].1;
-                        match c.iter_mut().find(|(k, _)| *k == col as u32) {
-                            Some((_, v)) => *v += y,
-                            None => c.push((col as u32, y)),
-                        }
-                    }
-                }
-                at.sort_by_key(|(k, _)| *k);
-                rows[b].rows.extend(at.into_iter().map(|(_, coeffs)| Row { coeffs, towards }));
-            }
-        }
+        let other = |b: usize, k: usize| f.elements[k].buses.iter().copied().find(|&o| o != b).unwrap_or(b);
+        let rows = bus_rows(&measure::feeder_pmu_rows(&f), other);
+        // The nominal solve leaves the controls at their settings there,
+        // where every episode's solve starts.
         let nominal = f.solve()?.v;
-        let multipliers = multipliers(cfg);
-        let mut snapshots = Vec::with_capacity(cfg.snapshots);
-        let mut held = 0;
-        for &m in &multipliers {
-            let mut g = f.clone();
-            g.set_load_multiplier(m)?;
-            let v = match g.solve() {
-                Ok(s) => s.v,
-                // Where the controls hunt (IEEE 8500's below about 0.6 of
-                // its load; OpenDSS exceeds its control iterations there
-                // too), hold them at their nominal settings, as an operator
-                // would lock them.
-                Err(Error::NoConvergence { .. }) => {
-                    held += 1;
-                    let mut g = f.clone();
-                    g.controls_off = true;
-                    g.set_load_multiplier(m)?;
-                    g.solve()?.v
-                }
-                Err(e) => return Err(e),
-            };
-            snapshots.push(Arc::new(v));
-        }
-        if held > 0 {
-            tracing::info!(feeder = %f.name, held, of = multipliers.len(), "snapshots solved with controls held at their nominal settings");
-        }
         let source_bus = f.source.nodes.iter().flatten().next().map_or(0, |&n| bus_of_state[n]);
         let mut g = Self {
             name: f.name.clone(),
@@ -279,21 +247,23 @@ impl Grid {
             vbase: vec![1.0; nodes],
             rows,
             max_rows: 0,
-            snapshots,
-            multipliers,
+            nominal: nominal.clone(),
+            profile,
+            load_names: f.load_groups.iter().map(|(n, _)| n.clone()).collect(),
+            node_names: (0..nodes).map(|n| f.node_name(n)).collect(),
+            branch_names: f.elements.iter().map(|e| e.name.clone()).collect(),
             // A line outage on a radial feeder islands what lies beyond it.
             outages: Vec::new(),
             source_bus,
             covered: Vec::new(),
             deployment: Vec::new(),
-            source: Source::Feeder,
-            outage_cache: Mutex::new(HashMap::new()),
+            model: Model::Feeder(Box::new(f)),
         };
         g.scale(&nominal);
         Ok(g)
     }
 
-    /// Per-unit scaling at the nominal snapshot: each state by its |V|, each
+    /// Per-unit scaling at the nominal solution: each state by its |V|, each
     /// current row by the largest nominal current of its bus's rows on the
     /// same link, so that readings are near 1 and the rows stay linear in z.
     fn scale(&mut self, v0: &[c64]) {
@@ -318,6 +288,7 @@ impl Grid {
                         if b > FLOOR { b } else { 1.0 }
                     }
                 };
+                row.base = base;
                 for (s, c) in &mut row.coeffs {
                     *c *= vb[*s as usize] / base;
                 }
@@ -330,50 +301,207 @@ impl Grid {
         v.iter().zip(&self.vbase).map(|(v, b)| v / b).collect()
     }
 
-    /// Node voltages of snapshot `t` with `outage` out, solved once and kept.
-    pub fn voltages(&self, t: usize, outage: Option<usize>) -> Result<Arc<Vec<c64>>> {
-        let Some(k) = outage else { return Ok(self.snapshots[t].clone()) };
-        let mut cache = self.outage_cache.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(v) = cache.get(&(t, k)) {
-            return Ok(v.clone());
-        }
-        let Source::Matpower(case) = &self.source else {
-            return Err(Error::config("env.attack.line_outage", "outages are modelled on MATPOWER cases only"));
-        };
-        let v = Arc::new(solve_matpower(case, self.multipliers[t], Some(self.outages[k]))?);
-        cache.insert((t, k), v.clone());
-        Ok(v)
+    /// The nominal loads: the profile's first step, every factor 1.
+    pub fn nominal_loads(&self) -> Loads {
+        Loads { time: 0, factors: vec![1.0; self.load_names.len()] }
     }
+
+    /// An episode's loads: a uniform time of the profile, and per load an
+    /// independent lognormal factor of mean 1 and log-σ `sigma`.
+    pub fn draw_loads(&self, rng: &mut ChaCha8Rng, sigma: f64) -> Loads {
+        let time = rng.random_range(0..self.profile.values.len());
+        let factors = (0..self.load_names.len()).map(|_| lognormal(rng.sample(StandardNormal), sigma)).collect();
+        Loads { time, factors }
+    }
+
+    /// One 15-minute step of drift: the profile's next step, and each
+    /// factor's log an AR(1) process, ρ = [`DRIFT_RHO`], that keeps its
+    /// stationary law (the one [`Grid::draw_loads`] draws from).
+    pub fn drift(&self, loads: &Loads, rng: &mut ChaCha8Rng, sigma: f64) -> Loads {
+        let time = (loads.time + 1) % self.profile.values.len();
+        let innovation = (1.0 - DRIFT_RHO * DRIFT_RHO).sqrt();
+        let factors = loads
+            .factors
+            .iter()
+            .map(|&f| {
+                let x = if sigma > 0.0 { (f.ln() + sigma * sigma / 2.0) / sigma } else { 0.0 };
+                let n: f64 = rng.sample(StandardNormal);
+                lognormal(DRIFT_RHO * x + innovation * n, sigma)
+            })
+            .collect();
+        Loads { time, factors }
+    }
+
+    /// A solver of this network for one environment instance.
+    pub fn solver(&self, controls: bool) -> Solver {
+        Solver { feeder: None, dirty: true, held: 0, controls }
+    }
+}
+
+/// The correlation of a load factor's log from one 15-minute step to the next.
+pub const DRIFT_RHO: f64 = 0.95;
+
+/// exp(σx − σ²/2): a lognormal factor of mean 1 from a standard normal x.
+fn lognormal(x: f64, sigma: f64) -> f64 {
+    (sigma * x - sigma * sigma / 2.0).exp()
+}
+
+/// One instance's copy of the feeder, whose controls move as it solves.
+#[derive(Clone, Default)]
+pub struct Solver {
+    feeder: Option<Feeder>,
+    /// The copy's controls have moved from the nominal settings.
+    dirty: bool,
+    /// Solves whose controls did not settle, and were held (see [`Solver::solve`]).
+    pub held: u64,
+    /// Whether the controls act ([`PowerConfig::controls`]).
+    controls: bool,
+}
+
+impl std::fmt::Debug for Solver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Solver").field("held", &self.held).finish_non_exhaustive()
+    }
+}
+
+/// A solved episode: node voltages (the file's units) and, where the
+/// controls moved a regulator's taps, the PMU rows of the buses at it.
+#[derive(Clone, Debug, Default)]
+pub struct Solved {
+    pub v: Vec<c64>,
+    pub rows: Vec<(usize, BusRows)>,
+}
+
+impl Solver {
+    /// The network under `loads` with `outage` out, solved from the nominal
+    /// solution with controls (from their nominal settings), so that the
+    /// result depends on nothing but its arguments: the same bits on every
+    /// instance and after a resume. Where the controls hunt (IEEE 8500's
+    /// below about 0.6 of its load; OpenDSS exceeds its control iterations
+    /// there too), they are held at their nominal settings, as an operator
+    /// would lock them, and [`Solver::held`] counts it.
+    pub fn solve(&mut self, grid: &Grid, loads: &Loads, outage: Option<usize>) -> Result<Solved> {
+        let m = grid.profile.at(loads.time);
+        match &grid.model {
+            Model::Matpower { case, ybus, load_buses } => {
+                let out = outage.map(|k| grid.outages[k]);
+                let v = solve_matpower(case, ybus, load_buses, m, Some(&loads.factors), out)?;
+                Ok(Solved { v, rows: Vec::new() })
+            }
+            Model::Feeder(base) => {
+                if self.dirty || self.feeder.is_none() {
+                    let mut f = (**base).clone();
+                    f.controls_off = !self.controls;
+                    self.feeder = Some(f);
+                    self.dirty = false;
+                }
+                let f = self.feeder.as_mut().expect("set above");
+                f.set_load_multiplier(m)?;
+                f.set_load_factors(&loads.factors)?;
+                f.set_warm_start(Some(grid.nominal.clone()))?;
+                let solved = match f.solve() {
+                    Ok(s) => s,
+                    Err(Error::NoConvergence { .. }) => {
+                        self.held += 1;
+                        let mut held = (**base).clone();
+                        held.controls_off = true;
+                        held.set_load_multiplier(m)?;
+                        held.set_load_factors(&loads.factors)?;
+                        held.set_warm_start(Some(grid.nominal.clone()))?;
+                        self.dirty = true;
+                        return Ok(Solved { v: held.solve()?.v, rows: Vec::new() });
+                    }
+                    Err(e) => return Err(e),
+                };
+                if solved.events.is_empty() {
+                    return Ok(Solved { v: solved.v, rows: Vec::new() });
+                }
+                // A tap or a capacitor moved: the next solve starts from a fresh copy,
+                // and the PMU rows across a moved regulator get its admittance.
+                self.dirty = true;
+                let f = self.feeder.as_ref().expect("set above");
+                let mut buses: Vec<usize> = (0..f.elements.len())
+                    .filter(|&k| f.elements[k].y != base.elements[k].y && f.elements[k].buses.len() > 1)
+                    .flat_map(|k| f.elements[k].buses.iter().copied())
+                    .collect();
+                buses.sort_unstable();
+                buses.dedup();
+                let rows = buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
+                Ok(Solved { v: solved.v, rows })
+            }
+        }
+    }
+}
+
+impl Grid {
+    /// Bus `b`'s rows with the coefficients of `pmu` (the same readings on
+    /// different admittances), in the grid's per unit.
+    fn rescaled(&self, b: usize, pmu: &[PmuRow]) -> BusRows {
+        let mut out = self.rows[b].clone();
+        for (row, p) in out.rows.iter_mut().zip(pmu) {
+            row.coeffs = p.coeffs.iter().map(|&(s, c)| (s as u32, c * self.vbase[s] / row.base)).collect();
+        }
+        out
+    }
+}
+
+/// Per-bus rows from [`PmuRow`]s, voltages first; `other(b, k)` is the far
+/// bus of branch `k` from `b`. Coefficients stay in the file's units until
+/// [`Grid::scale`].
+fn bus_rows(pmu: &[Vec<PmuRow>], other: impl Fn(usize, usize) -> usize) -> Vec<BusRows> {
+    pmu.iter()
+        .enumerate()
+        .map(|(b, rows)| {
+            let voltages = rows.iter().filter(|r| r.quantity == Quantity::Voltage).count();
+            let rows = rows
+                .iter()
+                .map(|r| Row {
+                    coeffs: r.coeffs.iter().map(|&(s, c)| (s as u32, c)).collect(),
+                    towards: r.branch.map(|k| other(b, k)),
+                    base: 1.0,
+                    node: r.node,
+                    branch: r.branch,
+                })
+                .collect();
+            BusRows { rows, voltages }
+        })
+        .collect()
 }
 
 fn row_value(row: &Row, v: &[c64]) -> c64 {
     row.coeffs.iter().map(|&(s, c)| c * v[s as usize]).sum()
 }
 
-/// The load multipliers of the snapshots: the synthetic profile's, at steps
-/// spread evenly over its year (1460 steps apart for 24, so that the time of
-/// day moves by 5 h from one to the next).
-fn multipliers(cfg: &PowerConfig) -> Vec<f64> {
-    let p = Profile::synthetic_load(cfg.profile_seed);
-    (0..cfg.snapshots).map(|t| p.at(t * YEAR_STEPS / cfg.snapshots)).collect()
-}
-
-/// A MATPOWER case's bus voltages (pu) with its loads scaled by `m` and the
-/// branches of `outage` (a bus pair, by index) out of service.
-fn solve_matpower(case: &Case, m: f64, outage: Option<(usize, usize)>) -> Result<Vec<c64>> {
+/// A MATPOWER case's bus voltages (pu) with its loads scaled by `m`, each
+/// load bus's also by its factor, and the branches of `outage` (a bus
+/// pair, by index) out of service.
+fn solve_matpower(
+    case: &Case,
+    ybus: &Ybus,
+    load_buses: &[usize],
+    m: f64,
+    factors: Option<&[f64]>,
+    outage: Option<(usize, usize)>,
+) -> Result<Vec<c64>> {
     let mut c = case.clone();
-    for b in &mut c.buses {
-        b.pd *= m;
-        b.qd *= m;
+    for (i, &b) in load_buses.iter().enumerate() {
+        let f = m * factors.map_or(1.0, |f| f[i]);
+        c.buses[b].pd *= f;
+        c.buses[b].qd *= f;
     }
-    if let Some((a, b)) = outage {
-        let (ia, ib) = (c.buses[a].id, c.buses[b].id);
-        for br in c.branches.iter_mut().filter(|br| (br.from, br.to) == (ia, ib) || (br.from, br.to) == (ib, ia)) {
-            br.in_service = false;
+    let rebuilt;
+    let y = match outage {
+        None => ybus,
+        Some((a, b)) => {
+            let (ia, ib) = (c.buses[a].id, c.buses[b].id);
+            for br in c.branches.iter_mut().filter(|br| (br.from, br.to) == (ia, ib) || (br.from, br.to) == (ib, ia)) {
+                br.in_service = false;
+            }
+            rebuilt = Ybus::from_case(&c);
+            &rebuilt
         }
-    }
-    let y = Ybus::from_case(&c);
-    Ok(pf::newton_raphson(&c, &y, pf::Options::default())?.phasors())
+    };
+    Ok(pf::newton_raphson(&c, y, pf::Options::default())?.phasors())
 }
 
 /// The covered region: the first ⌈c·n⌉ buses reached breadth-first from the

@@ -61,7 +61,7 @@ use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
 pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
-use grid::Grid;
+use grid::{BusRows, Grid, Loads, Solver};
 
 /// The largest network an episode's return is bounded by (the learner
 /// rejects episodes outside the bound).
@@ -101,7 +101,6 @@ pub struct Sensor {
 /// One episode's attack or contingency.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Attack {
-    pub snapshot: usize,
     /// Index into [`Grid::outages`].
     pub outage: Option<usize>,
     pub jammed: Option<usize>,
@@ -191,6 +190,8 @@ struct State {
     noise_seed: u64,
     /// Attack draws discarded because they left the network observable.
     redraws: u64,
+    /// The episode's loads (the physical state's cause).
+    loads: Loads,
 }
 
 pub struct PowerEnv {
@@ -202,8 +203,13 @@ pub struct PowerEnv {
     net: Network,
     /// ...which this is, once built (cloning IEEE 8500's topology per try is not free).
     net_outage: Option<Option<usize>>,
-    /// Per-unit states of the episode's snapshot.
+    /// Per-unit states of the episode's power flow...
     z: Vec<c64>,
+    /// ...the PMU rows at buses whose admittances the controls moved...
+    moved: Vec<(usize, BusRows)>,
+    /// ...and what they were solved for.
+    solved_for: Option<(Loads, Option<usize>)>,
+    solver: Solver,
     observed: Vec<bool>,
     /// Sensor indices in work-list order.
     list: Vec<usize>,
@@ -239,7 +245,7 @@ impl PowerEnv {
         let state = State {
             rng: ChaCha8Rng::seed_from_u64(0),
             sensors,
-            attack: Attack { snapshot: 0, outage: None, jammed: None, faults: Vec::new() },
+            attack: Attack { outage: None, jammed: None, faults: Vec::new() },
             spent: 0.0,
             steps: 0,
             base_count: 0,
@@ -247,9 +253,11 @@ impl PowerEnv {
             done: true,
             noise_seed: 0,
             redraws: 0,
+            loads: grid.nominal_loads(),
         };
         let net = grid.net.clone();
         let n = grid.net.len();
+        let solver = grid.solver(cfg.controls);
         let physics = PowerPhysics { grid: grid.clone(), layout };
         let mut env = Self {
             cfg,
@@ -259,6 +267,9 @@ impl PowerEnv {
             net,
             net_outage: None,
             z: Vec::new(),
+            moved: Vec::new(),
+            solved_for: None,
+            solver,
             observed: vec![false; n],
             list: Vec::new(),
             physics,
@@ -386,11 +397,22 @@ impl PowerEnv {
             self.net = net;
             self.net_outage = Some(a.outage);
         }
-        if a.snapshot >= self.grid.snapshots.len() || a.jammed.is_some_and(|c| c >= self.cfg.channels) {
+        if a.jammed.is_some_and(|c| c >= self.cfg.channels) || a.outage.is_some_and(|k| k >= self.grid.outages.len()) {
             return Err(Error::State("the attack does not fit this scenario".into()));
         }
-        let v = self.grid.voltages(a.snapshot, a.outage)?;
-        self.z = self.grid.per_unit(&v);
+        let loads = &self.state.loads;
+        if loads.factors.len() != self.grid.load_names.len()
+            || loads.factors.iter().any(|f| !(f.is_finite() && *f >= 0.0))
+        {
+            return Err(Error::State(format!("the loads need {} finite factors ≥ 0", self.grid.load_names.len())));
+        }
+        let key = (loads.clone(), a.outage);
+        if self.solved_for.as_ref() != Some(&key) {
+            let solved = self.solver.solve(&self.grid, &key.0, key.1)?;
+            self.z = self.grid.per_unit(&solved.v);
+            self.moved = solved.rows;
+            self.solved_for = Some(key);
+        }
         self.observe();
         self.rank();
         Ok(())
@@ -470,7 +492,6 @@ impl PowerEnv {
     fn draw_attack(&mut self) -> Result<Attack> {
         let (cfg, grid) = (self.cfg.clone(), self.grid.clone());
         let rng = &mut self.state.rng;
-        let snapshot = rng.random_range(0..grid.snapshots.len());
         let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
             .then(|| rng.random_range(0..grid.outages.len()));
         let jammed = rng.random_bool(cfg.attack.jam).then(|| rng.random_range(0..cfg.channels));
@@ -497,7 +518,7 @@ impl PowerEnv {
             })
             .collect();
         faults.sort_by_key(|f| f.0);
-        let mut attack = Attack { snapshot, outage, jammed, faults };
+        let mut attack = Attack { outage, jammed, faults };
         if self.apply(attack.clone()).is_err() {
             // An outage whose power flow diverges: keep the rest of the attack.
             attack.outage = None;
@@ -528,8 +549,9 @@ impl PowerEnv {
         Ok(())
     }
 
-    /// Starts an episode under a given attack, for hand-built scenarios.
-    pub fn reset_to(&mut self, attack: Attack, obs: &mut [f32]) -> Result<()> {
+    /// Starts an episode under a given attack and loads, for hand-built scenarios.
+    pub fn reset_to(&mut self, attack: Attack, loads: Loads, obs: &mut [f32]) -> Result<()> {
+        self.state.loads = loads;
         self.apply(attack)?;
         self.write_obs(obs);
         Ok(())
@@ -595,6 +617,56 @@ impl PowerEnv {
         true
     }
 
+    /// The PMU rows at `bus` this episode: the grid's, or where the controls
+    /// moved a regulator, its admittance now.
+    fn rows_at(&self, bus: usize) -> &BusRows {
+        self.moved.iter().find(|(b, _)| *b == bus).map_or(&self.grid.rows[bus], |(_, r)| r)
+    }
+
+    /// The episode's loads.
+    pub fn loads(&self) -> &Loads {
+        &self.state.loads
+    }
+
+    /// The load multiplier of the profile at the episode's time.
+    pub fn load_multiplier(&self) -> f64 {
+        self.grid.profile.at(self.state.loads.time)
+    }
+
+    /// Per-unit voltage of every state this step (the physical state z).
+    pub fn state_voltages(&self) -> &[c64] {
+        &self.z
+    }
+
+    /// Power flows that needed the controls held (see [`Solver::solve`]).
+    pub fn held_solves(&self) -> u64 {
+        self.solver.held
+    }
+
+    /// Each good reading `obs` carries (flagged frames, which an attack
+    /// distorts, left out), slot by slot, in the file's units (V and A for
+    /// a feeder, per unit for a MATPOWER case): (sensor bus, its row at that
+    /// bus, value). With `noise_std = 0` and `outlier_prob = 0` these are
+    /// the noise-free readings, which a reference can check.
+    pub fn readings(&self, obs: &[f32]) -> Vec<(usize, &grid::Row, c64)> {
+        let l = self.layout;
+        let mut out = Vec::new();
+        for (j, &k) in self.list.iter().enumerate() {
+            let s = &self.state.sensors[k];
+            if self.silent(s) || self.flagged(s) || !self.grid.covered[s.site] {
+                continue;
+            }
+            let rows = self.rows_at(s.site);
+            let count = if s.full { rows.rows.len() } else { rows.voltages };
+            for (r, row) in rows.rows.iter().take(count).enumerate() {
+                let at = j * l.block() + l.readings() + 2 * r;
+                let v = c64::new(f64::from(obs[at]), f64::from(obs[at + 1]));
+                out.push((s.site, row, v * row.base));
+            }
+        }
+        out
+    }
+
     /// Writes the observation of the current state.
     pub fn write_obs(&self, obs: &mut [f32]) {
         let l = self.layout;
@@ -619,7 +691,7 @@ impl PowerEnv {
             if silent || !covered {
                 continue;
             }
-            let rows = &self.grid.rows[s.site];
+            let rows = self.rows_at(s.site);
             let count = if s.full { rows.rows.len() } else { rows.voltages };
             let out = self.state.attack.outage.map(|o| self.grid.outages[o]);
             for (r, row) in rows.rows.iter().take(count).enumerate() {
@@ -672,8 +744,8 @@ impl Env for PowerEnv {
         if let Some(s) = seed {
             self.state.rng = ChaCha8Rng::seed_from_u64(s);
         }
-        // The grid's snapshots were solved when the environment was made,
-        // and an outage that diverges is dropped, so sampling cannot fail.
+        let sigma = self.cfg.load_sigma;
+        self.state.loads = self.grid.draw_loads(&mut self.state.rng, sigma);
         // The construction's probe found attacks that leave the network
         // unobservable, so 4096 misses in a row do not happen in practice;
         // if they do, the episode starts from the last draw, logged loudly.
@@ -696,8 +768,19 @@ impl Env for PowerEnv {
             self.act(k, action % verbs);
         }
         let cost = self.state.spent - spent;
-        self.observe();
-        self.rank();
+        if self.cfg.drift {
+            let sigma = self.cfg.load_sigma;
+            self.state.loads = self.grid.drift(&self.state.loads, &mut self.state.rng, sigma);
+            if let Err(e) = self.rebuild() {
+                // The last solution stands; a drift step that diverges is logged, not fatal.
+                tracing::warn!(case = %self.cfg.case, "drift: {e}");
+                self.observe();
+                self.rank();
+            }
+        } else {
+            self.observe();
+            self.rank();
+        }
         self.state.noise_seed = self.state.rng.random();
         let terminated = finish || self.state.count == self.net.len();
         let truncated = !terminated && self.state.steps >= self.cfg.max_steps;

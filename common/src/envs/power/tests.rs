@@ -31,12 +31,12 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     let k9 = env.sensors().iter().position(|s| s.site == bus(&env, "9")).unwrap();
     let mut obs = vec![0.0; env.layout().len()];
     let attack = Attack {
-        snapshot: 0,
         outage: None,
         jammed: None,
         faults: vec![(k6, Fault::Silenced, (1.0, 0.0)), (k9, Fault::Silenced, (1.0, 0.0))],
     };
-    env.reset_to(attack, &mut obs).unwrap();
+    let loads = env.grid().nominal_loads();
+    env.reset_to(attack, loads, &mut obs).unwrap();
     assert_eq!(env.base_count(), 8);
     let dark: Vec<&str> = (0..14).filter(|&b| !env.observed()[b]).map(|b| env.grid().net.names[b].as_str()).collect();
     assert_eq!(dark, ["6", "10", "11", "12", "13", "14"]);
@@ -130,7 +130,16 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
                 assert!((0.85..1.15).contains(&m), "{case}: slot {j} reads |V| = {m} pu");
             }
         }
+        // g knows the nominal taps: slots at a regulator the controls moved
+        // this episode read its new ratio, which g does not (see the README).
+        let moved: Vec<usize> = (0..l.slots)
+            .filter(|&j| env.moved.iter().any(|(bus, _)| *bus == env.state.sensors[env.list[j]].site))
+            .collect();
+        assert!(moved.len() <= 4, "{case}: {} slots at moved regulators", moved.len());
         for (k, (&p, &q)) in phi.iter().zip(&g).enumerate() {
+            if moved.contains(&(k / (2 * l.rows))) {
+                continue;
+            }
             assert!((f64::from(p) - q).abs() < 1e-5 * f64::from(scale), "{case}: reading {k}: {p} vs g(z_true) {q}");
         }
         // H is the network's, not a selection: current rows mix buses.
