@@ -177,7 +177,7 @@ pub fn render(
         "{}",
         serde_json::json!({
             "out": out, "policy": op.name(), "seed": cfg.seed, "success": env.success(), "return": ret,
-            "spent": env.spent(), "faults": a.faults.len(), "jammed_channel": a.jammed,
+            "spent": env.spent(), "faults": a.faults.len(), "jammed": a.jammed,
             "line_outage": a.outage.map(|k| {
                 let (x, y) = env.grid().outages[k];
                 format!("{}-{}", env.grid().net.names[x], env.grid().net.names[y])

@@ -92,7 +92,11 @@ impl Baseline1 {
             return [PowerEnv::reenable_verb(), PowerEnv::mode_verb()];
         }
         let g = env.grid();
-        let peers: Vec<_> = env.sensors().iter().filter(|o| o.channel == s.channel && g.covered[o.site]).collect();
+        let peers: Vec<_> = env
+            .sensors()
+            .iter()
+            .filter(|o| o.channel == s.channel && o.section == s.section && g.covered[o.site])
+            .collect();
         if peers.len() >= 2 && peers.iter().all(|o| env.silent(o)) {
             [PowerEnv::channel_verb(), PowerEnv::reenable_verb()]
         } else {

@@ -35,9 +35,14 @@ pub struct AttackConfig {
     /// k: sensors compromised per episode.
     pub sensors: usize,
     pub mix: AttackMix,
-    /// Probability that one communication channel is jammed as well,
-    /// silencing every sensor on it.
+    /// Probability that one communication channel of one feeder section
+    /// is jammed as well, silencing every sensor of the section on it.
     pub jam: f64,
+    /// Sensors per feeder section: consecutive groups of this many in
+    /// breadth-first order from the source. A jam's reach scales with this,
+    /// not with the feeder, so that a large feeder's jam is a local event
+    /// (IEEE 8500's 1747 sensors are 28 sections; IEEE 123's 51, one).
+    pub section: usize,
     /// Probability of a line outage as well: a branch whose loss leaves the
     /// network connected (none on a radial feeder).
     pub line_outage: f64,
@@ -45,7 +50,7 @@ pub struct AttackConfig {
 
 impl Default for AttackConfig {
     fn default() -> Self {
-        Self { sensors: 3, mix: AttackMix::default(), jam: 0.2, line_outage: 0.3 }
+        Self { sensors: 3, mix: AttackMix::default(), jam: 0.2, section: 64, line_outage: 0.3 }
     }
 }
 
@@ -210,6 +215,9 @@ impl PowerConfig {
             if !(0.0..=1.0).contains(&v) {
                 return f(&format!("attack.{name}"), format!("a probability in [0, 1], got {v}"));
             }
+        }
+        if a.section == 0 {
+            return f("attack.section", "must be at least 1 sensor".into());
         }
         if self.channels == 1 && a.jam > 0.0 {
             return f(

@@ -92,6 +92,8 @@ pub struct Sensor {
     pub site: usize,
     pub fault: Fault,
     pub channel: usize,
+    /// Its feeder section (see [`AttackConfig::section`]); a jam reaches one.
+    pub section: usize,
     /// Reports voltage and currents; otherwise voltage only.
     pub full: bool,
     /// The complex factor false data multiplies readings by.
@@ -103,7 +105,8 @@ pub struct Sensor {
 pub struct Attack {
     /// Index into [`Grid::outages`].
     pub outage: Option<usize>,
-    pub jammed: Option<usize>,
+    /// (section, channel) of a jam.
+    pub jammed: Option<(usize, usize)>,
     /// (sensor, fault, distortion).
     pub faults: Vec<(usize, Fault, (f64, f64))>,
 }
@@ -153,16 +156,43 @@ impl ObsLayout {
     }
 }
 
-/// The deployment, sound, in full mode, spread over the channels in turn.
-fn deployed(grid: &Grid, channels: usize) -> Vec<Sensor> {
+/// The deployment, sound, in full mode, spread over the channels in turn,
+/// each in its section.
+fn deployed(grid: &Grid, channels: usize, sections: &[usize]) -> Vec<Sensor> {
     let sound = |(i, &site): (usize, &usize)| Sensor {
         site,
         fault: Fault::None,
         channel: i % channels,
+        section: sections[i],
         full: true,
         distortion: (1.0, 0.0),
     };
     grid.deployment.iter().enumerate().map(sound).collect()
+}
+
+/// Each sensor's section: consecutive groups of `size` sensors in the
+/// breadth-first order of their buses from the source.
+fn sections(grid: &Grid, size: usize) -> Vec<usize> {
+    let n = grid.net.len();
+    let mut rank = vec![usize::MAX; n];
+    let mut queue = std::collections::VecDeque::from([grid.source_bus]);
+    let mut next = 0;
+    rank[grid.source_bus] = 0;
+    while let Some(b) = queue.pop_front() {
+        rank[b] = next;
+        next += 1;
+        for &j in &grid.net.adjacency[b] {
+            if rank[j] == usize::MAX {
+                rank[j] = usize::MAX - 1;
+                queue.push_back(j);
+            }
+        }
+    }
+    let mut order: Vec<usize> = (0..grid.deployment.len()).collect();
+    order.sort_by_key(|&i| (rank[grid.deployment[i]], grid.deployment[i]));
+    let mut out = vec![0; order.len()];
+    order.iter().enumerate().for_each(|(pos, &i)| out[i] = pos / size);
+    out
 }
 
 /// A bus index as an observation value in (0, 1]; 0 means none.
@@ -214,6 +244,8 @@ pub struct PowerEnv {
     /// Sensor indices in work-list order.
     list: Vec<usize>,
     physics: PowerPhysics,
+    /// Each deployed sensor's feeder section.
+    section_of: Vec<usize>,
 }
 
 impl std::fmt::Debug for PowerEnv {
@@ -241,7 +273,8 @@ impl PowerEnv {
             relocations: cfg.relocations,
             rows: grid.max_rows,
         };
-        let sensors = deployed(&grid, cfg.channels);
+        let section_of = sections(&grid, cfg.attack.section);
+        let sensors = deployed(&grid, cfg.channels, &section_of);
         let state = State {
             rng: ChaCha8Rng::seed_from_u64(0),
             sensors,
@@ -270,6 +303,7 @@ impl PowerEnv {
             moved: Vec::new(),
             solved_for: None,
             solver,
+            section_of,
             observed: vec![false; n],
             list: Vec::new(),
             physics,
@@ -348,7 +382,7 @@ impl PowerEnv {
 
     /// The initial deployment with the attack applied, as the operator finds it.
     fn initial_sensors(&self, attack: &Attack) -> Vec<Sensor> {
-        let mut s = deployed(&self.grid, self.cfg.channels);
+        let mut s = deployed(&self.grid, self.cfg.channels, &self.section_of);
         for &(k, fault, d) in &attack.faults {
             s[k].fault = fault;
             s[k].distortion = d;
@@ -358,7 +392,7 @@ impl PowerEnv {
 
     /// The sensor's telemetry: it sends nothing.
     pub fn silent(&self, s: &Sensor) -> bool {
-        s.fault == Fault::Silenced || self.state.attack.jammed == Some(s.channel)
+        s.fault == Fault::Silenced || self.state.attack.jammed == Some((s.section, s.channel))
     }
 
     /// The bad-data detector flags its frame.
@@ -397,7 +431,10 @@ impl PowerEnv {
             self.net = net;
             self.net_outage = Some(a.outage);
         }
-        if a.jammed.is_some_and(|c| c >= self.cfg.channels) || a.outage.is_some_and(|k| k >= self.grid.outages.len()) {
+        let sections = self.section_of.iter().max().map_or(1, |m| m + 1);
+        if a.jammed.is_some_and(|(s, c)| s >= sections || c >= self.cfg.channels)
+            || a.outage.is_some_and(|k| k >= self.grid.outages.len())
+        {
             return Err(Error::State("the attack does not fit this scenario".into()));
         }
         let loads = &self.state.loads;
@@ -494,7 +531,12 @@ impl PowerEnv {
         let rng = &mut self.state.rng;
         let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
             .then(|| rng.random_range(0..grid.outages.len()));
-        let jammed = rng.random_bool(cfg.attack.jam).then(|| rng.random_range(0..cfg.channels));
+        let sections = self.section_of.iter().max().map_or(1, |m| m + 1);
+        // One section draws no section, so that such a feeder's episodes are as before sections.
+        let jammed = rng.random_bool(cfg.attack.jam).then(|| {
+            let section = if sections > 1 { rng.random_range(0..sections) } else { 0 };
+            (section, rng.random_range(0..cfg.channels))
+        });
         let k = cfg.attack.sensors;
         let m = cfg.attack.mix;
         let mut faults: Vec<(usize, Fault, (f64, f64))> = sample(rng, grid.deployment.len(), k)
@@ -811,7 +853,9 @@ impl Env for PowerEnv {
     fn load_state(&mut self, bytes: &[u8]) -> Result<()> {
         let state: State = crate::env::restore(bytes)?;
         if state.sensors.len() != self.grid.deployment.len()
-            || state.sensors.iter().any(|s| s.site >= self.grid.net.len() || s.channel >= self.cfg.channels)
+            || state.sensors.iter().zip(&self.section_of).any(|(s, &section)| {
+                s.site >= self.grid.net.len() || s.channel >= self.cfg.channels || s.section != section
+            })
         {
             return Err(Error::State("the saved sensors do not fit this network".into()));
         }

@@ -105,6 +105,7 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
                 mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
                 jam: 0.0,
                 line_outage: 0.0,
+                ..AttackConfig::default()
             },
             ..PowerConfig::with_case(case)
         };
@@ -222,4 +223,32 @@ fn observable_draws_are_redrawn_and_counted() {
         assert!(!env.success(), "seed {seed}: finish at once succeeded");
     }
     assert!(env.redraws() > 0, "no draw was observable, so the test shows nothing");
+}
+
+/// A jam silences one channel of one feeder section: on IEEE 123 in
+/// sections of 10 sensors, every jammed sensor shares the jam's section
+/// and channel, the same channel elsewhere still reports, and the sections
+/// are groups of at most 10 in breadth-first order.
+#[test]
+fn a_jam_reaches_one_section() {
+    let attack = AttackConfig { sensors: 1, jam: 1.0, section: 10, line_outage: 0.0, ..AttackConfig::default() };
+    let mut env = PowerEnv::new(PowerConfig { attack, ..PowerConfig::with_case("ieee123") }).unwrap();
+    let sections = env.section_of.iter().max().unwrap() + 1;
+    assert_eq!(sections, env.sensors().len().div_ceil(10));
+    for s in 0..sections {
+        assert!(env.section_of.iter().filter(|&&x| x == s).count() <= 10);
+    }
+    let mut obs = vec![0.0; env.layout().len()];
+    let mut seen = std::collections::HashSet::new();
+    for seed in 0..40 {
+        env.reset(Some(seed), &mut obs);
+        let (section, channel) = env.attack().jammed.expect("jam = 1");
+        seen.insert(section);
+        let faulted: Vec<usize> = env.attack().faults.iter().map(|f| f.0).collect();
+        for (k, s) in env.sensors().iter().enumerate().filter(|(k, _)| !faulted.contains(k)) {
+            let hit = s.section == section && s.channel == channel;
+            assert_eq!(env.silent(s), hit, "seed {seed}: sensor {k} in section {} on channel {}", s.section, s.channel);
+        }
+    }
+    assert!(seen.len() > 1, "every jam fell in one section");
 }
