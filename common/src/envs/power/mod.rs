@@ -244,8 +244,9 @@ pub struct PowerEnv {
     /// Sensor indices in work-list order.
     list: Vec<usize>,
     physics: PowerPhysics,
-    /// Each deployed sensor's feeder section.
+    /// Each deployed sensor's feeder section, and how many there are.
     section_of: Vec<usize>,
+    sections: usize,
 }
 
 impl std::fmt::Debug for PowerEnv {
@@ -303,6 +304,7 @@ impl PowerEnv {
             moved: Vec::new(),
             solved_for: None,
             solver,
+            sections: section_of.iter().max().map_or(1, |m| m + 1),
             section_of,
             observed: vec![false; n],
             list: Vec::new(),
@@ -431,8 +433,7 @@ impl PowerEnv {
             self.net = net;
             self.net_outage = Some(a.outage);
         }
-        let sections = self.section_of.iter().max().map_or(1, |m| m + 1);
-        if a.jammed.is_some_and(|(s, c)| s >= sections || c >= self.cfg.channels)
+        if a.jammed.is_some_and(|(s, c)| s >= self.sections || c >= self.cfg.channels)
             || a.outage.is_some_and(|k| k >= self.grid.outages.len())
         {
             return Err(Error::State("the attack does not fit this scenario".into()));
@@ -443,12 +444,11 @@ impl PowerEnv {
         {
             return Err(Error::State(format!("the loads need {} finite factors ≥ 0", self.grid.load_names.len())));
         }
-        let key = (loads.clone(), a.outage);
-        if self.solved_for.as_ref() != Some(&key) {
-            let solved = self.solver.solve(&self.grid, &key.0, key.1)?;
+        if !matches!(&self.solved_for, Some((l, o)) if l == loads && *o == a.outage) {
+            let solved = self.solver.solve(&self.grid, loads, a.outage)?;
             self.z = self.grid.per_unit(&solved.v);
             self.moved = solved.rows;
-            self.solved_for = Some(key);
+            self.solved_for = Some((loads.clone(), a.outage));
         }
         self.observe();
         self.rank();
@@ -531,7 +531,7 @@ impl PowerEnv {
         let rng = &mut self.state.rng;
         let outage = (!grid.outages.is_empty() && rng.random_bool(cfg.attack.line_outage))
             .then(|| rng.random_range(0..grid.outages.len()));
-        let sections = self.section_of.iter().max().map_or(1, |m| m + 1);
+        let sections = self.sections;
         // One section draws no section, so that such a feeder's episodes are as before sections.
         let jammed = rng.random_bool(cfg.attack.jam).then(|| {
             let section = if sections > 1 { rng.random_range(0..sections) } else { 0 };
