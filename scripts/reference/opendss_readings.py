@@ -23,6 +23,7 @@ import csv
 import sys
 
 from dss import DSS
+from opendss_pf import apply_factors
 
 
 def read_loads(path):
@@ -43,18 +44,7 @@ def solve(master, mult, factors):
     text.Command = "set maxiterations=100"
     text.Command = "set tolerance=1e-10"
     text.Command = "solve"
-    loads = DSS.ActiveCircuit.Loads
-    i, seen = loads.First, 0
-    while i > 0:
-        f = factors.get(f"load.{loads.Name.lower()}")
-        if f is not None:
-            kw, kvar = loads.kW, loads.kvar
-            loads.kW = kw * f
-            loads.kvar = kvar * f
-            seen += 1
-        i = loads.Next
-    if seen != len(factors):
-        sys.exit(f"{len(factors) - seen} factors name no load of {master}")
+    apply_factors(factors)
     text.Command = f"set loadmult={mult!r}"
     text.Command = "solve"
     if not DSS.ActiveCircuit.Solution.Converged:
