@@ -50,8 +50,8 @@ pub fn dump_readings(cfg: &TrainConfig, p: &PowerConfig, dir: &Path) -> Result<(
     env.reset(Some(cfg.seed), &mut obs);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let g = env.grid();
-    let mut loads = format!("load,factor\nloadmult,{:e}\n", env.load_multiplier());
-    for (name, f) in g.load_names.iter().zip(&env.loads().factors) {
+    let mut loads = format!("load,factor\ntime,{}\nloadmult,{:e}\n", env.loads().time, env.load_multiplier());
+    for (name, f) in g.load_names.iter().zip(g.load_factors(env.loads()).iter()) {
         writeln!(loads, "{name},{f:e}")?;
     }
     let table = |env: &PowerEnv, obs: &[f32]| -> Result<(String, usize)> {

@@ -42,7 +42,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 20)]
     episodes: usize,
     /// Power only: write the first episode's state to this directory and
-    /// stop: `loads.csv` (`load,factor`, and the profile's `loadmult`) and
+    /// stop: `loads.csv` (`load,factor`, the drawn `time` and the profile's `loadmult`) and
     /// `readings.csv` (each reading of its first observation in volts and
     /// amperes, with its bus, node and element), for a reference to check.
     /// Set `noise_std=0` and `outlier_prob=0` for the noise-free readings.

@@ -1,8 +1,8 @@
 """The power environment's readings against OpenDSS (through dss-python).
 
 `learner eval --env power:CASE --dump-readings DIR --set noise_std=0 ...`
-writes the first episode's loads (`DIR/loads.csv`: the profile's `loadmult`
-and a factor per load) and every reading of its first observation
+writes the first episode's loads (`DIR/loads.csv`: the drawn 15-minute
+`time`, the profile's `loadmult` there, and a factor per load) and every reading of its first observation
 (`DIR/readings.csv`, volts and amperes), then of the observation after
 every other work-list sensor switched to voltage only
 (`DIR/readings-voltage-only.csv`). This script gives OpenDSS the same
@@ -32,6 +32,8 @@ def read_loads(path):
         for r in csv.DictReader(f):
             if r["load"] == "loadmult":
                 mult = float(r["factor"])
+            elif r["load"] == "time":
+                continue
             else:
                 factors[r["load"].lower()] = float(r["factor"])
     return mult, factors

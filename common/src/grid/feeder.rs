@@ -34,6 +34,7 @@ use super::control::{CapAction, build_capcontrol, build_regulator};
 pub use super::control::{CapControl, Capacitor, Regulator};
 use super::dss::{self, Object, Prop, Script, Span};
 use super::geometry;
+use super::profile::Profile;
 pub use super::transformer::{Transformer, Winding};
 use crate::{Error, Result};
 
@@ -190,6 +191,12 @@ pub struct Feeder {
     /// Each load, generator or PV system as the file names it (`load.x`),
     /// with the range of its branches in [`Feeder::loads`].
     pub load_groups: Vec<(String, std::ops::Range<usize>)>,
+    /// Each load group's `yearly=` shape, an index into [`Feeder::shapes`]
+    /// (`None` for a generator, or a load without one).
+    pub yearly: Vec<Option<usize>>,
+    /// The script's `LoadShape`s by lower-case name, at 15-minute steps
+    /// over a year; shared by clones. A snapshot solve does not read them.
+    pub shapes: Arc<Vec<(String, Profile)>>,
     pub transformers: Vec<Transformer>,
     pub regulators: Vec<Regulator>,
     pub capacitors: Vec<Capacitor>,
@@ -557,6 +564,10 @@ impl Feeder {
         let mut load_groups = Vec::new();
         let mut source = None;
         let mut name = String::from("circuit");
+        let (mut yearly, mut shapes) = (Vec::new(), Vec::new());
+        for o in objects.iter().filter(|o| o.class == "loadshape") {
+            shapes.push((o.name.to_ascii_lowercase(), build_shape(o, &mut b)?));
+        }
         for o in &objects {
             if o.get("enabled").is_some_and(|p| !yes(p)) {
                 continue;
@@ -571,7 +582,7 @@ impl Feeder {
                     }
                     source = Some(build_source(o, &mut b)?);
                 }
-                "linecode" | "xfmrcode" | "wiredata" | "linespacing" | "linegeometry" => {}
+                "linecode" | "xfmrcode" | "wiredata" | "linespacing" | "linegeometry" | "loadshape" => {}
                 "line" => {
                     for p in ["b1", "b0"].iter().filter_map(|k| o.get(k)) {
                         let text =
@@ -668,6 +679,15 @@ impl Feeder {
                     let start = loads.len();
                     loads.extend(if o.class == "load" { build_load(o, &mut b)? } else { build_injection(o, &mut b)? });
                     load_groups.push((format!("{}.{}", o.class, o.name), start..loads.len()));
+                    let shape = o.get("yearly").filter(|_| o.class == "load");
+                    yearly.push(shape.and_then(|p| {
+                        let found = shapes.iter().position(|(n, _)| n.eq_ignore_ascii_case(p.value.trim()));
+                        if found.is_none() {
+                            let text = format!("{}: load.{}: yearly shape `{}` is not defined", p.at, o.name, p.value);
+                            b.note("load yearly", text);
+                        }
+                        found
+                    }));
                 }
                 "capacitor" => {
                     let (element, cap) = build_capacitor(o, &mut b, elements.len())?;
@@ -716,6 +736,8 @@ impl Feeder {
             elements,
             loads,
             load_groups,
+            yearly,
+            shapes: Arc::new(shapes),
             transformers,
             regulators,
             capacitors,
@@ -1156,6 +1178,29 @@ fn build_source(o: &Object, b: &mut Builder) -> Result<Source> {
     let vln = kv * 1e3 / SQRT3 * pu;
     let e = (0..phases).map(|p| c64::from_polar(vln, (angle - 120.0 * p as f64).to_radians())).collect();
     Ok(Source { nodes, y, e })
+}
+
+/// A `LoadShape` as a multiplier profile; `action=normalize` scales its
+/// peak to 1, as OpenDSS does.
+fn build_shape(o: &Object, b: &mut Builder) -> Result<Profile> {
+    let mut p = Profile::from_loadshape(o)?;
+    if let Some(a) = o.get("action") {
+        if a.value.to_ascii_lowercase().starts_with('n') {
+            let peak = p.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if peak > 0.0 {
+                p.values.iter_mut().for_each(|v| *v /= peak);
+            }
+        } else {
+            b.note("loadshape action", format!("{}: loadshape.{}: action={} is not modelled", a.at, o.name, a.value));
+        }
+    }
+    for key in ["useactual", "qmult"] {
+        if let Some(q) = o.get(key).filter(|q| key != "useactual" || yes(q)) {
+            let text = format!("{}: loadshape.{}: `{key}` is not modelled: its mult scales P and Q", q.at, o.name);
+            b.note("loadshape useactual", text);
+        }
+    }
+    Ok(p)
 }
 
 fn build_load(o: &Object, b: &mut Builder) -> Result<Vec<LoadBranch>> {

@@ -1,5 +1,6 @@
 //! Kron reduction of a feeder: the passive nodes, where nothing injects
-//! current (no load, generator, shunt or source), are eliminated.
+//! current (no load, generator, shunt or source) and no regulator's tap
+//! sits, are eliminated.
 //!
 //! With Y split by kept (k) and eliminated (e) nodes and I_e = 0,
 //!   V_e = −Y_ee⁻¹·Y_ek·V_k = E·V_k,   I_k = (Y_kk − Y_ke·Y_ee⁻¹·Y_ek)·V_k,
@@ -46,6 +47,12 @@ impl Reduction {
             e.nodes.iter().flatten().for_each(|&k| injects[k] = true);
         }
         f.source.nodes.iter().flatten().for_each(|&k| injects[k] = true);
+        // A regulated winding's nodes are kept too, so that no E crosses a
+        // tap: E holds at every tap setting, and a moved tap changes only
+        // the reduced Y between the nodes at the regulator.
+        for r in &f.regulators {
+            f.elements[f.transformers[r.transformer].element].nodes.iter().flatten().for_each(|&k| injects[k] = true);
+        }
         let kept: Vec<usize> = (0..n).filter(|&k| injects[k]).collect();
         let mut position = vec![None; n];
         kept.iter().enumerate().for_each(|(p, &k)| position[k] = Some(p));

@@ -14,9 +14,10 @@
 //!   sensor on its channel is silent (a jam);
 //! - flagged: re-enable, then report voltage only (which measures its bus alone).
 //!
-//! Or a crew installs it, sound, at one of its relocation targets in the
-//! model. It carries out the first repair of the optimum, and stops (`finish`)
-//! when its model is observable or nothing is left to try. It cannot know
+//! Or a crew replaces a flagged one in place, sound and in full mode, or
+//! installs it, sound, at one of its relocation targets in the model. It
+//! carries out the first repair of the optimum, and stops (`finish`) when
+//! its model is observable or nothing is left to try. It cannot know
 //! what lies outside its region, which is how coverage below 1 defeats it.
 
 use rand::{Rng, SeedableRng};
@@ -140,7 +141,12 @@ impl Operator for Baseline1 {
                 options.push(Repair { covers: covers(s.site, full), cost: env.cost(verb) });
                 what.push((k, verb));
             }
-            // A crew can also install it, sound, at a nearby bus of the model.
+            // A crew can replace a flagged one in place (a silent one the
+            // ladder already mends), or install it at a nearby bus of the model.
+            if env.flagged(s) {
+                options.push(Repair { covers: covers(s.site, true), cost: env.cost(PowerEnv::replace_verb()) });
+                what.push((k, PowerEnv::replace_verb()));
+            }
             for (t, bus) in env.targets(k).into_iter().enumerate() {
                 if index[bus] != usize::MAX {
                     options.push(Repair { covers: covers(bus, true), cost: env.config().costs.relocate });
@@ -157,7 +163,7 @@ impl Operator for Baseline1 {
         for r in chosen {
             let (k, verb) = what[r];
             if let Some(slot) = env.work_list().iter().position(|&w| w == k) {
-                if verb < PowerEnv::relocate_verb(0) {
+                if verb < PowerEnv::replace_verb() {
                     self.tried[k] += 1;
                 }
                 return Ok(env.action(slot, verb));

@@ -64,6 +64,10 @@ pub struct Costs {
     pub channel: f64,
     /// Switch a sensor between reporting voltage and currents, and voltage only.
     pub mode: f64,
+    /// Replace a sensor where it stands, sound and in full mode: a crew
+    /// visit, the one repair for a false CT at a bus no other sensor sees
+    /// around (a service transformer's secondary with its drops).
+    pub replace: f64,
     /// Relocate a sensor to another bus: a crew visit.
     pub relocate: f64,
 }
@@ -75,7 +79,7 @@ pub struct Costs {
 /// there within 13 k steps).
 impl Default for Costs {
     fn default() -> Self {
-        Self { reenable: 0.2, channel: 0.1, mode: 0.05, relocate: 0.5 }
+        Self { reenable: 0.2, channel: 0.1, mode: 0.05, replace: 0.5, relocate: 0.5 }
     }
 }
 
@@ -114,8 +118,10 @@ pub struct PowerConfig {
     pub outlier_prob: f64,
     pub outlier_scale: [f64; 2],
     /// The load multiplier over a year at 15-minute steps: a CSV file of
-    /// multipliers (see `grid::profile`), or empty (the default) for the
-    /// synthetic profile. Each episode draws a time from it.
+    /// multipliers (see `grid::profile`), `"synthetic"` for the synthetic
+    /// profile, or empty (the default): a feeder's own yearly shapes where
+    /// each of its loads names one (`yearly=`, EPRI's ckt7 and ckt24), the
+    /// synthetic profile otherwise. Each episode draws a time from it.
     pub profile: String,
     /// Seeds the synthetic load profile.
     pub profile_seed: u64,
@@ -204,8 +210,13 @@ impl PowerConfig {
             return f("budget", format!("must be finite and >= 0, got {}", self.budget));
         }
         let c = self.costs;
-        for (v, name) in [(c.reenable, "reenable"), (c.channel, "channel"), (c.mode, "mode"), (c.relocate, "relocate")]
-        {
+        for (v, name) in [
+            (c.reenable, "reenable"),
+            (c.channel, "channel"),
+            (c.mode, "mode"),
+            (c.replace, "replace"),
+            (c.relocate, "relocate"),
+        ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return f(&format!("costs.{name}"), format!("must be finite and >= 0, got {v}"));
             }

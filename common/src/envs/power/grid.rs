@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::PowerConfig;
 use crate::grid::feeder::Feeder;
+use crate::grid::kron::Reduction;
 use crate::grid::matpower::Case;
 use crate::grid::measure::{self, PmuRow, Quantity};
 use crate::grid::profile::Profile;
@@ -45,6 +46,73 @@ pub struct Row {
 pub struct BusRows {
     pub rows: Vec<Row>,
     pub voltages: usize,
+}
+
+/// IMSM's latent: the per-unit voltages of the states a Kron reduction
+/// keeps (every bus of a MATPOWER case), and each bus's rows over them.
+/// A feeder's eliminated nodes carry no injection, so their voltages are
+/// a fixed linear map E of the kept ones at any loading, and the rows
+/// over the latent, H·E, give the same readings as H over every node.
+#[derive(Clone, Debug, Default)]
+pub struct Latent {
+    /// The grid states kept, ascending: latent state `i` is `kept[i]`.
+    pub kept: Vec<usize>,
+    /// [`Grid::rows`] with coefficients over the latent states.
+    pub rows: Vec<BusRows>,
+}
+
+impl Latent {
+    /// H·E in the grid's per unit: an eliminated state e, z_e = V_e / b_e =
+    /// Σ E_ek·(b_k / b_e)·z_k over the kept states k.
+    fn kron(rows: &[BusRows], r: &Reduction, vbase: &[f64]) -> Self {
+        let mut through: Vec<Vec<(u32, c64)>> = vec![Vec::new(); r.position.len()];
+        for (p, &k) in r.kept.iter().enumerate() {
+            through[k] = vec![(p as u32, c64::new(1.0, 0.0))];
+        }
+        for (e, coeffs) in &r.rebuild {
+            through[*e] = coeffs.iter().map(|&(p, c)| (p as u32, c * (vbase[r.kept[p]] / vbase[*e]))).collect();
+        }
+        let rows = rows
+            .iter()
+            .map(|bus| {
+                let mut out = bus.clone();
+                for row in &mut out.rows {
+                    let mut acc: std::collections::BTreeMap<u32, c64> = std::collections::BTreeMap::new();
+                    for &(s, c) in &row.coeffs {
+                        for &(p, e) in &through[s as usize] {
+                            *acc.entry(p).or_default() += c * e;
+                        }
+                    }
+                    row.coeffs = acc.into_iter().collect();
+                }
+                out
+            })
+            .collect();
+        Self { kept: r.kept.clone(), rows }
+    }
+
+    /// The complex dimension.
+    pub fn len(&self) -> usize {
+        self.kept.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.kept.is_empty()
+    }
+
+    /// The latent of per-unit grid states.
+    pub fn of(&self, z: &[c64]) -> Vec<c64> {
+        self.kept.iter().map(|&k| z[k]).collect()
+    }
+}
+
+/// Loads that follow their own yearly shapes.
+#[derive(Clone, Debug)]
+pub struct Shapes {
+    /// The feeder's `LoadShape`s ([`Feeder::shapes`]).
+    pub profiles: Arc<Vec<(String, Profile)>>,
+    /// Each of [`Grid::load_names`]' shape, an index into `profiles`.
+    pub of: Vec<Option<usize>>,
 }
 
 /// The network model the power flow runs on.
@@ -76,12 +144,18 @@ pub struct Grid {
     /// |V| of each state at the nominal solution: z = V / vbase.
     pub vbase: Vec<f64>,
     pub rows: Vec<BusRows>,
+    /// IMSM's latent and the same rows over it.
+    pub latent: Latent,
     /// The most readings any bus's PMU has: the observation's slot width.
     pub max_rows: usize,
     /// Node voltages (the file's units) at nominal load: every solve starts here.
     pub nominal: Vec<c64>,
-    /// The load multiplier over the year.
+    /// The load multiplier over the year (all ones under `shapes`).
     pub profile: Profile,
+    /// The feeder's own yearly shapes, where each of its loads names one
+    /// (`yearly=`, EPRI's ckt7 and ckt24) and `profile` is empty: each load
+    /// then follows its own shape, and this is each load's shape.
+    pub shapes: Option<Shapes>,
     /// The loads that get factors: a feeder's `load.name`s, or a MATPOWER
     /// case's buses with demand (by bus number).
     pub load_names: Vec<String>,
@@ -132,14 +206,13 @@ impl Grid {
     pub fn build(cfg: &PowerConfig) -> Result<Self> {
         let path = cfg.case_path();
         let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
-        let profile = if cfg.profile.is_empty() {
-            Profile::synthetic_load(cfg.profile_seed)
-        } else {
-            Profile::from_csv(Path::new(&cfg.profile))?
+        let profile = match cfg.profile.as_str() {
+            "" | "synthetic" => Profile::synthetic_load(cfg.profile_seed),
+            file => Profile::from_csv(Path::new(file))?,
         };
         let mut g = match ext.as_deref() {
             Some("m") => Self::from_matpower(&path, profile)?,
-            Some("dss") => Self::from_feeder(&path, profile)?,
+            Some("dss") => Self::from_feeder(&path, profile, cfg.profile.is_empty())?,
             _ => {
                 return Err(Error::config(
                     "env.case",
@@ -212,9 +285,11 @@ impl Grid {
             bus_of_state: (0..n).collect(),
             vbase: vec![1.0; n],
             rows,
+            latent: Latent::default(),
             max_rows: 0,
             nominal: nominal.clone(),
             profile,
+            shapes: None,
             load_names,
             node_names: case.buses.iter().map(|b| b.id.to_string()).collect(),
             branch_names,
@@ -225,19 +300,37 @@ impl Grid {
             model: Model::Matpower { case: Box::new(case), ybus, load_buses },
         };
         g.scale(&nominal);
+        // A transmission case's buses are its state already (IEEE 14: 14).
+        g.latent = Latent { kept: (0..n).collect(), rows: g.rows.clone() };
         Ok(g)
     }
 
-    fn from_feeder(path: &Path, profile: Profile) -> Result<Self> {
+    /// With `own_shapes`, loads that all name a yearly shape follow them.
+    fn from_feeder(path: &Path, mut profile: Profile, own_shapes: bool) -> Result<Self> {
         let mut f = Feeder::load(path)?;
+        let is_load = |k: usize| f.load_groups[k].0.starts_with("load.");
+        let shaped = (0..f.yearly.len()).filter(|&k| is_load(k) && f.yearly[k].is_some()).count();
+        let loads = (0..f.yearly.len()).filter(|&k| is_load(k)).count();
+        let shapes = (own_shapes && shaped > 0 && shaped == loads).then(|| {
+            profile = Profile { step_minutes: 15.0, values: vec![1.0; crate::grid::profile::YEAR_STEPS] };
+            Shapes { profiles: f.shapes.clone(), of: f.yearly.clone() }
+        });
+        if own_shapes && shaped > 0 && shaped < loads {
+            tracing::warn!(
+                feeder = %path.display(),
+                "{shaped} of {loads} loads name a yearly shape: every load follows the synthetic profile instead"
+            );
+        }
         let net = Network::from_feeder(&f);
         let nodes = f.nodes.len();
         let bus_of_state: Vec<usize> = f.nodes.iter().map(|&(b, _)| b).collect();
+        // The nominal solve leaves the controls at their settings there,
+        // where every episode's solve starts, and the rows and the Kron
+        // reduction take the admittances at those settings.
+        let nominal = f.solve()?.v;
         let other = |b: usize, k: usize| f.elements[k].buses.iter().copied().find(|&o| o != b).unwrap_or(b);
         let rows = bus_rows(&measure::feeder_pmu_rows(&f), other);
-        // The nominal solve leaves the controls at their settings there,
-        // where every episode's solve starts.
-        let nominal = f.solve()?.v;
+        let reduction = Reduction::new(&f)?;
         let source_bus = f.source.nodes.iter().flatten().next().map_or(0, |&n| bus_of_state[n]);
         let mut g = Self {
             name: f.name.clone(),
@@ -246,9 +339,11 @@ impl Grid {
             bus_of_state,
             vbase: vec![1.0; nodes],
             rows,
+            latent: Latent::default(),
             max_rows: 0,
             nominal: nominal.clone(),
             profile,
+            shapes,
             load_names: f.load_groups.iter().map(|(n, _)| n.clone()).collect(),
             node_names: (0..nodes).map(|n| f.node_name(n)).collect(),
             branch_names: f.elements.iter().map(|e| e.name.clone()).collect(),
@@ -260,6 +355,7 @@ impl Grid {
             model: Model::Feeder(Box::new(f)),
         };
         g.scale(&nominal);
+        g.latent = Latent::kron(&g.rows, &reduction, &g.vbase);
         Ok(g)
     }
 
@@ -299,6 +395,17 @@ impl Grid {
     /// The per-unit states of a voltage vector (the file's units).
     pub fn per_unit(&self, v: &[c64]) -> Vec<c64> {
         v.iter().zip(&self.vbase).map(|(v, b)| v / b).collect()
+    }
+
+    /// Each load's multiplier beyond the profile's at `loads.time`: its
+    /// factor, times its own shape's value then where loads follow shapes.
+    pub fn load_factors<'a>(&self, loads: &'a Loads) -> std::borrow::Cow<'a, [f64]> {
+        match &self.shapes {
+            None => std::borrow::Cow::Borrowed(&loads.factors),
+            Some(Shapes { profiles, of }) => std::borrow::Cow::Owned(
+                loads.factors.iter().zip(of).map(|(&f, s)| s.map_or(f, |s| f * profiles[s].1.at(loads.time))).collect(),
+            ),
+        }
     }
 
     /// The nominal loads: the profile's first step, every factor 1.
@@ -396,8 +503,9 @@ impl Solver {
                     self.dirty = false;
                 }
                 let f = self.feeder.as_mut().expect("set above");
+                let factors = grid.load_factors(loads);
                 f.set_load_multiplier(m)?;
-                f.set_load_factors(&loads.factors)?;
+                f.set_load_factors(&factors)?;
                 f.set_warm_start(Some(grid.nominal.clone()))?;
                 let solved = match f.solve() {
                     Ok(s) => s,
@@ -406,7 +514,7 @@ impl Solver {
                         let mut held = (**base).clone();
                         held.controls_off = true;
                         held.set_load_multiplier(m)?;
-                        held.set_load_factors(&loads.factors)?;
+                        held.set_load_factors(&factors)?;
                         held.set_warm_start(Some(grid.nominal.clone()))?;
                         self.dirty = true;
                         return Ok(Solved { v: held.solve()?.v, rows: Vec::new() });

@@ -24,8 +24,9 @@
 //! **Actions**, on a work list of at most `candidates` sensors (alarms
 //! first, then by how many buses only they measure, so the list fits IEEE
 //! 8500's 1747 sensors into a fixed size), each verb with its cost:
-//! re-enable, next channel, toggle voltage-only, relocate to one of the
-//! `relocations` nearest free buses; and one `finish` action. An action
+//! re-enable, next channel, toggle voltage-only, replace in place (sound,
+//! full mode), relocate to one of the `relocations` nearest free buses;
+//! and one `finish` action. An action
 //! dearer than the budget left is refused and only uses a step.
 //!
 //! **Observation** ([`ObsLayout`]): per work-list slot, whether it holds a
@@ -76,7 +77,8 @@ const MAX_DRAWS: usize = 4096;
 const REENABLE: usize = 0;
 const CHANNEL: usize = 1;
 const MODE: usize = 2;
-const RELOCATE: usize = 3;
+const REPLACE: usize = 3;
+const RELOCATE: usize = 4;
 
 /// The hidden state of a sensor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -606,6 +608,7 @@ impl PowerEnv {
             REENABLE => c.reenable,
             CHANNEL => c.channel,
             MODE => c.mode,
+            REPLACE => c.replace,
             _ => c.relocate,
         }
     }
@@ -626,6 +629,9 @@ impl PowerEnv {
     pub const fn mode_verb() -> usize {
         MODE
     }
+    pub const fn replace_verb() -> usize {
+        REPLACE
+    }
     /// Relocation to the sensor's `t`-th target.
     pub const fn relocate_verb(t: usize) -> usize {
         RELOCATE + t
@@ -644,6 +650,10 @@ impl PowerEnv {
             REENABLE if matches!(s.fault, Fault::Silenced | Fault::FalseData) => s.fault = Fault::None,
             CHANNEL => s.channel = (s.channel + 1) % channels,
             MODE => s.full = !s.full,
+            REPLACE => {
+                s.fault = Fault::None;
+                s.full = true;
+            }
             v if v >= RELOCATE => match targets.get(v - RELOCATE) {
                 // The crew installs it sound, in full mode.
                 Some(&t) => {
@@ -864,15 +874,18 @@ impl Env for PowerEnv {
     }
 }
 
-/// The measurement model as IMSM sees it. z: the per-unit voltage of every
-/// state (bus, or feeder node) in rectangular coordinates, [Re z; Im z].
-/// φ: the readings of the work-list slots, as the observation carries them.
-/// g(z): each present, covered, non-silent slot's rows of H at its bus
-/// (voltage rows, and current rows from the network's admittances when the
-/// sensor reports currents), zero elsewhere. PMU rows are linear in the
-/// voltages, so g is exact at every operating point, not only the
-/// snapshot's; what it does not know is the attack: an open line, false
-/// data, a false CT, which is what surprise measures.
+/// The measurement model as IMSM sees it. z: the per-unit voltages of the
+/// grid's [`grid::Latent`] in rectangular coordinates, [Re z; Im z]: every
+/// bus of a MATPOWER case, a feeder's nodes that a Kron reduction keeps
+/// (IEEE 123: 101 of 278). φ: the readings of the work-list slots, as the
+/// observation carries them. g(z) = H·E·z: each present, covered,
+/// non-silent slot's rows of H at its bus (voltage rows, and current rows
+/// from the network's admittances when the sensor reports currents), with E
+/// rebuilding the eliminated nodes; zero elsewhere. Both are linear and
+/// exact at every loading, so g is exact at every operating point; what it
+/// does not know is the attack (an open line, false data, a false CT),
+/// which is what surprise measures, and a regulator tap that the controls
+/// moved this episode (g keeps the nominal taps).
 #[derive(Clone, Debug)]
 pub struct PowerPhysics {
     grid: Arc<Grid>,
@@ -892,7 +905,7 @@ impl PowerPhysics {
             return None;
         }
         let site = site_of(b[ObsLayout::SITE], self.grid.net.len())?;
-        let rows = &self.grid.rows[site];
+        let rows = &self.grid.latent.rows[site];
         let count = if b[l.full()] > 0.5 { rows.rows.len() } else { rows.voltages };
         Some(&rows.rows[..count])
     }
@@ -904,7 +917,7 @@ impl Physics for PowerPhysics {
     }
 
     fn latent_dim(&self) -> usize {
-        2 * self.grid.states
+        2 * self.grid.latent.len()
     }
 
     fn features(&self, obs: &[f32], phi: &mut [f32]) {
@@ -916,7 +929,7 @@ impl Physics for PowerPhysics {
     }
 
     fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]) {
-        let (m, w) = (self.grid.states, 2 * self.layout.rows);
+        let (m, w) = (self.grid.latent.len(), 2 * self.layout.rows);
         phi.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
@@ -929,7 +942,7 @@ impl Physics for PowerPhysics {
     }
 
     fn jacobian(&self, obs: &[f32], _z: &[f64], jac: &mut [f64]) {
-        let (m, w, d) = (self.grid.states, 2 * self.layout.rows, self.latent_dim());
+        let (m, w, d) = (self.grid.latent.len(), 2 * self.layout.rows, self.latent_dim());
         jac.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
@@ -948,7 +961,7 @@ impl Physics for PowerPhysics {
     }
 
     fn vjp(&self, obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
-        let (m, w) = (self.grid.states, 2 * self.layout.rows);
+        let (m, w) = (self.grid.latent.len(), 2 * self.layout.rows);
         dz.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };

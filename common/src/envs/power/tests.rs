@@ -116,7 +116,13 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
         let (f, d) = (ph.feature_dim(), ph.latent_dim());
         let mut phi = vec![0.0f32; f];
         ph.features(&obs, &mut phi);
-        let z: Vec<f64> = env.z.iter().map(|c| c.re).chain(env.z.iter().map(|c| c.im)).collect();
+        let zl = env.grid.latent.of(&env.z);
+        assert_eq!(2 * zl.len(), d);
+        // The Kron reduction keeps a feeder's injecting nodes only.
+        if case == "ieee123" {
+            assert!(zl.len() < env.grid.states / 2, "{case}: {} of {} states kept", zl.len(), env.grid.states);
+        }
+        let z: Vec<f64> = zl.iter().map(|c| c.re).chain(zl.iter().map(|c| c.im)).collect();
         let mut g = vec![0.0; f];
         ph.decode(&obs, &z, &mut g);
         let scale = phi.iter().map(|p| p.abs()).fold(0.0f32, f32::max);
@@ -141,7 +147,20 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
             if moved.contains(&(k / (2 * l.rows))) {
                 continue;
             }
-            assert!((f64::from(p) - q).abs() < 1e-5 * f64::from(scale), "{case}: reading {k}: {p} vs g(z_true) {q}");
+            // A current through a switch is a 1e7 pu admittance times a
+            // voltage difference near zero. E comes from a dense solve of the
+            // passive group, whose condition that switch sets (~1e7), so the
+            // rebuilt voltages carry round-off of ~cond·ε and the row brings
+            // it back multiplied: the bound grows with the row's Σ|c|·|V|,
+            // the cancellation it carries (measured: 2e-12 of it on IEEE 123).
+            let (j, r) = (k / (2 * l.rows), (k % (2 * l.rows)) / 2);
+            let site = env.state.sensors[env.list[j]].site;
+            let carried: f64 = env.grid.rows[site]
+                .rows
+                .get(r)
+                .map_or(0.0, |row| row.coeffs.iter().map(|&(i, c)| c.norm() * env.z[i as usize].norm()).sum());
+            let bound = 1e-5 * f64::from(scale) + 1e-10 * carried;
+            assert!((f64::from(p) - q).abs() < bound, "{case}: reading {k}: {p} vs g(z_true) {q} (bound {bound:.1e})");
         }
         // H is the network's, not a selection: current rows mix buses.
         let mut jac = vec![0.0; f * d];
@@ -251,4 +270,49 @@ fn a_jam_reaches_one_section() {
         }
     }
     assert!(seen.len() > 1, "every jam fell in one section");
+}
+
+/// On ckt7 a service transformer's secondary carries a sensor that alone
+/// sees its service drops. A false CT there: re-enabling does not clear it,
+/// voltage only leaves the drops dark, and a crew's replacement in place
+/// restores them; Baseline 1 finds that repair.
+#[test]
+fn a_false_ct_at_a_hub_is_mended_by_replacing_it() {
+    let mut env = PowerEnv::new(PowerConfig::with_case("ckt7")).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(1), &mut obs);
+    let (loads, n) = (env.loads().clone(), env.network().len());
+    let ct = |k: usize| Attack { outage: None, jammed: None, faults: vec![(k, Fault::CtFault, (1.0, 0.0))] };
+    // The sensor whose false CT, switched to voltage only, darkens the most buses.
+    let mut worst = (0, 0);
+    for k in 0..env.sensors().len() {
+        env.reset_to(ct(k), loads.clone(), &mut obs).unwrap();
+        env.step(env.action(0, PowerEnv::mode_verb()), &mut obs);
+        worst = worst.max((n - env.state.count, k));
+    }
+    let (dark, k) = worst;
+    assert!(dark >= 2, "no hub on ckt7: at most {dark} bus dark");
+    env.reset_to(ct(k), loads.clone(), &mut obs).unwrap();
+    assert_eq!(env.work_list()[0], k);
+    for (verb, cleared) in [(PowerEnv::reenable_verb(), false), (PowerEnv::mode_verb(), false)] {
+        env.step(env.action(0, verb), &mut obs);
+        assert_eq!(env.state.count == n, cleared, "verb {verb}");
+    }
+    assert_eq!(n - env.state.count, dark);
+    env.step(env.action(0, PowerEnv::replace_verb()), &mut obs);
+    let s = &env.sensors()[k];
+    assert!(s.fault == Fault::None && s.full);
+    assert_eq!(env.state.count, n, "replaced in place, the drops are seen again");
+    let spent = env.config().costs.reenable + env.config().costs.mode + env.config().costs.replace;
+    assert!((env.spent() - spent).abs() < 1e-12);
+    env.reset_to(ct(k), loads, &mut obs).unwrap();
+    let mut b = Baseline1::default();
+    b.reset(&env);
+    loop {
+        let s = env.step(b.act(&env).unwrap(), &mut obs);
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    assert!(env.success(), "Baseline 1 left {} buses dark", n - env.state.count);
 }
