@@ -86,12 +86,14 @@ pub enum Record<'a> {
         ret: f64,
         length: u32,
         success: bool,
+        /// Scenario draws its reset discarded (see `Env::episode_redraws`).
+        redraws: u32,
     },
 }
 
 impl Record<'_> {
     pub fn episode(env_steps: u64, e: &EpisodeStats) -> Self {
-        Record::Episode { env_steps, ret: e.ret, length: e.len, success: e.success }
+        Record::Episode { env_steps, ret: e.ret, length: e.len, success: e.success, redraws: e.redraws }
     }
 }
 

@@ -18,7 +18,7 @@ use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
 /// Bumped on any incompatible change of a message body.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 const HEADER: usize = 7;
 /// Default cap on one message, in bytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -348,7 +348,7 @@ mod tests {
                 truncated: vec![false; n],
                 truncated_obs: vec![],
                 bootstrap_obs: vec![0.5; m * d],
-                episodes: vec![EpisodeStats { ret: 3.0, len: 3, success: false }],
+                episodes: vec![EpisodeStats { ret: 3.0, len: 3, success: false, redraws: 0 }],
             },
             resume_state: None,
         }

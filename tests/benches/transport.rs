@@ -62,7 +62,7 @@ fn trajectory(kib: usize) -> Vec<u8> {
         truncated: vec![false; n],
         truncated_obs: vec![],
         bootstrap_obs: vec![0.0; m * obs_dim],
-        episodes: vec![EpisodeStats { ret: 10.0, len: 10, success: false }],
+        episodes: vec![EpisodeStats { ret: 10.0, len: 10, success: false, redraws: 0 }],
     };
     encode(&TrajectoryMsg {
         run: "bench".into(),

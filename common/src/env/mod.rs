@@ -108,6 +108,11 @@ pub trait Env: Send {
     fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]);
     /// Applies `action` and writes the next observation into `obs`.
     fn step(&mut self, action: usize, obs: &mut [f32]) -> Step;
+    /// Scenario draws the current episode's reset discarded (the power
+    /// environment redraws attacks that leave the network observable).
+    fn episode_redraws(&self) -> u32 {
+        0
+    }
     /// Whether the episode that just ended met the environment's goal.
     fn success(&self) -> bool {
         false

@@ -2,12 +2,14 @@ use serde::{Deserialize, Serialize};
 
 use super::{Env, Space};
 
-/// Return, length and success of one finished episode.
+/// Return, length and success of one finished episode, and the scenario
+/// draws its reset discarded ([`Env::episode_redraws`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
     pub ret: f64,
     pub len: u32,
     pub success: bool,
+    pub redraws: u32,
 }
 
 /// Per-environment outcome of one vectorised step.
@@ -103,7 +105,12 @@ impl VecEnv {
             s.truncated.push(r.truncated);
             if r.terminated || r.truncated {
                 s.final_obs.push((i, o.to_vec()));
-                s.finished.push(EpisodeStats { ret: self.ep_ret[i], len: self.ep_len[i], success: env.success() });
+                s.finished.push(EpisodeStats {
+                    ret: self.ep_ret[i],
+                    len: self.ep_len[i],
+                    success: env.success(),
+                    redraws: env.episode_redraws(),
+                });
                 self.ep_ret[i] = 0.0;
                 self.ep_len[i] = 0;
                 env.reset(None, o);

@@ -222,6 +222,8 @@ struct State {
     noise_seed: u64,
     /// Attack draws discarded because they left the network observable.
     redraws: u64,
+    /// ...of which this episode's reset.
+    episode_redraws: u32,
     /// The episode's loads (the physical state's cause).
     loads: Loads,
 }
@@ -289,6 +291,7 @@ impl PowerEnv {
             done: true,
             noise_seed: 0,
             redraws: 0,
+            episode_redraws: 0,
             loads: grid.nominal_loads(),
         };
         let net = grid.net.clone();
@@ -515,6 +518,7 @@ impl PowerEnv {
             let attack = self.draw_attack()?;
             if self.state.count < self.net.len() {
                 self.state.redraws += i as u64;
+                self.state.episode_redraws = i as u32;
                 return Ok(attack);
             }
         }
@@ -854,6 +858,10 @@ impl Env for PowerEnv {
 
     fn physics(&self) -> Option<&dyn Physics> {
         Some(&self.physics)
+    }
+
+    fn episode_redraws(&self) -> u32 {
+        self.state.episode_redraws
     }
 
     fn save_state(&self) -> Vec<u8> {

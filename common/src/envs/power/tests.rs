@@ -242,6 +242,25 @@ fn observable_draws_are_redrawn_and_counted() {
         assert!(!env.success(), "seed {seed}: finish at once succeeded");
     }
     assert!(env.redraws() > 0, "no draw was observable, so the test shows nothing");
+    // Each finished episode carries its own reset's redraws into the
+    // training metrics: over a VecEnv they add up to the environment's count.
+    let mut v = crate::env::VecEnv::new(vec![Box::new(PowerEnv::new(env.config().clone()).unwrap())], 9);
+    let finish = env.finish_action();
+    let (mut counted, mut episodes) = (0u64, 0);
+    for _ in 0..50 {
+        let s = v.step(&[finish]).unwrap();
+        counted += s.finished.iter().map(|e| u64::from(e.redraws)).sum::<u64>();
+        episodes += s.finished.len();
+    }
+    assert_eq!(episodes, 50);
+    // The same 50 episodes by hand: the redraws of their 50 resets.
+    let mut again = PowerEnv::new(env.config().clone()).unwrap();
+    for i in 0..50 {
+        again.reset((i == 0).then_some(9), &mut obs);
+        again.step(finish, &mut obs);
+    }
+    assert!(counted > 0, "no episode carried a redraw");
+    assert_eq!(counted, again.redraws(), "the 50 episodes' redraws");
 }
 
 /// A jam silences one channel of one feeder section: on IEEE 123 in
