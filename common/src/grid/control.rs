@@ -270,6 +270,5 @@ impl Feeder {
         cap.closed = closed.min(cap.steps);
         let share = cap.closed as f64 / cap.steps as f64;
         self.elements[cap.element].y = cap.y_full.iter().map(|y| y * share).collect();
-        self.invalidate_factors();
     }
 }

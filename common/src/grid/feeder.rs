@@ -3,13 +3,12 @@
 //!
 //! The model is OpenDSS's: every element is a primitive admittance matrix
 //! between its conductors, in siemens, and conductors map to the nodes
-//! `bus.phase` (node 0 is ground). The solver is a current-injection fixed
-//! point on the node admittance matrix Y, which holds the network, the
-//! source's Thévenin admittance and every load's admittance at rated
-//! voltage; each iteration solves `Y·V = I_source + Y_load·V − I_load(V)`
-//! with one sparse LU (faer) per control step. Regulator taps are then
-//! moved as OpenDSS's static control mode moves them (`RegControl`, below)
-//! and the flow re-solved until no control acts.
+//! `bus.phase` (node 0 is ground). The loaded flow is a current-injection
+//! fixed point on the node admittance matrix Y (the network and the
+//! source's Thévenin admittance) and the loads' currents, iterated with a
+//! real Jacobian factored once per feeder ([`super::chord`]). Regulator
+//! taps are then moved as OpenDSS's static control mode moves them
+//! (`RegControl`, below) and the flow re-solved until no control acts.
 //!
 //! Modelled: `Vsource`/`Circuit`, `Line` (line codes with matrix or
 //! sequence data, `units`, `switch=yes`), `Transformer` (wye/delta, taps,
@@ -21,15 +20,13 @@
 //! Elements it does not model are listed in [`Feeder::notes`] with
 //! file:line, once per class.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, OnceLock};
 
 use faer::c64;
-use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::Lu;
-use faer::sparse::{SparseColMat, Triplet};
 
+use super::chord::Assembly;
 use super::control::{CapAction, build_capcontrol, build_regulator};
 pub use super::control::{CapControl, Capacitor, Regulator};
 use super::dss::{self, Object, Prop, Script, Span};
@@ -118,8 +115,8 @@ impl LoadBranch {
     /// constant current become an impedance that matches at the limit; from
     /// vmin down to vlow the current magnitude falls linearly to the rated
     /// admittance's, and below vlow the load is that admittance.
-    fn current(&self, v: c64) -> c64 {
-        let vm = v.norm() / self.v_base;
+    pub(super) fn current(&self, v: c64) -> c64 {
+        let vm = v.norm_sqr().sqrt() / self.v_base;
         let y = self.y_rated();
         // The current at the lower limit, per unit of the rated current.
         let at_vmin = match self.model {
@@ -156,29 +153,6 @@ pub struct Source {
     pub e: Vec<c64>,
 }
 
-/// The control state a factor was made at, and whether Y holds the loads.
-type FactorKey = (Vec<u64>, bool);
-
-/// LU factors by [`FactorKey`], oldest first.
-#[derive(Default)]
-struct FactorCache {
-    entries: VecDeque<(FactorKey, Arc<Lu<usize, c64>>)>,
-}
-
-impl FactorCache {
-    /// Factors kept for a feeder of `nodes` nodes: about 256 k nodes' worth
-    /// (30 of IEEE 8500's, a few MB each; the 1024 most on small feeders).
-    fn capacity(nodes: usize) -> usize {
-        (262_144 / nodes.max(1)).clamp(8, 1024)
-    }
-}
-
-impl std::fmt::Debug for FactorCache {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FactorCache").field("entries", &self.entries.len()).finish()
-    }
-}
-
 #[derive(Clone, Debug)]
 pub struct Feeder {
     pub name: String,
@@ -210,12 +184,9 @@ pub struct Feeder {
     pub max_control_iterations: usize,
     /// `Set ControlMode=Off`: solve at the present taps and capacitor states.
     pub controls_off: bool,
-    /// LU factors of Y without and with the loads' admittances, kept until a tap moves.
-    factors: [Option<Arc<Lu<usize, c64>>>; 2],
-    /// Factors by the control state they were made at, shared by clones:
-    /// regulators revisit the same taps, so a solve after a load change
-    /// mostly finds its factors here rather than refactoring.
-    factor_cache: Arc<Mutex<FactorCache>>,
+    /// Where Y's and the Jacobian's entries land in their sparse factors
+    /// ([`super::chord`]): made at the first solve, shared by clones.
+    assembly: Arc<OnceLock<Assembly>>,
     /// The last solution, where the next solve starts (as OpenDSS's does).
     last: Option<Vec<c64>>,
     /// Each bus's voltage base, kV line to line, fixed at the first solve.
@@ -749,8 +720,7 @@ impl Feeder {
             notes: b.notes,
             max_control_iterations,
             controls_off,
-            factors: [None, None],
-            factor_cache: Arc::default(),
+            assembly: Arc::default(),
             last: None,
             bus_kv: None,
             load_multiplier,
@@ -773,40 +743,9 @@ impl Feeder {
         let e = t.element;
         let element = Element { name: format!("transformer.{}", t.name), nodes, y, buses, open: self.elements[e].open };
         self.elements[e] = element;
-        self.invalidate_factors();
-    }
-
-    /// Drops the LU factors after Y changed (a tap moved, a capacitor switched).
-    pub(super) fn invalidate_factors(&mut self) {
-        self.factors = [None, None];
-    }
-
-    /// What Y depends on that solving changes: every winding's tap and
-    /// every capacitor's closed steps.
-    fn control_key(&self) -> Vec<u64> {
-        let taps = self.transformers.iter().flat_map(|t| t.windings.iter().map(|w| w.tap.to_bits()));
-        taps.chain(self.capacitors.iter().map(|c| c.closed as u64)).collect()
-    }
-
-    /// The factors of Y (with or without the loads) at the present control
-    /// state: from the cache, or factored and kept there.
-    fn factors_now(&self, with_loads: bool) -> Result<Arc<Lu<usize, c64>>> {
-        let key = (self.control_key(), with_loads);
-        let mut cache = self.factor_cache.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, lu)) = cache.entries.iter().find(|(k, _)| *k == key) {
-            return Ok(lu.clone());
-        }
-        let lu = Arc::new(self.factor(with_loads)?);
-        if cache.entries.len() >= FactorCache::capacity(self.nodes.len()) {
-            cache.entries.pop_front();
-        }
-        cache.entries.push_back((key, lu.clone()));
-        Ok(lu)
     }
 
     /// Scales every load (one snapshot of a [`super::profile::Profile`]).
-    /// Y keeps the loads' rated admittances, so nothing is refactored; only
-    /// the injected currents change.
     pub fn set_load_multiplier(&mut self, m: f64) -> Result<()> {
         if !(m.is_finite() && m >= 0.0) {
             return Err(Error::config("load multiplier", format!("must be finite and ≥ 0, got {m}")));
@@ -841,7 +780,7 @@ impl Feeder {
 
     /// The multiplier on branch `l`'s rated current: its own factor, times
     /// the global multiplier unless it is fixed.
-    fn scale(&self, l: &LoadBranch) -> f64 {
+    pub(super) fn scale(&self, l: &LoadBranch) -> f64 {
         l.factor * if l.scaled { self.load_multiplier } else { 1.0 }
     }
 
@@ -1025,8 +964,12 @@ impl Feeder {
             Some(kv) => kv,
             None => self.voltage_base_kv()?,
         };
-        let pu =
-            self.nodes.iter().enumerate().map(|(n, &(bus, _))| v[n].norm() / (bus_kv[bus] * 1e3 / SQRT3)).collect();
+        let pu = self
+            .nodes
+            .iter()
+            .enumerate()
+            .map(|(n, &(bus, _))| v[n].norm_sqr().sqrt() / (bus_kv[bus] * 1e3 / SQRT3))
+            .collect();
         self.bus_kv = Some(bus_kv);
         Ok(pu)
     }
@@ -1051,16 +994,12 @@ impl Feeder {
         Ok(bus_kv)
     }
 
-    /// The fixed-point power flow at the present taps; `with_loads = false`
-    /// solves the feeder unloaded. Returns node voltages and iterations.
+    /// The power flow at the present taps; `with_loads = false` solves the
+    /// feeder unloaded (one sparse LU solve). Loaded, it iterates from
+    /// `start` (or the unloaded flow) as [`super::chord`] describes.
+    /// Returns node voltages and iterations.
     pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
-        let slot = usize::from(with_loads);
-        if self.factors[slot].is_none() {
-            self.factors[slot] = Some(self.factors_now(with_loads)?);
-        }
-        let Some(lu) = self.factors[slot].as_ref() else { unreachable!("factored above") };
         let n = self.nodes.len();
-        let loads: &[LoadBranch] = if with_loads { &self.loads } else { &[] };
         let m = self.source.nodes.len();
         let mut i_src = vec![czero(); n];
         for (a, na) in self.source.nodes.iter().enumerate() {
@@ -1068,52 +1007,44 @@ impl Feeder {
                 i_src[*na] += (0..m).map(|b| self.source.y[a * m + b] * self.source.e[b]).sum::<c64>();
             }
         }
-        let volt = |v: &[c64], node: Node| node.map_or(czero(), |k| v[k]);
-        let mut v: Vec<c64> = match start {
+        let assembly = self.assembly()?;
+        let v = match start {
             Some(s) => s.to_vec(),
             None => {
-                let x = lu.solve(faer::col::ColRef::from_slice(&i_src));
-                (0..n).map(|k| x[k]).collect()
+                let v = assembly.solve(&assembly.factor_y(self)?, &i_src);
+                if !with_loads {
+                    return Ok((v, 1));
+                }
+                v
             }
         };
-        if loads.is_empty() && start.is_none() {
-            return Ok((v, 1));
+        if !with_loads {
+            return Ok((assembly.solve(&assembly.factor_y(self)?, &i_src), 1));
         }
-        let mut worst = f64::NAN;
-        let mut rhs = vec![czero(); n];
-        for iteration in 1..=MAX_ITERATIONS {
-            rhs.copy_from_slice(&i_src);
-            for l in loads {
-                let vb = volt(&v, l.from) - volt(&v, l.to);
-                // Compensation: the load's admittance is in Y, so inject Y_rated·V − I(V).
-                let comp = l.y_rated() * vb - l.current(vb) * self.scale(l);
-                if let Some(a) = l.from {
-                    rhs[a] += comp;
-                }
-                if let Some(c) = l.to {
-                    rhs[c] -= comp;
-                }
-            }
-            let x = lu.solve(faer::col::ColRef::from_slice(&rhs));
-            worst = 0.0f64;
-            for k in 0..n {
-                let scale = v[k].norm().max(1.0);
-                worst = worst.max((x[k] - v[k]).norm() / scale);
-                v[k] = x[k];
-            }
-            if !worst.is_finite() {
-                break;
-            }
-            if worst < TOLERANCE {
-                return Ok((v, iteration));
-            }
+        assembly.iterate(self, v, &i_src, TOLERANCE, MAX_ITERATIONS)
+    }
+
+    /// What Y depends on that solving changes: every winding's tap, every
+    /// capacitor's closed steps, and which elements are open.
+    pub(super) fn control_key(&self) -> Vec<u64> {
+        let taps = self.transformers.iter().flat_map(|t| t.windings.iter().map(|w| w.tap.to_bits()));
+        let caps = self.capacitors.iter().map(|c| c.closed as u64);
+        let open =
+            self.elements.chunks(64).map(|c| c.iter().enumerate().fold(0u64, |m, (i, e)| m | (u64::from(e.open) << i)));
+        taps.chain(caps).chain(open).collect()
+    }
+
+    fn assembly(&self) -> Result<&Assembly> {
+        if self.assembly.get().is_none() {
+            let _ = self.assembly.set(Assembly::new(self)?);
         }
-        Err(Error::NoConvergence { method: "current injection", iterations: MAX_ITERATIONS, mismatch: worst })
+        Ok(self.assembly.get().expect("set above"))
     }
 
     /// The node admittance matrix Y as triplets (repeats add up): the
     /// network's closed elements, the source's Thévenin admittance, with
-    /// `with_loads` the loads' rated admittances, and 1e-12 S from every
+    /// `with_loads` the loads' rated admittances (the linear part of the
+    /// model at rated voltage, for observability), and 1e-12 S from every
     /// node to ground, which keeps Y regular where a node would float.
     pub fn admittance(&self, with_loads: bool) -> Vec<(usize, usize, c64)> {
         let n = self.nodes.len();
@@ -1139,16 +1070,6 @@ impl Feeder {
         }
         triplets.extend((0..n).map(|i| (i, i, c64::new(1e-12, 0.0))));
         triplets
-    }
-
-    /// The sparse LU of [`Feeder::admittance`].
-    fn factor(&self, with_loads: bool) -> Result<Lu<usize, c64>> {
-        let n = self.nodes.len();
-        let triplets: Vec<Triplet<usize, usize, c64>> =
-            self.admittance(with_loads).into_iter().map(|(a, c, y)| Triplet::new(a, c, y)).collect();
-        let y = SparseColMat::<usize, c64>::try_new_from_triplets(n, n, &triplets)
-            .map_err(|e| Error::config("power flow", format!("{e:?}")))?;
-        y.sp_lu().map_err(|e| Error::config("power flow", format!("singular admittance matrix: {e:?}")))
     }
 }
 

@@ -7,6 +7,8 @@
 //! - [`observe`]: topological observability under PMU and zero-injection rules.
 //! - [`place`]: the minimum PMU placement, exact.
 
+mod blocklu;
+mod chord;
 pub mod control;
 pub mod dss;
 pub mod feeder;

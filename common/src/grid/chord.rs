@@ -1,0 +1,274 @@
+//! The loaded power flow's iteration: a chord method on the real Jacobian
+//! of the feeder's current balance.
+//!
+//! At every node, Y·V + Σ s·I_load(v_b) = I_source, where v_b is a load's
+//! branch voltage and s its multiplier. A constant-power load draws
+//! conj(S/v_b): its current depends on conj(v_b), so its derivative is not
+//! one complex number and a complex Y cannot hold it. In real form (Re, Im
+//! per node) it is a 2×2 block D. OpenDSS, and this solver before, keep only
+//! the rated admittance in Y, which gets the angle part of D right and the
+//! magnitude part wrong by twice the load, so the iteration contracted
+//! slowly on a loaded feeder (54 iterations on IEEE 8500).
+//!
+//! J = Y + Σ D, with each D at the voltage the solve starts from, is
+//! factored once per solve ([`super::blocklu`]) and each iteration solves
+//!   J·V' = I_source + Σ (D·v_b − s·I(v_b)),
+//! whose fixed point is the balance itself, whatever D is; D sets only how
+//! fast it contracts. When a step shrinks by less than 4×, J is factored
+//! again at the present iterate (a Newton step). It stays a fixed point
+//! rather than Newton's V − J⁻¹·F(V) because F's Y·V cancels to round-off
+//! at a winding that floats on its 1e-12 S anti-float admittance, and J⁻¹
+//! multiplies that round-off by 1e12. J depends on nothing but the solve's
+//! own start, network and loads, so a solve gives the same bits wherever it
+//! runs.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+
+use faer::c64;
+
+use super::blocklu::{Block, Factors, Pattern, complex_block};
+use super::feeder::{Feeder, LoadBranch, czero};
+use crate::{Error, Result};
+
+/// Anti-float admittance from every node to ground, siemens: keeps Y
+/// regular where a node would float (as [`Feeder::admittance`] has it).
+const ANTI_FLOAT: f64 = 1e-12;
+
+/// Where every entry of Y and of the loads' blocks lands in the factors,
+/// made once per feeder topology and shared by clones.
+#[derive(Debug)]
+pub(super) struct Assembly {
+    pattern: Pattern,
+    /// Each element's m×m entries' slots, row-major (`u32::MAX`: ground).
+    elements: Vec<Vec<u32>>,
+    source: Vec<u32>,
+    /// Each load's (from, from), (from, to), (to, from), (to, to) slots.
+    loads: Vec<[u32; 4]>,
+    /// Y's values by the control state they hold ([`Feeder::control_key`]),
+    /// oldest first: regulators revisit the same taps.
+    y_cache: Mutex<VecDeque<(ControlKey, Arc<Vec<Block>>)>>,
+}
+
+/// [`Feeder::control_key`]'s value.
+type ControlKey = Vec<u64>;
+
+/// Y's values kept: about 64 MB on IEEE 8500, the 1024 most on small feeders.
+fn y_cache_capacity(slots: usize) -> usize {
+    (2_000_000 / slots.max(1)).clamp(4, 1024)
+}
+
+const GROUND: u32 = u32::MAX;
+
+fn node_v(v: &[c64], n: Option<usize>) -> c64 {
+    n.map_or(czero(), |k| v[k])
+}
+
+/// The real 2×2 derivative of a load's current at branch voltage `v`, by
+/// central differences: exact to ~1e-9 relative, which changes only the
+/// rate of contraction, never the solution.
+fn derivative(l: &LoadBranch, v: c64) -> Block {
+    let h = 1e-6 * v.norm().max(1e-3);
+    let dx = (l.current(v + c64::new(h, 0.0)) - l.current(v - c64::new(h, 0.0))) / (2.0 * h);
+    let dy = (l.current(v + c64::new(0.0, h)) - l.current(v - c64::new(0.0, h))) / (2.0 * h);
+    [dx.re, dy.re, dx.im, dy.im]
+}
+
+impl Assembly {
+    pub(super) fn new(f: &Feeder) -> Result<Self> {
+        let square = |nodes: &[Option<usize>]| -> Vec<(Option<usize>, Option<usize>)> {
+            nodes.iter().flat_map(|&a| nodes.iter().map(move |&b| (a, b))).collect()
+        };
+        let mut pairs: Vec<(usize, usize)> = Vec::new();
+        let mut add = |nodes: &[Option<usize>]| {
+            pairs.extend(square(nodes).into_iter().filter_map(|(a, b)| Some((a?, b?))));
+        };
+        f.elements.iter().for_each(|e| add(&e.nodes));
+        add(&f.source.nodes);
+        f.loads.iter().for_each(|l| add(&[l.from, l.to]));
+        let pattern = Pattern::new(f.nodes.len(), pairs)?;
+        let slots = |nodes: &[Option<usize>]| -> Vec<u32> {
+            square(nodes)
+                .into_iter()
+                .map(|(a, b)| match (a, b) {
+                    (Some(a), Some(b)) => pattern.slot(a, b).map_or(GROUND, |s| s as u32),
+                    _ => GROUND,
+                })
+                .collect()
+        };
+        let elements = f.elements.iter().map(|e| slots(&e.nodes)).collect();
+        let source = slots(&f.source.nodes);
+        let loads = f
+            .loads
+            .iter()
+            .map(|l| {
+                let s = slots(&[l.from, l.to]);
+                [s[0], s[1], s[2], s[3]]
+            })
+            .collect();
+        Ok(Self { pattern, elements, source, loads, y_cache: Mutex::default() })
+    }
+
+    pub(super) fn nodes(&self) -> usize {
+        self.pattern.nodes()
+    }
+
+    /// Y's values at the feeder's control state: from the cache, or assembled and kept there.
+    fn admittance(&self, f: &Feeder) -> Arc<Vec<Block>> {
+        let key = f.control_key();
+        let mut cache = self.y_cache.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, y)) = cache.iter().find(|(k, _)| *k == key) {
+            return y.clone();
+        }
+        let y = Arc::new(self.assemble(f));
+        if cache.len() >= y_cache_capacity(y.len()) {
+            cache.pop_front();
+        }
+        cache.push_back((key, y.clone()));
+        y
+    }
+
+    /// Y's values: closed elements, the source, the anti-float admittance.
+    fn assemble(&self, f: &Feeder) -> Vec<Block> {
+        let mut val = self.pattern.zeros();
+        let mut stamp = |slots: &[u32], y: &[c64]| {
+            for (&s, &y) in slots.iter().zip(y) {
+                if s != GROUND {
+                    let b = complex_block(y);
+                    (0..4).for_each(|c| val[s as usize][c] += b[c]);
+                }
+            }
+        };
+        for (e, slots) in f.elements.iter().zip(&self.elements).filter(|(e, _)| !e.open) {
+            stamp(slots, &e.y);
+        }
+        stamp(&self.source, &f.source.y);
+        for k in 0..self.nodes() {
+            let s = self.pattern.slot(k, k).expect("the diagonal is in every pattern");
+            val[s][0] += ANTI_FLOAT;
+            val[s][3] += ANTI_FLOAT;
+        }
+        val
+    }
+
+    /// Y's factors (the unloaded network).
+    pub(super) fn factor_y(&self, f: &Feeder) -> Result<Factors> {
+        self.pattern.factor(self.admittance(f).to_vec(), |k| f.node_name(k))
+    }
+
+    /// J = Y + Σ D at voltages `v`, assembled into `val`, and each load's
+    /// D (times its scale) into `blocks`.
+    fn jacobian(
+        &self,
+        f: &Feeder,
+        y: &[Block],
+        v: &[c64],
+        mut val: Vec<Block>,
+        blocks: &mut Vec<Block>,
+    ) -> Result<Factors> {
+        val.clear();
+        val.extend_from_slice(y);
+        blocks.clear();
+        for (l, slots) in f.loads.iter().zip(&self.loads) {
+            let d = derivative(l, node_v(v, l.from) - node_v(v, l.to)).map(|x| x * f.scale(l));
+            for (&s, sign) in slots.iter().zip([1.0, -1.0, -1.0, 1.0]) {
+                if s != GROUND {
+                    (0..4).for_each(|c| val[s as usize][c] += sign * d[c]);
+                }
+            }
+            blocks.push(d);
+        }
+        self.pattern.factor(val, |k| f.node_name(k))
+    }
+
+    /// Solves with Y's factors: the unloaded flow's voltages.
+    pub(super) fn solve(&self, lu: &Factors, b: &[c64]) -> Vec<c64> {
+        let mut x: Vec<[f64; 2]> = b.iter().map(|c| [c.re, c.im]).collect();
+        lu.solve_in_place(&self.pattern, &mut x, &mut Vec::new());
+        x.into_iter().map(|[re, im]| c64::new(re, im)).collect()
+    }
+
+    /// Iterates from `v` to the balance at the feeder's present network and
+    /// loads. Returns the voltages and iterations.
+    pub(super) fn iterate(
+        &self,
+        f: &Feeder,
+        mut v: Vec<c64>,
+        i_src: &[c64],
+        tolerance: f64,
+        max_iterations: usize,
+    ) -> Result<(Vec<c64>, usize)> {
+        let mut blocks = Vec::with_capacity(f.loads.len());
+        let y = self.admittance(f);
+        let mut lu = self.jacobian(f, &y, &v, Vec::new(), &mut blocks)?;
+        let mut scratch = Vec::with_capacity(v.len());
+        let mut rhs = vec![[0.0; 2]; v.len()];
+        let (mut worst, mut previous) = (f64::NAN, f64::INFINITY);
+        for iteration in 1..=max_iterations {
+            if worst > 0.25 * previous {
+                lu = self.jacobian(f, &y, &v, lu.into_values(), &mut blocks)?;
+            }
+            for (r, i) in rhs.iter_mut().zip(i_src) {
+                *r = [i.re, i.im];
+            }
+            for (l, d) in f.loads.iter().zip(&blocks) {
+                let vb = node_v(&v, l.from) - node_v(&v, l.to);
+                let i = l.current(vb) * f.scale(l);
+                let re = d[0] * vb.re + d[1] * vb.im - i.re;
+                let im = d[2] * vb.re + d[3] * vb.im - i.im;
+                if let Some(a) = l.from {
+                    rhs[a][0] += re;
+                    rhs[a][1] += im;
+                }
+                if let Some(c) = l.to {
+                    rhs[c][0] -= re;
+                    rhs[c][1] -= im;
+                }
+            }
+            lu.solve_in_place(&self.pattern, &mut rhs, &mut scratch);
+            previous = if worst.is_nan() { f64::INFINITY } else { worst };
+            // Squared, to spare a hypot per node.
+            let mut worst2 = 0.0f64;
+            for (vk, x) in v.iter_mut().zip(&rhs) {
+                let x = c64::new(x[0], x[1]);
+                worst2 = worst2.max((x - *vk).norm_sqr() / vk.norm_sqr().max(1.0));
+                *vk = x;
+            }
+            worst = worst2.sqrt();
+            if !worst.is_finite() {
+                break;
+            }
+            if worst < tolerance {
+                return Ok((v, iteration));
+            }
+        }
+        Err(Error::NoConvergence { method: "current injection (chord)", iterations: max_iterations, mismatch: worst })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use super::*;
+
+    /// On IEEE 8500 a 20% load change converges in a handful of iterations
+    /// (the rated-admittance iteration took 54), and to the solution a cold
+    /// start reaches: J sets the path, never the answer.
+    #[test]
+    fn a_load_change_on_ieee8500_converges_in_few_iterations() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss");
+        let mut f = Feeder::load(&path).unwrap();
+        f.controls_off = true;
+        f.set_load_multiplier(0.9).unwrap();
+        f.solve().unwrap();
+        f.set_load_multiplier(1.08).unwrap();
+        let warm = f.solve().unwrap();
+        println!("{} iterations after the load change", warm.iterations);
+        assert!(warm.iterations <= 12, "{} iterations", warm.iterations);
+        f.set_warm_start(None).unwrap();
+        let cold = f.solve().unwrap();
+        let worst = warm.v.iter().zip(&cold.v).map(|(a, b)| (a - b).norm() / b.norm().max(1.0)).fold(0.0, f64::max);
+        assert!(worst < 1e-7, "warm and cold differ by {worst:.2e}");
+    }
+}
