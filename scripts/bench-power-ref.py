@@ -85,7 +85,8 @@ if __name__ == "__main__":
 
     root = os.path.abspath(sys.argv[1])
     opendss("ieee123", f"{root}/opendss/123Bus/IEEE123Master.dss")
-    # OpenDSS needs more than its default 15 iterations here (Run_8500Node.dss says so).
-    opendss("ieee8500", f"{root}/opendss/8500-Node/Master.dss", ["maxiterations=20"])
+    # OpenDSS needs more than its default 15 iterations here (Run_8500Node.dss sets 20), and
+    # after the 0.90 -> 1.08 load change sometimes more than 20: 100, as our own limit.
+    opendss("ieee8500", f"{root}/opendss/8500-Node/Master.dss", ["maxiterations=100"])
     for case in ("case300", "case2869pegase"):
         matpower(f"{root}/matpower/{case}.m", case)
