@@ -22,7 +22,6 @@
 //! own start, network and loads, so a solve gives the same bits wherever it
 //! runs.
 
-use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use faer::c64;
@@ -45,17 +44,18 @@ pub(super) struct Assembly {
     source: Vec<u32>,
     /// Each load's (from, from), (from, to), (to, from), (to, to) slots.
     loads: Vec<[u32; 4]>,
-    /// Y's values by the control state they hold ([`Feeder::control_key`]),
-    /// oldest first: regulators revisit the same taps.
-    y_cache: Mutex<VecDeque<(ControlKey, Arc<Vec<Block>>)>>,
+    /// The elements controls change (regulated transformers, capacitors).
+    controlled: Vec<usize>,
+    /// Y without them, by which elements are open: a solve then copies it
+    /// and stamps only the few elements a tap or a bank moved.
+    fixed: Mutex<Option<(OpenKey, Arc<Vec<Block>>)>>,
 }
 
-/// [`Feeder::control_key`]'s value.
-type ControlKey = Vec<u64>;
+/// Which elements are open, as bits ([`open_key`]).
+type OpenKey = Vec<u64>;
 
-/// Y's values kept: about 64 MB on IEEE 8500, the 1024 most on small feeders.
-fn y_cache_capacity(slots: usize) -> usize {
-    (2_000_000 / slots.max(1)).clamp(4, 1024)
+fn open_key(f: &Feeder) -> OpenKey {
+    f.elements.chunks(64).map(|c| c.iter().enumerate().fold(0u64, |m, (i, e)| m | (u64::from(e.open) << i))).collect()
 }
 
 const GROUND: u32 = u32::MAX;
@@ -72,6 +72,16 @@ fn derivative(l: &LoadBranch, v: c64) -> Block {
     let dx = (l.current(v + c64::new(h, 0.0)) - l.current(v - c64::new(h, 0.0))) / (2.0 * h);
     let dy = (l.current(v + c64::new(0.0, h)) - l.current(v - c64::new(0.0, h))) / (2.0 * h);
     [dx.re, dy.re, dx.im, dy.im]
+}
+
+/// Adds an element's entries `y` into their `slots`.
+fn stamp(val: &mut [Block], slots: &[u32], y: &[c64]) {
+    for (&s, &y) in slots.iter().zip(y) {
+        if s != GROUND {
+            let b = complex_block(y);
+            (0..4).for_each(|c| val[s as usize][c] += b[c]);
+        }
+    }
 }
 
 impl Assembly {
@@ -106,43 +116,52 @@ impl Assembly {
                 [s[0], s[1], s[2], s[3]]
             })
             .collect();
-        Ok(Self { pattern, elements, source, loads, y_cache: Mutex::default() })
+        let regulated = f.regulators.iter().map(|r| f.transformers[r.transformer].element);
+        let mut controlled: Vec<usize> = regulated.chain(f.capacitors.iter().map(|c| c.element)).collect();
+        controlled.sort_unstable();
+        controlled.dedup();
+        Ok(Self { pattern, elements, source, loads, controlled, fixed: Mutex::default() })
     }
 
     pub(super) fn nodes(&self) -> usize {
         self.pattern.nodes()
     }
 
-    /// Y's values at the feeder's control state: from the cache, or assembled and kept there.
-    fn admittance(&self, f: &Feeder) -> Arc<Vec<Block>> {
-        let key = f.control_key();
-        let mut cache = self.y_cache.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, y)) = cache.iter().find(|(k, _)| *k == key) {
-            return y.clone();
-        }
-        let y = Arc::new(self.assemble(f));
-        if cache.len() >= y_cache_capacity(y.len()) {
-            cache.pop_front();
-        }
-        cache.push_back((key, y.clone()));
-        y
-    }
-
-    /// Y's values: closed elements, the source, the anti-float admittance.
-    fn assemble(&self, f: &Feeder) -> Vec<Block> {
-        let mut val = self.pattern.zeros();
-        let mut stamp = |slots: &[u32], y: &[c64]| {
-            for (&s, &y) in slots.iter().zip(y) {
-                if s != GROUND {
-                    let b = complex_block(y);
-                    (0..4).for_each(|c| val[s as usize][c] += b[c]);
+    /// Y's values into `val`: the fixed part (made once per set of open
+    /// elements), then the controlled elements as they are now.
+    fn admittance(&self, f: &Feeder, val: &mut Vec<Block>) {
+        let fixed = {
+            let key = open_key(f);
+            let mut slot = self.fixed.lock().unwrap_or_else(|p| p.into_inner());
+            match slot.as_ref() {
+                Some((k, y)) if *k == key => y.clone(),
+                _ => {
+                    let y = Arc::new(self.assemble_fixed(f));
+                    *slot = Some((key, y.clone()));
+                    y
                 }
             }
         };
-        for (e, slots) in f.elements.iter().zip(&self.elements).filter(|(e, _)| !e.open) {
-            stamp(slots, &e.y);
+        val.clear();
+        val.extend_from_slice(&fixed);
+        for &k in &self.controlled {
+            let e = &f.elements[k];
+            if !e.open {
+                stamp(val, &self.elements[k], &e.y);
+            }
         }
-        stamp(&self.source, &f.source.y);
+    }
+
+    /// Y without the controlled elements: the rest, the source, the
+    /// anti-float admittance.
+    fn assemble_fixed(&self, f: &Feeder) -> Vec<Block> {
+        let mut val = self.pattern.zeros();
+        for (k, (e, slots)) in f.elements.iter().zip(&self.elements).enumerate() {
+            if !e.open && self.controlled.binary_search(&k).is_err() {
+                stamp(&mut val, slots, &e.y);
+            }
+        }
+        stamp(&mut val, &self.source, &f.source.y);
         for k in 0..self.nodes() {
             let s = self.pattern.slot(k, k).expect("the diagonal is in every pattern");
             val[s][0] += ANTI_FLOAT;
@@ -153,21 +172,15 @@ impl Assembly {
 
     /// Y's factors (the unloaded network).
     pub(super) fn factor_y(&self, f: &Feeder) -> Result<Factors> {
-        self.pattern.factor(self.admittance(f).to_vec(), |k| f.node_name(k))
+        let mut val = Vec::new();
+        self.admittance(f, &mut val);
+        self.pattern.factor(val, |k| f.node_name(k))
     }
 
     /// J = Y + Σ D at voltages `v`, assembled into `val`, and each load's
     /// D (times its scale) into `blocks`.
-    fn jacobian(
-        &self,
-        f: &Feeder,
-        y: &[Block],
-        v: &[c64],
-        mut val: Vec<Block>,
-        blocks: &mut Vec<Block>,
-    ) -> Result<Factors> {
-        val.clear();
-        val.extend_from_slice(y);
+    fn jacobian(&self, f: &Feeder, v: &[c64], mut val: Vec<Block>, blocks: &mut Vec<Block>) -> Result<Factors> {
+        self.admittance(f, &mut val);
         blocks.clear();
         for (l, slots) in f.loads.iter().zip(&self.loads) {
             let d = derivative(l, node_v(v, l.from) - node_v(v, l.to)).map(|x| x * f.scale(l));
@@ -199,14 +212,13 @@ impl Assembly {
         max_iterations: usize,
     ) -> Result<(Vec<c64>, usize)> {
         let mut blocks = Vec::with_capacity(f.loads.len());
-        let y = self.admittance(f);
-        let mut lu = self.jacobian(f, &y, &v, Vec::new(), &mut blocks)?;
+        let mut lu = self.jacobian(f, &v, Vec::new(), &mut blocks)?;
         let mut scratch = Vec::with_capacity(v.len());
         let mut rhs = vec![[0.0; 2]; v.len()];
         let (mut worst, mut previous) = (f64::NAN, f64::INFINITY);
         for iteration in 1..=max_iterations {
             if worst > 0.25 * previous {
-                lu = self.jacobian(f, &y, &v, lu.into_values(), &mut blocks)?;
+                lu = self.jacobian(f, &v, lu.into_values(), &mut blocks)?;
             }
             for (r, i) in rhs.iter_mut().zip(i_src) {
                 *r = [i.re, i.im];

@@ -42,6 +42,9 @@ const SQRT3: f64 = 1.732_050_807_568_877_2;
 /// 1e-4; tighter than 1e-8 runs into round-off where a winding floats on
 /// nothing but its anti-float admittance (a delta secondary).
 const TOLERANCE: f64 = 1e-8;
+/// The same for the flows controls decide on before they settle: 1e-6 of
+/// 120 V is 0.1 mV, against bands of volts (OpenDSS decides at 1e-4).
+const CONTROL_TOLERANCE: f64 = 1e-6;
 const MAX_ITERATIONS: usize = 100;
 
 pub(super) fn czero() -> c64 {
@@ -51,6 +54,11 @@ pub(super) fn czero() -> c64 {
 pub(super) fn err(at: &Span, reason: String) -> Error {
     Error::Parse { file: at.file.clone(), line: at.line, reason }
 }
+
+/// An armed regulator control: the delay it was armed with, and the
+/// change it wants now (V); an armed capacitor control's delay and action.
+type ArmedTap = Option<(f64, f64)>;
+type ArmedCap = Option<(f64, CapAction)>;
 
 /// A conductor's node: `None` is ground.
 pub type Node = Option<usize>;
@@ -882,34 +890,32 @@ impl Feeder {
     /// snapshot mode (see [`super::control`] for the order controls act in).
     pub fn solve(&mut self) -> Result<FlowSolution> {
         // Armed controls: the delay they were armed with, and what they want now.
-        let mut taps: Vec<Option<(f64, f64)>> = vec![None; self.regulators.len()];
-        let mut caps: Vec<Option<(f64, CapAction)>> = vec![None; self.capcontrols.len()];
+        let mut taps: Vec<ArmedTap> = vec![None; self.regulators.len()];
+        let mut caps: Vec<ArmedCap> = vec![None; self.capcontrols.len()];
         let mut total = 0;
         let mut events = Vec::new();
         if self.bus_kv.is_none() {
             self.bus_kv = Some(self.voltage_base_kv()?);
         }
         for control in 1..=self.max_control_iterations.max(1) {
-            let start = self.last.take();
-            let (v, iterations) = self.flow(true, start.as_deref())?;
-            self.last = Some(v.clone());
-            total += iterations;
-            if !self.controls_off {
-                for (k, reg) in self.regulators.iter().enumerate() {
-                    taps[k] = self.wanted_change(reg, &v).map(|c| (taps[k].map_or(reg.delay, |(d, _)| d), c));
+            // Controls decide on a flow to CONTROL_TOLERANCE; only the one they
+            // leave alone is taken on to TOLERANCE, and they look at it again.
+            let mut loose = !self.controls_off;
+            let (v, nearest) = loop {
+                let start = self.last.take();
+                let tolerance = if loose { CONTROL_TOLERANCE } else { TOLERANCE };
+                let (v, iterations) = self.flow_to(start.as_deref(), tolerance)?;
+                self.last = Some(v.clone());
+                total += iterations;
+                let (t, c) = if self.controls_off { (taps.clone(), caps.clone()) } else { self.arm(&taps, &caps, &v) };
+                let nearest = t.iter().flatten().map(|t| t.0).chain(c.iter().flatten().map(|c| c.0)).reduce(f64::min);
+                if nearest.is_none() && loose {
+                    loose = false;
+                    continue;
                 }
-                for (k, cc) in self.capcontrols.iter().enumerate() {
-                    caps[k] = self.cap_wanted(cc, &v).map(|a| {
-                        let delay = match a {
-                            CapAction::Open => cc.delay_off,
-                            CapAction::Close if self.cap_opened[k] => cc.delay_on.max(cc.dead_time + cc.delay_on),
-                            CapAction::Close => cc.delay_on,
-                        };
-                        (caps[k].map_or(delay, |(d, _)| d), a)
-                    });
-                }
-            }
-            let nearest = taps.iter().flatten().map(|t| t.0).chain(caps.iter().flatten().map(|c| c.0)).reduce(f64::min);
+                (taps, caps) = (t, c);
+                break (v, nearest);
+            };
             let Some(nearest) = nearest else {
                 let vm_pu = self.per_unit(&v)?;
                 let taps = self.regulators.iter().map(|r| self.tap_step(r)).collect();
@@ -958,6 +964,34 @@ impl Feeder {
         })
     }
 
+    /// The controls armed after a flow to `v`: each wanting to act keeps the
+    /// delay it was armed with in `taps`/`caps`, or is armed now.
+    fn arm(&self, taps: &[ArmedTap], caps: &[ArmedCap], v: &[c64]) -> (Vec<ArmedTap>, Vec<ArmedCap>) {
+        let taps = self
+            .regulators
+            .iter()
+            .zip(taps)
+            .map(|(reg, t)| self.wanted_change(reg, v).map(|c| (t.map_or(reg.delay, |(d, _)| d), c)))
+            .collect();
+        let caps = self
+            .capcontrols
+            .iter()
+            .zip(caps)
+            .enumerate()
+            .map(|(k, (cc, was))| {
+                self.cap_wanted(cc, v).map(|a| {
+                    let delay = match a {
+                        CapAction::Open => cc.delay_off,
+                        CapAction::Close if self.cap_opened[k] => cc.delay_on.max(cc.dead_time + cc.delay_on),
+                        CapAction::Close => cc.delay_on,
+                    };
+                    (was.map_or(delay, |(d, _)| d), a)
+                })
+            })
+            .collect();
+        (taps, caps)
+    }
+
     /// Per-unit magnitudes on each bus's voltage base.
     fn per_unit(&mut self, v: &[c64]) -> Result<Vec<f64>> {
         let bus_kv = match self.bus_kv.take() {
@@ -999,6 +1033,16 @@ impl Feeder {
     /// `start` (or the unloaded flow) as [`super::chord`] describes.
     /// Returns node voltages and iterations.
     pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
+        if with_loads {
+            return self.flow_to(start, TOLERANCE);
+        }
+        let i_src = self.source_currents();
+        let assembly = self.assembly()?;
+        Ok((assembly.solve(&assembly.factor_y(self)?, &i_src), 1))
+    }
+
+    /// The source's Norton currents into its nodes.
+    fn source_currents(&self) -> Vec<c64> {
         let n = self.nodes.len();
         let m = self.source.nodes.len();
         let mut i_src = vec![czero(); n];
@@ -1007,31 +1051,18 @@ impl Feeder {
                 i_src[*na] += (0..m).map(|b| self.source.y[a * m + b] * self.source.e[b]).sum::<c64>();
             }
         }
+        i_src
+    }
+
+    /// The loaded flow from `start` (or the unloaded flow) to `tolerance`.
+    fn flow_to(&mut self, start: Option<&[c64]>, tolerance: f64) -> Result<(Vec<c64>, usize)> {
+        let i_src = self.source_currents();
         let assembly = self.assembly()?;
         let v = match start {
             Some(s) => s.to_vec(),
-            None => {
-                let v = assembly.solve(&assembly.factor_y(self)?, &i_src);
-                if !with_loads {
-                    return Ok((v, 1));
-                }
-                v
-            }
+            None => assembly.solve(&assembly.factor_y(self)?, &i_src),
         };
-        if !with_loads {
-            return Ok((assembly.solve(&assembly.factor_y(self)?, &i_src), 1));
-        }
-        assembly.iterate(self, v, &i_src, TOLERANCE, MAX_ITERATIONS)
-    }
-
-    /// What Y depends on that solving changes: every winding's tap, every
-    /// capacitor's closed steps, and which elements are open.
-    pub(super) fn control_key(&self) -> Vec<u64> {
-        let taps = self.transformers.iter().flat_map(|t| t.windings.iter().map(|w| w.tap.to_bits()));
-        let caps = self.capacitors.iter().map(|c| c.closed as u64);
-        let open =
-            self.elements.chunks(64).map(|c| c.iter().enumerate().fold(0u64, |m, (i, e)| m | (u64::from(e.open) << i)));
-        taps.chain(caps).chain(open).collect()
+        assembly.iterate(self, v, &i_src, tolerance, MAX_ITERATIONS)
     }
 
     fn assembly(&self) -> Result<&Assembly> {
