@@ -51,6 +51,13 @@ pub(super) struct Assembly {
     fixed: Mutex<Option<(OpenKey, Arc<Vec<Block>>)>>,
 }
 
+/// A factored J and its loads' blocks, to go on iterating with.
+#[derive(Debug)]
+pub(super) struct Carry {
+    lu: Factors,
+    blocks: Vec<Block>,
+}
+
 /// Which elements are open, as bits ([`open_key`]).
 type OpenKey = Vec<u64>;
 
@@ -203,6 +210,9 @@ impl Assembly {
 
     /// Iterates from `v` to the balance at the feeder's present network and
     /// loads. Returns the voltages and iterations.
+    /// `carry` holds the J the last call ended with, to go on with when the
+    /// network has not changed since (a flow taken on to a tighter
+    /// tolerance); it is left holding this call's.
     pub(super) fn iterate(
         &self,
         f: &Feeder,
@@ -210,9 +220,15 @@ impl Assembly {
         i_src: &[c64],
         tolerance: f64,
         max_iterations: usize,
+        carry: &mut Option<Carry>,
     ) -> Result<(Vec<c64>, usize)> {
-        let mut blocks = Vec::with_capacity(f.loads.len());
-        let mut lu = self.jacobian(f, &v, Vec::new(), &mut blocks)?;
+        let (mut lu, mut blocks) = match carry.take() {
+            Some(Carry { lu, blocks }) => (lu, blocks),
+            None => {
+                let mut blocks = Vec::with_capacity(f.loads.len());
+                (self.jacobian(f, &v, Vec::new(), &mut blocks)?, blocks)
+            }
+        };
         let mut scratch = Vec::with_capacity(v.len());
         let mut rhs = vec![[0.0; 2]; v.len()];
         let (mut worst, mut previous) = (f64::NAN, f64::INFINITY);
@@ -251,6 +267,7 @@ impl Assembly {
                 break;
             }
             if worst < tolerance {
+                *carry = Some(Carry { lu, blocks });
                 return Ok((v, iteration));
             }
         }

@@ -26,7 +26,7 @@ use std::sync::{Arc, OnceLock};
 
 use faer::c64;
 
-use super::chord::Assembly;
+use super::chord::{Assembly, Carry};
 use super::control::{CapAction, build_capcontrol, build_regulator};
 pub use super::control::{CapControl, Capacitor, Regulator};
 use super::dss::{self, Object, Prop, Script, Span};
@@ -900,11 +900,13 @@ impl Feeder {
         for control in 1..=self.max_control_iterations.max(1) {
             // Controls decide on a flow to CONTROL_TOLERANCE; only the one they
             // leave alone is taken on to TOLERANCE, and they look at it again.
+            // Taken on, the flow goes on with the J it ended with.
             let mut loose = !self.controls_off;
+            let mut carry = None;
             let (v, nearest) = loop {
                 let start = self.last.take();
                 let tolerance = if loose { CONTROL_TOLERANCE } else { TOLERANCE };
-                let (v, iterations) = self.flow_to(start.as_deref(), tolerance)?;
+                let (v, iterations) = self.flow_to(start.as_deref(), tolerance, &mut carry)?;
                 self.last = Some(v.clone());
                 total += iterations;
                 let (t, c) = if self.controls_off { (taps.clone(), caps.clone()) } else { self.arm(&taps, &caps, &v) };
@@ -1034,7 +1036,7 @@ impl Feeder {
     /// Returns node voltages and iterations.
     pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
         if with_loads {
-            return self.flow_to(start, TOLERANCE);
+            return self.flow_to(start, TOLERANCE, &mut None);
         }
         let i_src = self.source_currents();
         let assembly = self.assembly()?;
@@ -1054,15 +1056,21 @@ impl Feeder {
         i_src
     }
 
-    /// The loaded flow from `start` (or the unloaded flow) to `tolerance`.
-    fn flow_to(&mut self, start: Option<&[c64]>, tolerance: f64) -> Result<(Vec<c64>, usize)> {
+    /// The loaded flow from `start` (or the unloaded flow) to `tolerance`,
+    /// going on with `carry`'s J if it holds one ([`Assembly::iterate`]).
+    fn flow_to(
+        &mut self,
+        start: Option<&[c64]>,
+        tolerance: f64,
+        carry: &mut Option<Carry>,
+    ) -> Result<(Vec<c64>, usize)> {
         let i_src = self.source_currents();
         let assembly = self.assembly()?;
         let v = match start {
             Some(s) => s.to_vec(),
             None => assembly.solve(&assembly.factor_y(self)?, &i_src),
         };
-        assembly.iterate(self, v, &i_src, tolerance, MAX_ITERATIONS)
+        assembly.iterate(self, v, &i_src, tolerance, MAX_ITERATIONS, carry)
     }
 
     fn assembly(&self) -> Result<&Assembly> {
