@@ -6,7 +6,7 @@
 //! `bus.phase` (node 0 is ground). The loaded flow is a current-injection
 //! fixed point on the node admittance matrix Y (the network and the
 //! source's Thévenin admittance) and the loads' currents, iterated with a
-//! real Jacobian factored once per feeder ([`super::chord`]). Regulator
+//! real Jacobian factored at each flow's start ([`super::chord`]). Regulator
 //! taps are then moved as OpenDSS's static control mode moves them
 //! (`RegControl`, below) and the flow re-solved until no control acts.
 //!
