@@ -27,12 +27,8 @@ use std::sync::{Arc, Mutex};
 use faer::c64;
 
 use super::blocklu::{Block, Factors, Pattern, complex_block};
-use super::feeder::{Feeder, LoadBranch, czero};
+use super::feeder::{ANTI_FLOAT, Feeder, LoadBranch, czero};
 use crate::{Error, Result};
-
-/// Anti-float admittance from every node to ground, siemens: keeps Y
-/// regular where a node would float (as [`Feeder::admittance`] has it).
-const ANTI_FLOAT: f64 = 1e-12;
 
 /// Where every entry of Y and of the loads' blocks lands in the factors,
 /// made once per feeder topology and shared by clones.

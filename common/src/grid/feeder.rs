@@ -47,6 +47,10 @@ const TOLERANCE: f64 = 1e-8;
 const CONTROL_TOLERANCE: f64 = 1e-6;
 const MAX_ITERATIONS: usize = 100;
 
+/// Admittance from every node to ground, siemens: keeps Y regular where a
+/// node would float (a delta secondary with nothing grounded on it).
+pub const ANTI_FLOAT: f64 = 1e-12;
+
 pub(super) fn czero() -> c64 {
     c64::new(0.0, 0.0)
 }
@@ -1081,11 +1085,9 @@ impl Feeder {
     }
 
     /// The node admittance matrix Y as triplets (repeats add up): the
-    /// network's closed elements, the source's Thévenin admittance, with
-    /// `with_loads` the loads' rated admittances (the linear part of the
-    /// model at rated voltage, for observability), and 1e-12 S from every
-    /// node to ground, which keeps Y regular where a node would float.
-    pub fn admittance(&self, with_loads: bool) -> Vec<(usize, usize, c64)> {
+    /// network's closed elements, the source's Thévenin admittance, and
+    /// [`ANTI_FLOAT`] from every node to ground.
+    pub fn admittance(&self) -> Vec<(usize, usize, c64)> {
         let n = self.nodes.len();
         let mut triplets = Vec::new();
         let mut stamp = |nodes: &[Node], y: &[c64]| {
@@ -1102,12 +1104,7 @@ impl Feeder {
             stamp(&e.nodes, &e.y);
         }
         stamp(&self.source.nodes, &self.source.y);
-        let loads: &[LoadBranch] = if with_loads { &self.loads } else { &[] };
-        for l in loads {
-            let y = l.y_rated();
-            stamp(&[l.from, l.to], &[y, -y, -y, y]);
-        }
-        triplets.extend((0..n).map(|i| (i, i, c64::new(1e-12, 0.0))));
+        triplets.extend((0..n).map(|i| (i, i, c64::new(ANTI_FLOAT, 0.0))));
         triplets
     }
 }

@@ -36,7 +36,7 @@ impl Reduction {
     pub fn new(f: &Feeder) -> Result<Self> {
         let n = f.nodes.len();
         let mut rows: Vec<BTreeMap<usize, c64>> = vec![BTreeMap::new(); n];
-        for (a, c, y) in f.admittance(false) {
+        for (a, c, y) in f.admittance() {
             *rows[a].entry(c).or_insert(c64::new(0.0, 0.0)) += y;
         }
         let mut injects = vec![false; n];
@@ -232,7 +232,7 @@ mod tests {
             }
             println!("{file}: {} floating nodes, {pairs} phase pairs compared", v.len() - grounded.len());
             let mut full = vec![c64::new(0.0, 0.0); v.len()];
-            for (a, c, y) in f.admittance(false) {
+            for (a, c, y) in f.admittance() {
                 full[a] += y * v[c];
             }
             let z = r.reduce(&v);
