@@ -51,6 +51,9 @@ pub fn dump_readings(cfg: &TrainConfig, p: &PowerConfig, dir: &Path) -> Result<(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let g = env.grid();
     let mut loads = format!("load,factor\ntime,{}\nloadmult,{:e}\n", env.loads().time, env.load_multiplier());
+    if let Some(level) = g.start_level(env.loads()) {
+        writeln!(loads, "start_level,{level:e}")?;
+    }
     for (name, f) in g.load_names.iter().zip(g.load_factors(env.loads()).iter()) {
         writeln!(loads, "{name},{f:e}")?;
     }

@@ -6,8 +6,9 @@ writes the first episode's loads (`DIR/loads.csv`: the drawn 15-minute
 (`DIR/readings.csv`, volts and amperes), then of the observation after
 every other work-list sensor switched to voltage only
 (`DIR/readings-voltage-only.csv`). This script gives OpenDSS the same
-loads, solves as the environment does (the nominal solve first, whose
-control settings the episode's solve starts from), and compares:
+loads, solves as the environment does (the nominal solve, then the
+feeder uniformly at the loads' `start_level`, whose control settings the
+episode's solve starts from), and compares:
 - each voltage reading with the node's voltage (`Circuit.AllBusVolts`);
 - each current reading with the current into the element at that bus's
   terminal on that node (`CktElement.Currents`, its conductors on one node
@@ -27,25 +28,36 @@ from opendss_pf import apply_factors
 
 
 def read_loads(path):
-    mult, factors = 1.0, {}
+    mult, level, factors = 1.0, None, {}
     with open(path) as f:
         for r in csv.DictReader(f):
             if r["load"] == "loadmult":
                 mult = float(r["factor"])
+            elif r["load"] == "start_level":
+                level = float(r["factor"])
             elif r["load"] == "time":
                 continue
             else:
                 factors[r["load"].lower()] = float(r["factor"])
-    return mult, factors
+    return mult, level, factors
 
 
-def solve(master, mult, factors):
+def solve(master, mult, level, factors):
     text = DSS.Text
     text.Command = "clear"
     text.Command = f'compile "{master}"'
     text.Command = "set maxiterations=100"
     text.Command = "set tolerance=1e-10"
     text.Command = "solve"
+    if level is not None:
+        # The environment's controls start where they settle at the loads'
+        # level, the feeder uniformly loaded there (200 control iterations).
+        sol = DSS.ActiveCircuit.Solution
+        limit = sol.MaxControlIterations
+        sol.MaxControlIterations = 200
+        text.Command = f"set loadmult={level!r}"
+        text.Command = "solve"
+        sol.MaxControlIterations = limit
     apply_factors(factors)
     text.Command = f"set loadmult={mult!r}"
     text.Command = "solve"
@@ -82,8 +94,8 @@ def main():
     p.add_argument("--vtol", type=float, default=1e-6)
     p.add_argument("--itol", type=float, default=1e-5)
     a = p.parse_args()
-    mult, factors = read_loads(f"{a.dir}/loads.csv")
-    solve(a.master, mult, factors)
+    mult, level, factors = read_loads(f"{a.dir}/loads.csv")
+    solve(a.master, mult, level, factors)
     ckt = DSS.ActiveCircuit
     names = [n.lower() for n in ckt.AllNodeNames]
     volts = ckt.AllBusVolts

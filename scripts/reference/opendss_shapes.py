@@ -29,6 +29,8 @@ def main():
             elif r["load"] == "loadmult":
                 if float(r["factor"]) != 1.0:
                     sys.exit(f"{path}: loadmult {r['factor']}: the loads do not follow their own shapes")
+            elif r["load"] == "start_level":
+                continue
             else:
                 factors[r["load"].lower()] = float(r["factor"])
     if step is None:

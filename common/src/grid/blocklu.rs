@@ -229,7 +229,7 @@ fn amd_order(adj: &[Vec<usize>]) -> Result<Vec<usize>> {
 
 /// Numeric factors of a [`Pattern`], in its slots: the pivots' inverses,
 /// unit-lower L's off-diagonal blocks, and U's.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct Factors {
     val: Vec<Block>,
 }

@@ -47,11 +47,15 @@ pub(super) struct Assembly {
     fixed: Mutex<Option<(OpenKey, Arc<Vec<Block>>)>>,
 }
 
-/// A factored J and its loads' blocks, to go on iterating with.
-#[derive(Debug)]
+/// A factored J, its loads' blocks, and the network it was made on, to go
+/// on iterating with while that network stands (a load change leaves it).
+#[derive(Clone, Debug)]
 pub(super) struct Carry {
     lu: Factors,
     blocks: Vec<Block>,
+    open: OpenKey,
+    /// Each controlled element's admittance as J holds it (`None`: open).
+    stamped: Vec<Option<Vec<c64>>>,
 }
 
 /// Which elements are open, as bits ([`open_key`]).
@@ -180,9 +184,15 @@ impl Assembly {
         self.pattern.factor(val, |k| f.node_name(k))
     }
 
-    /// J = Y + Σ D at voltages `v`, assembled into `val`, and each load's
-    /// D (times its scale) into `blocks`.
-    fn jacobian(&self, f: &Feeder, v: &[c64], mut val: Vec<Block>, blocks: &mut Vec<Block>) -> Result<Factors> {
+    /// Each controlled element's admittance now (`None`: open).
+    fn controlled_now(&self, f: &Feeder) -> Vec<Option<Vec<c64>>> {
+        self.controlled.iter().map(|&k| (!f.elements[k].open).then(|| f.elements[k].y.clone())).collect()
+    }
+
+    /// J = Y + Σ D at voltages `v`, factored, with each load's D (times its
+    /// scale); `spent` lends its buffers.
+    fn jacobian(&self, f: &Feeder, v: &[c64], spent: Option<Carry>) -> Result<Carry> {
+        let (mut val, mut blocks) = spent.map_or_else(Default::default, |c| (c.lu.into_values(), c.blocks));
         self.admittance(f, &mut val);
         blocks.clear();
         for (l, slots) in f.loads.iter().zip(&self.loads) {
@@ -194,7 +204,22 @@ impl Assembly {
             }
             blocks.push(d);
         }
-        self.pattern.factor(val, |k| f.node_name(k))
+        let lu = self.pattern.factor(val, |k| f.node_name(k))?;
+        Ok(Carry { lu, blocks, open: open_key(f), stamped: self.controlled_now(f) })
+    }
+
+    /// Whether `c` was made on the network as it is now: a carried J
+    /// must hold today's Y, since the iteration's fixed point is the
+    /// balance only for J = Y + Σ D. (Taking a control's move up on the
+    /// right side instead, as (Y_J − Y)·v, contracted badly on IEEE 8500,
+    /// a step of 40% at the secondaries after four regulators moved.)
+    fn fits(&self, f: &Feeder, c: &Carry) -> bool {
+        c.blocks.len() == f.loads.len()
+            && c.open == open_key(f)
+            && self.controlled.iter().zip(&c.stamped).all(|(&k, then)| {
+                let e = &f.elements[k];
+                then.as_ref() == (!e.open).then_some(&e.y)
+            })
     }
 
     /// Solves with Y's factors: the unloaded flow's voltages.
@@ -205,10 +230,11 @@ impl Assembly {
     }
 
     /// Iterates from `v` to the balance at the feeder's present network and
-    /// loads. Returns the voltages and iterations.
-    /// `carry` holds the J the last call ended with, to go on with when the
-    /// network has not changed since (a flow taken on to a tighter
-    /// tolerance); it is left holding this call's.
+    /// loads. Returns the voltages, the iterations and how many times J
+    /// was factored.
+    /// `carry` holds a J made earlier, to go on with if the network has not
+    /// changed since (after a load change, or a flow taken on to a tighter
+    /// tolerance); it is left holding the J this call ended with.
     pub(super) fn iterate(
         &self,
         f: &Feeder,
@@ -217,12 +243,13 @@ impl Assembly {
         tolerance: f64,
         max_iterations: usize,
         carry: &mut Option<Carry>,
-    ) -> Result<(Vec<c64>, usize)> {
-        let (mut lu, mut blocks) = match carry.take() {
-            Some(Carry { lu, blocks }) => (lu, blocks),
-            None => {
-                let mut blocks = Vec::with_capacity(f.loads.len());
-                (self.jacobian(f, &v, Vec::new(), &mut blocks)?, blocks)
+    ) -> Result<(Vec<c64>, usize, usize)> {
+        let mut factored = 0;
+        let mut j = match carry.take() {
+            Some(c) if self.fits(f, &c) => c,
+            spent => {
+                factored += 1;
+                self.jacobian(f, &v, spent)?
             }
         };
         let mut scratch = Vec::with_capacity(v.len());
@@ -230,12 +257,13 @@ impl Assembly {
         let (mut worst, mut previous) = (f64::NAN, f64::INFINITY);
         for iteration in 1..=max_iterations {
             if worst > 0.25 * previous {
-                lu = self.jacobian(f, &v, lu.into_values(), &mut blocks)?;
+                j = self.jacobian(f, &v, Some(j))?;
+                factored += 1;
             }
             for (r, i) in rhs.iter_mut().zip(i_src) {
                 *r = [i.re, i.im];
             }
-            for (l, d) in f.loads.iter().zip(&blocks) {
+            for (l, d) in f.loads.iter().zip(&j.blocks) {
                 let vb = node_v(&v, l.from) - node_v(&v, l.to);
                 let i = l.current(vb) * f.scale(l);
                 let re = d[0] * vb.re + d[1] * vb.im - i.re;
@@ -249,7 +277,7 @@ impl Assembly {
                     rhs[c][1] -= im;
                 }
             }
-            lu.solve_in_place(&self.pattern, &mut rhs, &mut scratch);
+            j.lu.solve_in_place(&self.pattern, &mut rhs, &mut scratch);
             previous = if worst.is_nan() { f64::INFINITY } else { worst };
             // Squared, to spare a hypot per node.
             let mut worst2 = 0.0f64;
@@ -263,8 +291,8 @@ impl Assembly {
                 break;
             }
             if worst < tolerance {
-                *carry = Some(Carry { lu, blocks });
-                return Ok((v, iteration));
+                *carry = Some(j);
+                return Ok((v, iteration, factored));
             }
         }
         Err(Error::NoConvergence { method: "current injection (chord)", iterations: max_iterations, mismatch: worst })
@@ -278,8 +306,9 @@ mod tests {
     use super::*;
 
     /// On IEEE 8500 a 20% load change converges in a handful of iterations
-    /// (the rated-admittance iteration took 54), and to the solution a cold
-    /// start reaches: J sets the path, never the answer.
+    /// (the rated-admittance iteration took 54), starting from the J the
+    /// last solve ended with, and to the solution a cold start reaches: J
+    /// sets the path, never the answer.
     #[test]
     fn a_load_change_on_ieee8500_converges_in_few_iterations() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss");
@@ -289,10 +318,16 @@ mod tests {
         f.solve().unwrap();
         f.set_load_multiplier(1.08).unwrap();
         let warm = f.solve().unwrap();
-        println!("{} iterations after the load change", warm.iterations);
+        println!("{} iterations, {} factorizations after the load change", warm.iterations, warm.factorizations);
         assert!(warm.iterations <= 12, "{} iterations", warm.iterations);
         f.set_warm_start(None).unwrap();
         let cold = f.solve().unwrap();
+        println!("cold: {} iterations, {} factorizations", cold.iterations, cold.factorizations);
+        assert!(cold.factorizations >= 1);
+        // With nothing changed, the next solve goes on with the J this one
+        // ended with (as OpenDSS with its factored Y): no factorization.
+        let again = f.solve().unwrap();
+        assert_eq!((again.iterations, again.factorizations), (1, 0));
         let worst = warm.v.iter().zip(&cold.v).map(|(a, b)| (a - b).norm() / b.norm().max(1.0)).fold(0.0, f64::max);
         assert!(worst < 1e-7, "warm and cold differ by {worst:.2e}");
     }

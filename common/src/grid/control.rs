@@ -17,10 +17,20 @@ use faer::c64;
 use super::dss::Object;
 use super::feeder::{Element, Feeder, Node, czero, err};
 use super::transformer::Transformer;
-use crate::Result;
+use crate::{Error, Result};
 
 fn num(o: &Object, key: &str, default: f64) -> Result<f64> {
     o.get(key).map_or(Ok(default), super::dss::number)
+}
+
+/// Where a feeder's controls stand: each regulator's tap (per unit, on
+/// its tapped winding), each capacitor's closed steps, and which capacitor
+/// controls have opened their bank (a reclose then waits for the dead time).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ControlState {
+    pub taps: Vec<f64>,
+    pub closed: Vec<usize>,
+    pub opened: Vec<bool>,
 }
 
 /// A `RegControl` (without reverse power or a remote bus).
@@ -262,6 +272,65 @@ impl Feeder {
         } else {
             (cap.closed < cap.steps && wants_on).then_some(CapAction::Close)
         }
+    }
+
+    /// Where the controls stand now (see [`ControlState`]).
+    pub fn control_state(&self) -> ControlState {
+        ControlState {
+            taps: self.regulators.iter().map(|r| self.transformers[r.transformer].windings[r.winding].tap).collect(),
+            closed: self.capacitors.iter().map(|c| c.closed).collect(),
+            opened: self.cap_opened.clone(),
+        }
+    }
+
+    /// Moves the controls to `state` (one taken from this feeder, or a
+    /// clone of it), so that a solve starts from them.
+    pub fn set_control_state(&mut self, state: &ControlState) -> Result<()> {
+        let bad = |what: &str, why: String| Err(Error::config("control state", format!("{what}: {why}")));
+        if state.taps.len() != self.regulators.len()
+            || state.closed.len() != self.capacitors.len()
+            || state.opened.len() != self.capcontrols.len()
+        {
+            return bad(
+                "shape",
+                format!(
+                    "{} taps, {} capacitors and {} capacitor controls for {}, {} and {}",
+                    state.taps.len(),
+                    state.closed.len(),
+                    state.opened.len(),
+                    self.regulators.len(),
+                    self.capacitors.len(),
+                    self.capcontrols.len()
+                ),
+            );
+        }
+        for (r, &tap) in self.regulators.iter().zip(&state.taps) {
+            let w = &self.transformers[r.transformer].windings[r.winding];
+            if !(tap.is_finite() && (w.min_tap..=w.max_tap).contains(&tap)) {
+                return bad(
+                    &format!("regcontrol.{}", r.name),
+                    format!("tap {tap} outside [{}, {}]", w.min_tap, w.max_tap),
+                );
+            }
+        }
+        if let Some((c, &n)) = self.capacitors.iter().zip(&state.closed).find(|(c, n)| **n > c.steps) {
+            return bad(&format!("capacitor.{}", c.name), format!("{n} closed steps of {}", c.steps));
+        }
+        for k in 0..self.regulators.len() {
+            let r = &self.regulators[k];
+            let (t, w) = (r.transformer, r.winding);
+            if self.transformers[t].windings[w].tap != state.taps[k] {
+                self.transformers[t].windings[w].tap = state.taps[k];
+                self.rebuild_transformer(t);
+            }
+        }
+        for (k, &n) in state.closed.iter().enumerate() {
+            if self.capacitors[k].closed != n {
+                self.set_capacitor(k, n);
+            }
+        }
+        self.cap_opened.clone_from(&state.opened);
+        Ok(())
     }
 
     /// Sets how many of a capacitor's steps are closed, and its admittance.

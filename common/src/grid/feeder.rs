@@ -199,15 +199,20 @@ pub struct Feeder {
     /// Where Y's and the Jacobian's entries land in their sparse factors
     /// ([`super::chord`]): made at the first solve, shared by clones.
     assembly: Arc<OnceLock<Assembly>>,
-    /// The last solution, where the next solve starts (as OpenDSS's does).
+    /// The last solution, where the next solve starts (as OpenDSS's does)...
     last: Option<Vec<c64>>,
+    /// ...and the factored J it ended with, which the next goes on with
+    /// (as OpenDSS keeps its factored Y). [`Feeder::set_warm_start`] drops
+    /// it, so that a solve from a given start gives the same bits wherever
+    /// it runs.
+    carry: Option<Carry>,
     /// Each bus's voltage base, kV line to line, fixed at the first solve.
     bus_kv: Option<Vec<f64>>,
     /// Scales every load's power, as OpenDSS's `Set LoadMult`.
     load_multiplier: f64,
     /// Capacitor controls that have opened their bank: a reclose waits
     /// for the dead time (static mode's clock stands still).
-    cap_opened: Vec<bool>,
+    pub(super) cap_opened: Vec<bool>,
 }
 
 /// A converged power flow.
@@ -218,6 +223,9 @@ pub struct FlowSolution {
     /// Per-unit magnitude of each node on its bus's voltage base.
     pub vm_pu: Vec<f64>,
     pub iterations: usize,
+    /// Times the flow's Jacobian was factored: 0 when it went on with the
+    /// last solve's (a load change; see [`Feeder::set_warm_start`]).
+    pub factorizations: usize,
     pub control_iterations: usize,
     /// Tap position of each regulator, in steps from neutral.
     pub taps: Vec<i32>,
@@ -734,6 +742,7 @@ impl Feeder {
             controls_off,
             assembly: Arc::default(),
             last: None,
+            carry: None,
             bus_kv: None,
             load_multiplier,
         };
@@ -748,7 +757,7 @@ impl Feeder {
     }
 
     /// Recomputes transformer `k`'s admittance from its windings and taps.
-    fn rebuild_transformer(&mut self, k: usize) {
+    pub(super) fn rebuild_transformer(&mut self, k: usize) {
         let t = &self.transformers[k];
         let (nodes, y) = t.admittance();
         let buses = t.windings.iter().map(|w| w.bus).collect();
@@ -815,6 +824,7 @@ impl Feeder {
             ));
         }
         self.last = v;
+        self.carry = None;
         Ok(())
     }
 
@@ -896,7 +906,7 @@ impl Feeder {
         // Armed controls: the delay they were armed with, and what they want now.
         let mut taps: Vec<ArmedTap> = vec![None; self.regulators.len()];
         let mut caps: Vec<ArmedCap> = vec![None; self.capcontrols.len()];
-        let mut total = 0;
+        let (mut total, mut factorizations) = (0, 0);
         let mut events = Vec::new();
         if self.bus_kv.is_none() {
             self.bus_kv = Some(self.voltage_base_kv()?);
@@ -904,15 +914,18 @@ impl Feeder {
         for control in 1..=self.max_control_iterations.max(1) {
             // Controls decide on a flow to CONTROL_TOLERANCE; only the one they
             // leave alone is taken on to TOLERANCE, and they look at it again.
-            // Taken on, the flow goes on with the J it ended with.
+            // Every flow goes on with the J the last one ended with, across
+            // a control's move too.
             let mut loose = !self.controls_off;
-            let mut carry = None;
             let (v, nearest) = loop {
                 let start = self.last.take();
                 let tolerance = if loose { CONTROL_TOLERANCE } else { TOLERANCE };
-                let (v, iterations) = self.flow_to(start.as_deref(), tolerance, &mut carry)?;
+                let mut carry = self.carry.take();
+                let (v, iterations, factored) = self.flow_to(start.as_deref(), tolerance, &mut carry)?;
+                self.carry = carry;
                 self.last = Some(v.clone());
                 total += iterations;
+                factorizations += factored;
                 let (t, c) = if self.controls_off { (taps.clone(), caps.clone()) } else { self.arm(&taps, &caps, &v) };
                 let nearest = t.iter().flatten().map(|t| t.0).chain(c.iter().flatten().map(|c| c.0)).reduce(f64::min);
                 if nearest.is_none() && loose {
@@ -925,7 +938,15 @@ impl Feeder {
             let Some(nearest) = nearest else {
                 let vm_pu = self.per_unit(&v)?;
                 let taps = self.regulators.iter().map(|r| self.tap_step(r)).collect();
-                return Ok(FlowSolution { v, vm_pu, iterations: total, control_iterations: control, taps, events });
+                return Ok(FlowSolution {
+                    v,
+                    vm_pu,
+                    iterations: total,
+                    factorizations,
+                    control_iterations: control,
+                    taps,
+                    events,
+                });
             };
             for k in 0..self.regulators.len() {
                 let Some((_, change)) = taps[k].filter(|t| t.0 == nearest) else { continue };
@@ -1040,7 +1061,7 @@ impl Feeder {
     /// Returns node voltages and iterations.
     pub fn flow(&mut self, with_loads: bool, start: Option<&[c64]>) -> Result<(Vec<c64>, usize)> {
         if with_loads {
-            return self.flow_to(start, TOLERANCE, &mut None);
+            return self.flow_to(start, TOLERANCE, &mut None).map(|(v, iterations, _)| (v, iterations));
         }
         let i_src = self.source_currents();
         let assembly = self.assembly()?;
@@ -1067,7 +1088,7 @@ impl Feeder {
         start: Option<&[c64]>,
         tolerance: f64,
         carry: &mut Option<Carry>,
-    ) -> Result<(Vec<c64>, usize)> {
+    ) -> Result<(Vec<c64>, usize, usize)> {
         let i_src = self.source_currents();
         let assembly = self.assembly()?;
         let v = match start {
@@ -1728,6 +1749,30 @@ mod tests {
         let l2 = y("line.l2");
         // 4 × 4 over (y.1, y.2 | x.1, x.2): no mutual term, Z1 on each phase.
         assert!((l2[2] + y1).norm() < 1e-12 && l2[1].norm() < 1e-12 && l2[3].norm() < 1e-12, "{l2:?}");
+    }
+
+    /// A settled solve's control state, set on a fresh copy, gives the same
+    /// flow with the controls off; a state that does not fit is refused.
+    #[test]
+    fn a_control_state_carries_a_settled_solution() {
+        let mut f = ieee123();
+        f.set_load_multiplier(0.5).unwrap();
+        let settled = f.solve().unwrap();
+        let state = f.control_state();
+        let mut g = ieee123();
+        assert_ne!(state, g.control_state(), "the controls must have moved for this to test anything");
+        g.controls_off = true;
+        g.set_load_multiplier(0.5).unwrap();
+        g.set_control_state(&state).unwrap();
+        let held = g.solve().unwrap();
+        let worst = held.v.iter().zip(&settled.v).map(|(a, b)| (a - b).norm() / b.norm().max(1.0)).fold(0.0, f64::max);
+        assert!(worst < 1e-7, "differs by {worst:.2e}");
+        let mut bad = state.clone();
+        bad.taps[0] = 2.0;
+        let named = format!("regcontrol.{}: tap 2", g.regulators[0].name);
+        assert!(g.set_control_state(&bad).unwrap_err().to_string().contains(&named));
+        bad.taps.pop();
+        assert!(g.set_control_state(&bad).unwrap_err().to_string().contains("6 taps"));
     }
 
     #[test]

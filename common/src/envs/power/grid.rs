@@ -16,6 +16,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::config::PowerConfig;
+use crate::grid::control::ControlState;
 use crate::grid::feeder::Feeder;
 use crate::grid::kron::Reduction;
 use crate::grid::matpower::Case;
@@ -123,7 +124,75 @@ enum Model {
         load_buses: Vec<usize>,
     },
     /// At its nominal solution: controls at their settings there.
-    Feeder(Box<Feeder>),
+    Feeder {
+        base: Box<Feeder>,
+        starts: Starts,
+    },
+}
+
+/// Where a feeder's solves start: per load level (the load-weighted mean
+/// multiplier, in steps of [`LEVEL_STEP`]), the flow at that uniform
+/// loading with the controls settled from the nominal settings. An
+/// episode's controls then start where they had settled at its level, as
+/// a feeder's controls stand when the load comes to it, and need a step or
+/// two, not IEEE 8500's twelve from the nominal settings. Each entry
+/// depends on nothing but its level, so it is the same whenever and on
+/// whichever instance it is first made; made on first use, shared.
+struct Starts {
+    /// Each load group's rated |S|, the level's weights.
+    weights: Vec<f64>,
+    by_level: Mutex<std::collections::BTreeMap<u32, Arc<Start>>>,
+}
+
+/// A settled operating point: voltages and control positions.
+struct Start {
+    v: Vec<c64>,
+    controls: ControlState,
+}
+
+/// The load levels' spacing in [`Starts`].
+pub const LEVEL_STEP: f64 = 0.05;
+
+/// Control iterations a level's start may take to settle (the episode's
+/// own solve keeps the file's `MaxControlIter`).
+const SETTLE_ITERATIONS: usize = 200;
+
+impl Starts {
+    fn new(f: &Feeder) -> Self {
+        let weights = f.load_groups.iter().map(|(_, r)| f.loads[r.clone()].iter().map(|l| l.s.norm()).sum()).collect();
+        Self { weights, by_level: Mutex::default() }
+    }
+
+    /// The level (in steps of [`LEVEL_STEP`]) of loads at multiplier `m`
+    /// with per-group `factors`.
+    fn level(&self, m: f64, factors: &[f64]) -> u32 {
+        let total: f64 = self.weights.iter().sum();
+        let level =
+            m * self.weights.iter().zip(factors).map(|(w, f)| w * f).sum::<f64>() / total.max(f64::MIN_POSITIVE);
+        (level / LEVEL_STEP).round().clamp(0.0, 1e4) as u32
+    }
+
+    /// The start for loads at multiplier `m` with per-group `factors`.
+    fn at(&self, base: &Feeder, m: f64, factors: &[f64]) -> Result<Arc<Start>> {
+        let key = self.level(m, factors);
+        if let Some(s) = self.by_level.lock().unwrap_or_else(|p| p.into_inner()).get(&key) {
+            return Ok(s.clone());
+        }
+        let mut f = base.clone();
+        f.max_control_iterations = SETTLE_ITERATIONS;
+        f.set_load_multiplier(f64::from(key) * LEVEL_STEP)?;
+        let start = match f.solve() {
+            Ok(s) => Start { v: s.v, controls: f.control_state() },
+            // Controls that never settle there: the nominal point stands.
+            Err(Error::NoConvergence { .. }) => {
+                Start { v: base.warm_start().map(<[c64]>::to_vec).unwrap_or_default(), controls: base.control_state() }
+            }
+            Err(e) => return Err(e),
+        };
+        let start = Arc::new(start);
+        self.by_level.lock().unwrap_or_else(|p| p.into_inner()).entry(key).or_insert(start.clone());
+        Ok(start)
+    }
 }
 
 /// An episode's loads: a time on the profile and a factor per load.
@@ -352,7 +421,7 @@ impl Grid {
             source_bus,
             covered: Vec::new(),
             deployment: Vec::new(),
-            model: Model::Feeder(Box::new(f)),
+            model: Model::Feeder { starts: Starts::new(&f), base: Box::new(f) },
         };
         g.scale(&nominal);
         g.latent = Latent::kron(&g.rows, &reduction, &g.vbase);
@@ -408,6 +477,18 @@ impl Grid {
         }
     }
 
+    /// The uniform load multiplier a feeder's solve under `loads` starts
+    /// its controls from ([`Starts`]); `None` for a MATPOWER case.
+    pub fn start_level(&self, loads: &Loads) -> Option<f64> {
+        match &self.model {
+            Model::Feeder { starts, .. } => {
+                let key = starts.level(self.profile.at(loads.time), &self.load_factors(loads));
+                Some(f64::from(key) * LEVEL_STEP)
+            }
+            Model::Matpower { .. } => None,
+        }
+    }
+
     /// The nominal loads: the profile's first step, every factor 1.
     pub fn nominal_loads(&self) -> Loads {
         Loads { time: 0, factors: vec![1.0; self.load_names.len()] }
@@ -441,7 +522,7 @@ impl Grid {
 
     /// A solver of this network for one environment instance.
     pub fn solver(&self, controls: bool) -> Solver {
-        Solver { feeder: None, dirty: true, held: 0, controls }
+        Solver { feeder: None, held: 0, controls }
     }
 }
 
@@ -457,8 +538,6 @@ fn lognormal(x: f64, sigma: f64) -> f64 {
 #[derive(Clone, Default)]
 pub struct Solver {
     feeder: Option<Feeder>,
-    /// The copy's controls have moved from the nominal settings.
-    dirty: bool,
     /// Solves whose controls did not settle, and were held (see [`Solver::solve`]).
     pub held: u64,
     /// Whether the controls act ([`PowerConfig::controls`]).
@@ -477,57 +556,77 @@ impl std::fmt::Debug for Solver {
 pub struct Solved {
     pub v: Vec<c64>,
     pub rows: Vec<(usize, BusRows)>,
+    /// Where a feeder's controls ended (`None` for a MATPOWER case).
+    pub controls: Option<ControlState>,
+}
+
+/// Where a drift step's solve starts: the last step's solution and control
+/// positions, as a feeder's controls stand from one 15 minutes to the
+/// next. Part of the environment's state, so that a resume stays exact.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Carried {
+    /// Node voltages, (re, im) in the file's units.
+    pub v: Vec<(f64, f64)>,
+    pub controls: ControlState,
+}
+
+impl Carried {
+    pub fn new(solved: &Solved) -> Option<Self> {
+        let controls = solved.controls.clone()?;
+        Some(Self { v: solved.v.iter().map(|c| (c.re, c.im)).collect(), controls })
+    }
 }
 
 impl Solver {
-    /// The network under `loads` with `outage` out, solved from the nominal
-    /// solution with controls (from their nominal settings), so that the
-    /// result depends on nothing but its arguments: the same bits on every
-    /// instance and after a resume. Where the controls hunt (IEEE 8500's
-    /// below about 0.6 of its load; OpenDSS exceeds its control iterations
-    /// there too), they are held at their nominal settings, as an operator
-    /// would lock them, and [`Solver::held`] counts it.
-    pub fn solve(&mut self, grid: &Grid, loads: &Loads, outage: Option<usize>) -> Result<Solved> {
+    /// The network under `loads` with `outage` out, solved with controls
+    /// from `from` (a drift step's last solution) or else from where they
+    /// settle at the loads' level ([`Starts`]), so that the result depends
+    /// on nothing but its arguments: the same bits on every instance and
+    /// after a resume. Where the controls still do not settle within the
+    /// file's control iterations, they are held where they started, as an
+    /// operator would lock them, and [`Solver::held`] counts it.
+    pub fn solve(
+        &mut self,
+        grid: &Grid,
+        loads: &Loads,
+        outage: Option<usize>,
+        from: Option<&Carried>,
+    ) -> Result<Solved> {
         let m = grid.profile.at(loads.time);
         match &grid.model {
             Model::Matpower { case, ybus, load_buses } => {
                 let out = outage.map(|k| grid.outages[k]);
                 let v = solve_matpower(case, ybus, load_buses, m, Some(&loads.factors), out)?;
-                Ok(Solved { v, rows: Vec::new() })
+                Ok(Solved { v, rows: Vec::new(), controls: None })
             }
-            Model::Feeder(base) => {
-                if self.dirty || self.feeder.is_none() {
-                    let mut f = (**base).clone();
-                    f.controls_off = !self.controls;
-                    self.feeder = Some(f);
-                    self.dirty = false;
-                }
-                let f = self.feeder.as_mut().expect("set above");
+            Model::Feeder { base, starts } => {
                 let factors = grid.load_factors(loads);
+                let (v0, controls) = match from {
+                    Some(c) => (c.v.iter().map(|&(re, im)| c64::new(re, im)).collect(), c.controls.clone()),
+                    None => {
+                        let s = starts.at(base, m, &factors)?;
+                        (s.v.clone(), s.controls.clone())
+                    }
+                };
+                let f = self.feeder.get_or_insert_with(|| (**base).clone());
+                f.controls_off = !self.controls;
+                f.set_control_state(&controls)?;
                 f.set_load_multiplier(m)?;
                 f.set_load_factors(&factors)?;
-                f.set_warm_start(Some(grid.nominal.clone()))?;
+                f.set_warm_start(Some(v0.clone()))?;
                 let solved = match f.solve() {
                     Ok(s) => s,
-                    Err(Error::NoConvergence { .. }) => {
+                    Err(Error::NoConvergence { .. }) if self.controls => {
                         self.held += 1;
-                        let mut held = (**base).clone();
-                        held.controls_off = true;
-                        held.set_load_multiplier(m)?;
-                        held.set_load_factors(&factors)?;
-                        held.set_warm_start(Some(grid.nominal.clone()))?;
-                        self.dirty = true;
-                        return Ok(Solved { v: held.solve()?.v, rows: Vec::new() });
+                        f.controls_off = true;
+                        f.set_control_state(&controls)?;
+                        f.set_warm_start(Some(v0))?;
+                        f.solve()?
                     }
                     Err(e) => return Err(e),
                 };
-                if solved.events.is_empty() {
-                    return Ok(Solved { v: solved.v, rows: Vec::new() });
-                }
-                // A tap or a capacitor moved: the next solve starts from a fresh copy,
-                // and the PMU rows across a moved regulator get its admittance.
-                self.dirty = true;
-                let f = self.feeder.as_ref().expect("set above");
+                // The PMU rows across a regulator whose taps differ from the
+                // nominal get its admittance as it stands.
                 let mut buses: Vec<usize> = (0..f.elements.len())
                     .filter(|&k| f.elements[k].y != base.elements[k].y && f.elements[k].buses.len() > 1)
                     .flat_map(|k| f.elements[k].buses.iter().copied())
@@ -535,7 +634,7 @@ impl Solver {
                 buses.sort_unstable();
                 buses.dedup();
                 let rows = buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
-                Ok(Solved { v: solved.v, rows })
+                Ok(Solved { v: solved.v, rows, controls: Some(f.control_state()) })
             }
         }
     }

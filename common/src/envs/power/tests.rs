@@ -58,6 +58,55 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     assert!((ret - 5.6).abs() < 1e-6, "{ret}");
 }
 
+/// A feeder's solve starts its controls where they settle at the loads'
+/// level, never where the instance's last solve left them: the same loads
+/// give the same bits after any history.
+#[test]
+fn a_feeder_solve_depends_on_nothing_but_its_loads() {
+    let env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let grid = env.grid();
+    let at = |f: f64| Loads { time: 0, factors: vec![f; grid.load_names.len()] };
+    let (heavy, light) = (at(1.6), at(0.4));
+    let mut after = grid.solver(true);
+    // The light loads move the taps far from where the heavy ones settle.
+    let first = after.solve(grid, &light, None, None).unwrap();
+    let then = after.solve(grid, &heavy, None, None).unwrap();
+    let fresh = grid.solver(true).solve(grid, &heavy, None, None).unwrap();
+    assert_eq!(then.v, fresh.v);
+    assert_ne!(first.v, then.v);
+}
+
+/// Under drift each step's solve starts from the last step's solution and
+/// control positions, which the saved state carries: a resume mid-episode
+/// continues bit for bit, and the drift moves the readings.
+#[test]
+fn a_drifting_feeder_episode_resumes_bit_for_bit() {
+    let cfg = PowerConfig { drift: true, max_steps: 64, budget: 100.0, ..PowerConfig::with_case("ieee123") };
+    let mut a = PowerEnv::new(cfg.clone()).unwrap();
+    let mut obs = vec![0.0; a.layout().len()];
+    a.reset(Some(5), &mut obs);
+    let first = obs.clone();
+    // Mode changes on the last slot: steps that do not end the episode.
+    let act = a.action(a.layout().slots - 1, PowerEnv::mode_verb());
+    for _ in 0..3 {
+        assert!(!a.step(act, &mut obs).terminated);
+    }
+    assert_ne!(first, obs);
+    let saved = a.save_state();
+    let run = |env: &mut PowerEnv, obs: &mut Vec<f32>| -> Vec<Vec<f32>> {
+        (0..4)
+            .map(|_| {
+                env.step(act, obs);
+                obs.clone()
+            })
+            .collect()
+    };
+    let after_a = run(&mut a, &mut obs);
+    let mut b = PowerEnv::new(cfg).unwrap();
+    b.load_state(&saved).unwrap();
+    assert_eq!(after_a, run(&mut b, &mut obs));
+}
+
 #[test]
 fn a_seeded_episode_is_bit_for_bit_repeatable_and_resumes_from_saved_state() {
     let run = |env: &mut PowerEnv, seed: u64, actions: &[usize]| -> Vec<Vec<f32>> {
