@@ -556,61 +556,31 @@ impl std::fmt::Debug for Solver {
 pub struct Solved {
     pub v: Vec<c64>,
     pub rows: Vec<(usize, BusRows)>,
-    /// Where a feeder's controls ended (`None` for a MATPOWER case).
-    pub controls: Option<ControlState>,
-}
-
-/// Where a drift step's solve starts: the last step's solution and control
-/// positions, as a feeder's controls stand from one 15 minutes to the
-/// next. Part of the environment's state, so that a resume stays exact.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Carried {
-    /// Node voltages, (re, im) in the file's units.
-    pub v: Vec<(f64, f64)>,
-    pub controls: ControlState,
-}
-
-impl Carried {
-    pub fn new(solved: &Solved) -> Option<Self> {
-        let controls = solved.controls.clone()?;
-        Some(Self { v: solved.v.iter().map(|c| (c.re, c.im)).collect(), controls })
-    }
 }
 
 impl Solver {
     /// The network under `loads` with `outage` out, solved with controls
-    /// from `from` (a drift step's last solution) or else from where they
-    /// settle at the loads' level ([`Starts`]), so that the result depends
-    /// on nothing but its arguments: the same bits on every instance and
-    /// after a resume. Where the controls still do not settle within the
-    /// file's control iterations, they are held where they started, as an
-    /// operator would lock them, and [`Solver::held`] counts it.
-    pub fn solve(
-        &mut self,
-        grid: &Grid,
-        loads: &Loads,
-        outage: Option<usize>,
-        from: Option<&Carried>,
-    ) -> Result<Solved> {
+    /// from where they settle at the loads' level ([`Starts`]), so that the
+    /// result depends on nothing but its arguments: the same bits on every
+    /// instance and after a resume. Where the controls still do not settle
+    /// within the file's control iterations, they are held at the level's
+    /// settings, as an operator would lock them, and [`Solver::held`]
+    /// counts it.
+    pub fn solve(&mut self, grid: &Grid, loads: &Loads, outage: Option<usize>) -> Result<Solved> {
         let m = grid.profile.at(loads.time);
         match &grid.model {
             Model::Matpower { case, ybus, load_buses } => {
                 let out = outage.map(|k| grid.outages[k]);
                 let v = solve_matpower(case, ybus, load_buses, m, Some(&loads.factors), out)?;
-                Ok(Solved { v, rows: Vec::new(), controls: None })
+                Ok(Solved { v, rows: Vec::new() })
             }
             Model::Feeder { base, starts } => {
                 let factors = grid.load_factors(loads);
-                let (v0, controls) = match from {
-                    Some(c) => (c.v.iter().map(|&(re, im)| c64::new(re, im)).collect(), c.controls.clone()),
-                    None => {
-                        let s = starts.at(base, m, &factors)?;
-                        (s.v.clone(), s.controls.clone())
-                    }
-                };
+                let start = starts.at(base, m, &factors)?;
+                let (v0, controls) = (&start.v, &start.controls);
                 let f = self.feeder.get_or_insert_with(|| (**base).clone());
                 f.controls_off = !self.controls;
-                f.set_control_state(&controls)?;
+                f.set_control_state(controls)?;
                 f.set_load_multiplier(m)?;
                 f.set_load_factors(&factors)?;
                 f.set_warm_start(Some(v0.clone()))?;
@@ -619,8 +589,8 @@ impl Solver {
                     Err(Error::NoConvergence { .. }) if self.controls => {
                         self.held += 1;
                         f.controls_off = true;
-                        f.set_control_state(&controls)?;
-                        f.set_warm_start(Some(v0))?;
+                        f.set_control_state(controls)?;
+                        f.set_warm_start(Some(v0.clone()))?;
                         f.solve()?
                     }
                     Err(e) => return Err(e),
@@ -634,7 +604,7 @@ impl Solver {
                 buses.sort_unstable();
                 buses.dedup();
                 let rows = buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
-                Ok(Solved { v: solved.v, rows, controls: Some(f.control_state()) })
+                Ok(Solved { v: solved.v, rows })
             }
         }
     }

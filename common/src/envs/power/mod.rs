@@ -62,7 +62,7 @@ use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
 pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
-use grid::{BusRows, Carried, Grid, Loads, Solver};
+use grid::{BusRows, Grid, Loads, Solver};
 
 /// The largest network an episode's return is bounded by (the learner
 /// rejects episodes outside the bound).
@@ -224,11 +224,8 @@ struct State {
     redraws: u64,
     /// ...of which this episode's reset.
     episode_redraws: u32,
-    /// The episode's loads (the physical state's cause)...
+    /// The episode's loads (the physical state's cause).
     loads: Loads,
-    /// ...and, on a drift step, the last step's solution, where this
-    /// step's solve starts.
-    from: Option<Carried>,
 }
 
 pub struct PowerEnv {
@@ -244,10 +241,8 @@ pub struct PowerEnv {
     z: Vec<c64>,
     /// ...the PMU rows at buses whose admittances the controls moved...
     moved: Vec<(usize, BusRows)>,
-    /// ...what they were solved for...
-    solved_for: Option<(Loads, Option<usize>, Option<Carried>)>,
-    /// ...and where that solve ended, where a drift step's starts.
-    settled: Option<Carried>,
+    /// ...and what they were solved for.
+    solved_for: Option<(Loads, Option<usize>)>,
     solver: Solver,
     observed: Vec<bool>,
     /// Sensor indices in work-list order.
@@ -298,7 +293,6 @@ impl PowerEnv {
             redraws: 0,
             episode_redraws: 0,
             loads: grid.nominal_loads(),
-            from: None,
         };
         let net = grid.net.clone();
         let n = grid.net.len();
@@ -314,7 +308,6 @@ impl PowerEnv {
             z: Vec::new(),
             moved: Vec::new(),
             solved_for: None,
-            settled: None,
             solver,
             sections: section_of.iter().max().map_or(1, |m| m + 1),
             section_of,
@@ -456,13 +449,11 @@ impl PowerEnv {
         {
             return Err(Error::State(format!("the loads need {} finite factors ≥ 0", self.grid.load_names.len())));
         }
-        let from = &self.state.from;
-        if !matches!(&self.solved_for, Some((l, o, c)) if l == loads && *o == a.outage && c == from) {
-            let solved = self.solver.solve(&self.grid, loads, a.outage, from.as_ref())?;
+        if !matches!(&self.solved_for, Some((l, o)) if l == loads && *o == a.outage) {
+            let solved = self.solver.solve(&self.grid, loads, a.outage)?;
             self.z = self.grid.per_unit(&solved.v);
-            self.settled = if self.cfg.drift { Carried::new(&solved) } else { None };
             self.moved = solved.rows;
-            self.solved_for = Some((loads.clone(), a.outage, from.clone()));
+            self.solved_for = Some((loads.clone(), a.outage));
         }
         self.observe();
         self.rank();
@@ -609,7 +600,6 @@ impl PowerEnv {
     /// Starts an episode under a given attack and loads, for hand-built scenarios.
     pub fn reset_to(&mut self, attack: Attack, loads: Loads, obs: &mut [f32]) -> Result<()> {
         self.state.loads = loads;
-        self.state.from = None;
         self.apply(attack)?;
         self.write_obs(obs);
         Ok(())
@@ -812,7 +802,6 @@ impl Env for PowerEnv {
         }
         let sigma = self.cfg.load_sigma;
         self.state.loads = self.grid.draw_loads(&mut self.state.rng, sigma);
-        self.state.from = None;
         // The construction's probe found attacks that leave the network
         // unobservable, so 4096 misses in a row do not happen in practice;
         // if they do, the episode starts from the last draw, logged loudly.
@@ -838,7 +827,6 @@ impl Env for PowerEnv {
         if self.cfg.drift {
             let sigma = self.cfg.load_sigma;
             self.state.loads = self.grid.drift(&self.state.loads, &mut self.state.rng, sigma);
-            self.state.from = self.settled.clone();
             if let Err(e) = self.rebuild() {
                 // The last solution stands; a drift step that diverges is logged, not fatal.
                 tracing::warn!(case = %self.cfg.case, "drift: {e}");

@@ -69,16 +69,16 @@ fn a_feeder_solve_depends_on_nothing_but_its_loads() {
     let (heavy, light) = (at(1.6), at(0.4));
     let mut after = grid.solver(true);
     // The light loads move the taps far from where the heavy ones settle.
-    let first = after.solve(grid, &light, None, None).unwrap();
-    let then = after.solve(grid, &heavy, None, None).unwrap();
-    let fresh = grid.solver(true).solve(grid, &heavy, None, None).unwrap();
+    let first = after.solve(grid, &light, None).unwrap();
+    let then = after.solve(grid, &heavy, None).unwrap();
+    let fresh = grid.solver(true).solve(grid, &heavy, None).unwrap();
     assert_eq!(then.v, fresh.v);
     assert_ne!(first.v, then.v);
 }
 
-/// Under drift each step's solve starts from the last step's solution and
-/// control positions, which the saved state carries: a resume mid-episode
-/// continues bit for bit, and the drift moves the readings.
+/// Under drift each step moves the loads and solves them again: a resume
+/// mid-episode on a feeder continues bit for bit, and the drift moves the
+/// readings.
 #[test]
 fn a_drifting_feeder_episode_resumes_bit_for_bit() {
     let cfg = PowerConfig { drift: true, max_steps: 64, budget: 100.0, ..PowerConfig::with_case("ieee123") };
