@@ -799,6 +799,45 @@ impl Feeder {
         Ok(())
     }
 
+    /// Adds a PV system of `kw` at full sun on load group `group`'s
+    /// terminals, as a load group of its own (`pvsystem.<name>`, returned)
+    /// whose factor is the irradiance: the same as `New PVSystem.<name>`
+    /// with the load's bus, phases, connection and kV, `pmpp=<kw>
+    /// irradiance=1 pf=1` in the file (constant power between OpenDSS's
+    /// vminpu 0.9 and vmaxpu 1.1, never scaled by the load multiplier).
+    pub fn add_pv(&mut self, group: usize, name: &str, kw: f64) -> Result<usize> {
+        let Some((load, range)) = self.load_groups.get(group).cloned() else {
+            return Err(Error::config("pv", format!("load group {group} of {}", self.load_groups.len())));
+        };
+        if !(kw.is_finite() && kw >= 0.0) {
+            return Err(Error::config("pv", format!("{load}: kW must be finite and ≥ 0, got {kw}")));
+        }
+        let share = kw * 1e3 / range.len().max(1) as f64;
+        let start = self.loads.len();
+        for k in range {
+            let l = &self.loads[k];
+            self.loads.push(LoadBranch {
+                name: format!("pvsystem.{name}"),
+                from: l.from,
+                to: l.to,
+                s: c64::new(-share, 0.0),
+                v_base: l.v_base,
+                model: LoadModel::ConstantPower,
+                vmin: 0.9,
+                vmax: 1.1,
+                vlow: 0.0,
+                scaled: false,
+                factor: 1.0,
+            });
+        }
+        self.load_groups.push((format!("pvsystem.{name}"), start..self.loads.len()));
+        self.yearly.push(None);
+        // The loads' slots are part of the assembly: it is made again.
+        self.assembly = Arc::default();
+        self.carry = None;
+        Ok(self.load_groups.len() - 1)
+    }
+
     /// The multiplier on branch `l`'s rated current: its own factor, times
     /// the global multiplier unless it is fixed.
     pub(super) fn scale(&self, l: &LoadBranch) -> f64 {
@@ -1773,6 +1812,49 @@ mod tests {
         assert!(g.set_control_state(&bad).unwrap_err().to_string().contains(&named));
         bad.taps.pop();
         assert!(g.set_control_state(&bad).unwrap_err().to_string().contains("6 taps"));
+    }
+
+    /// PV added to loads gives the flow that the same PV systems written
+    /// into the file give (a wye, a delta and a three-phase load).
+    #[test]
+    fn pv_added_at_loads_equals_pvsystems_in_the_file() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/123Bus");
+        let text = std::fs::read_to_string(dir.join("IEEE123Master.dss")).unwrap();
+        let pvs = [
+            ("s1a", "1.1", 1, "wye", 2.4, 30.0),
+            ("s35a", "35.1.2", 1, "delta", 4.16, 50.0),
+            ("s47", "47", 3, "wye", 4.16, 90.0),
+        ];
+        let mut file = text.clone();
+        for (load, bus, phases, conn, kv, kw) in pvs {
+            file += &format!(
+                "New PVSystem.pv_{load} bus1={bus} phases={phases} conn={conn} kv={kv} pmpp={kw} irradiance=1 pf=1\n"
+            );
+        }
+        let script = Script::parse(&file, "IEEE123Master.dss", &dir).unwrap();
+        let mut written = Feeder::from_script(&script).unwrap();
+        let mut added = ieee123();
+        for (load, .., kw) in pvs {
+            let g = added.load_groups.iter().position(|(n, _)| *n == format!("load.{load}")).unwrap();
+            added.add_pv(g, &format!("pv_{load}"), kw).unwrap();
+        }
+        for f in [&mut written, &mut added] {
+            f.controls_off = true;
+            f.set_load_multiplier(0.5).unwrap();
+        }
+        let (a, b) = (written.solve().unwrap(), added.solve().unwrap());
+        let worst = a.v.iter().zip(&b.v).map(|(x, y)| (x - y).norm() / y.norm().max(1.0)).fold(0.0, f64::max);
+        assert!(worst < 1e-9, "differs by {worst:.2e}");
+        // ...and it moves the flow: without the PV, the voltages differ.
+        let plain = {
+            let mut f = ieee123();
+            f.controls_off = true;
+            f.set_load_multiplier(0.5).unwrap();
+            f.solve().unwrap()
+        };
+        let moved = plain.v.iter().zip(&b.v).map(|(x, y)| (x - y).norm() / y.norm()).fold(0.0, f64::max);
+        assert!(moved > 1e-4, "the PV changed the flow by only {moved:.2e}");
+        assert!(added.add_pv(0, "bad", f64::NAN).is_err());
     }
 
     #[test]

@@ -135,6 +135,14 @@ pub struct PowerConfig {
     /// `false` holds them at their nominal settings (an operator who locks
     /// them), which is about 10× faster on IEEE 8500.
     pub controls: bool,
+    /// Share of a feeder's loads that carry a PV system (which ones, seeded
+    /// by `pv_seed`); 0, the default, is none.
+    pub pv_share: f64,
+    /// Each PV system's rating at full sun, per kW of its load's rated P.
+    pub pv_size: f64,
+    /// Seeds which loads get PV and the synthetic irradiance profile every
+    /// PV system follows (the same 15-minute steps as the load profile).
+    pub pv_seed: u64,
 }
 
 impl Default for PowerConfig {
@@ -161,6 +169,9 @@ impl Default for PowerConfig {
             load_sigma: 0.2,
             drift: false,
             controls: true,
+            pv_share: 0.0,
+            pv_size: 1.0,
+            pv_seed: 0,
         }
     }
 }
@@ -205,6 +216,12 @@ impl PowerConfig {
         }
         if !(self.load_sigma >= 0.0 && self.load_sigma <= 2.0) {
             return f("load_sigma", format!("must be in [0, 2], got {}", self.load_sigma));
+        }
+        if !(0.0..=1.0).contains(&self.pv_share) {
+            return f("pv_share", format!("must be in [0, 1], got {}", self.pv_share));
+        }
+        if !(self.pv_size >= 0.0 && self.pv_size <= 100.0) {
+            return f("pv_size", format!("must be in [0, 100] kW per kW of load, got {}", self.pv_size));
         }
         if !(self.budget >= 0.0 && self.budget.is_finite()) {
             return f("budget", format!("must be finite and >= 0, got {}", self.budget));

@@ -139,8 +139,11 @@ enum Model {
 /// depends on nothing but its level, so it is the same whenever and on
 /// whichever instance it is first made; made on first use, shared.
 struct Starts {
-    /// Each load group's rated |S|, the level's weights.
-    weights: Vec<f64>,
+    /// Each load group's rated |S|, negative for an injection, the level's
+    /// weights, and whether the load multiplier scales it.
+    weights: Vec<(f64, bool)>,
+    /// Groups from here on are the added PV, left out of a level's start.
+    pv_from: usize,
     by_level: Mutex<std::collections::BTreeMap<u32, Arc<Start>>>,
 }
 
@@ -158,18 +161,29 @@ pub const LEVEL_STEP: f64 = 0.05;
 const SETTLE_ITERATIONS: usize = 200;
 
 impl Starts {
-    fn new(f: &Feeder) -> Self {
-        let weights = f.load_groups.iter().map(|(_, r)| f.loads[r.clone()].iter().map(|l| l.s.norm()).sum()).collect();
-        Self { weights, by_level: Mutex::default() }
+    fn new(f: &Feeder, pv_from: usize) -> Self {
+        let weights = f
+            .load_groups
+            .iter()
+            .map(|(_, r)| {
+                let branches = &f.loads[r.clone()];
+                let size: f64 = branches.iter().map(|l| l.s.norm()).sum();
+                let sign = if branches.iter().map(|l| l.s.re).sum::<f64>() < 0.0 { -1.0 } else { 1.0 };
+                (sign * size, branches.first().is_some_and(|l| l.scaled))
+            })
+            .collect();
+        Self { weights, pv_from, by_level: Mutex::default() }
     }
 
     /// The level (in steps of [`LEVEL_STEP`]) of loads at multiplier `m`
     /// with per-group `factors`.
+    /// The net load over the rated loads: what the loads draw less what
+    /// injections give.
     fn level(&self, m: f64, factors: &[f64]) -> u32 {
-        let total: f64 = self.weights.iter().sum();
-        let level =
-            m * self.weights.iter().zip(factors).map(|(w, f)| w * f).sum::<f64>() / total.max(f64::MIN_POSITIVE);
-        (level / LEVEL_STEP).round().clamp(0.0, 1e4) as u32
+        let rated: f64 = self.weights.iter().map(|&(w, _)| w.max(0.0)).sum();
+        let net: f64 =
+            self.weights.iter().zip(factors).map(|(&(w, scaled), f)| w * f * if scaled { m } else { 1.0 }).sum();
+        (net / rated.max(f64::MIN_POSITIVE) / LEVEL_STEP).round().clamp(0.0, 1e4) as u32
     }
 
     /// The start for loads at multiplier `m` with per-group `factors`.
@@ -181,6 +195,8 @@ impl Starts {
         let mut f = base.clone();
         f.max_control_iterations = SETTLE_ITERATIONS;
         f.set_load_multiplier(f64::from(key) * LEVEL_STEP)?;
+        let uniform: Vec<f64> = (0..self.weights.len()).map(|g| if g < self.pv_from { 1.0 } else { 0.0 }).collect();
+        f.set_load_factors(&uniform)?;
         let start = match f.solve() {
             Ok(s) => Start { v: s.v, controls: f.control_state() },
             // Controls that never settle there: the nominal point stands.
@@ -228,6 +244,8 @@ pub struct Grid {
     /// The loads that get factors: a feeder's `load.name`s, or a MATPOWER
     /// case's buses with demand (by bus number).
     pub load_names: Vec<String>,
+    /// PV systems added at some of a feeder's loads ([`PowerConfig::pv_share`]).
+    pub pv: Option<Pv>,
     /// `bus.phase` of each feeder node, and each branch's (element's) name.
     pub node_names: Vec<String>,
     pub branch_names: Vec<String>,
@@ -252,14 +270,17 @@ impl std::fmt::Debug for Grid {
 pub fn shared(cfg: &PowerConfig) -> Result<Arc<Grid>> {
     static CACHE: Mutex<Vec<(String, Weak<Grid>)>> = Mutex::new(Vec::new());
     let key = format!(
-        "{}|{:?}|{}|{}|{}|{}|{}",
+        "{}|{:?}|{}|{}|{}|{}|{}|{}|{}|{}",
         cfg.case_path().display(),
         cfg.sensors,
         cfg.coverage,
         cfg.coverage_seed,
         cfg.profile,
         cfg.profile_seed,
-        cfg.zero_injection
+        cfg.zero_injection,
+        cfg.pv_share,
+        cfg.pv_size,
+        cfg.pv_seed
     );
     let mut cache = CACHE.lock().unwrap_or_else(|p| p.into_inner());
     cache.retain(|(_, w)| w.strong_count() > 0);
@@ -280,8 +301,11 @@ impl Grid {
             file => Profile::from_csv(Path::new(file))?,
         };
         let mut g = match ext.as_deref() {
+            Some("m") if cfg.pv_share > 0.0 => {
+                return Err(Error::config("env.pv_share", "PV is modelled on OpenDSS feeders only".to_string()));
+            }
             Some("m") => Self::from_matpower(&path, profile)?,
-            Some("dss") => Self::from_feeder(&path, profile, cfg.profile.is_empty())?,
+            Some("dss") => Self::from_feeder(&path, profile, cfg)?,
             _ => {
                 return Err(Error::config(
                     "env.case",
@@ -366,6 +390,7 @@ impl Grid {
             source_bus,
             covered: Vec::new(),
             deployment: Vec::new(),
+            pv: None,
             model: Model::Matpower { case: Box::new(case), ybus, load_buses },
         };
         g.scale(&nominal);
@@ -375,7 +400,8 @@ impl Grid {
     }
 
     /// With `own_shapes`, loads that all name a yearly shape follow them.
-    fn from_feeder(path: &Path, mut profile: Profile, own_shapes: bool) -> Result<Self> {
+    fn from_feeder(path: &Path, mut profile: Profile, cfg: &PowerConfig) -> Result<Self> {
+        let own_shapes = cfg.profile.is_empty();
         let mut f = Feeder::load(path)?;
         let is_load = |k: usize| f.load_groups[k].0.starts_with("load.");
         let shaped = (0..f.yearly.len()).filter(|&k| is_load(k) && f.yearly[k].is_some()).count();
@@ -389,6 +415,15 @@ impl Grid {
                 feeder = %path.display(),
                 "{shaped} of {loads} loads name a yearly shape: every load follows the synthetic profile instead"
             );
+        }
+        let load_names: Vec<String> = f.load_groups.iter().map(|(n, _)| n.clone()).collect();
+        let real = load_names.len();
+        let pv = add_pv(&mut f, cfg)?;
+        if let Some(pv) = &pv {
+            // The nominal state is the profile's first step, the PV's too.
+            let mut factors = vec![1.0; real];
+            factors.resize(f.load_groups.len(), pv.irradiance.at(0));
+            f.set_load_factors(&factors)?;
         }
         let net = Network::from_feeder(&f);
         let nodes = f.nodes.len();
@@ -413,7 +448,8 @@ impl Grid {
             nominal: nominal.clone(),
             profile,
             shapes,
-            load_names: f.load_groups.iter().map(|(n, _)| n.clone()).collect(),
+            load_names,
+            pv,
             node_names: (0..nodes).map(|n| f.node_name(n)).collect(),
             branch_names: f.elements.iter().map(|e| e.name.clone()).collect(),
             // A line outage on a radial feeder islands what lies beyond it.
@@ -421,7 +457,7 @@ impl Grid {
             source_bus,
             covered: Vec::new(),
             deployment: Vec::new(),
-            model: Model::Feeder { starts: Starts::new(&f), base: Box::new(f) },
+            model: Model::Feeder { starts: Starts::new(&f, real), base: Box::new(f) },
         };
         g.scale(&nominal);
         g.latent = Latent::kron(&g.rows, &reduction, &g.vbase);
@@ -469,14 +505,18 @@ impl Grid {
     /// Each load's multiplier beyond the profile's at `loads.time`: its
     /// factor, times its own shape's value then where loads follow shapes.
     pub fn load_factors<'a>(&self, loads: &'a Loads) -> std::borrow::Cow<'a, [f64]> {
-        match &self.shapes {
-            None => std::borrow::Cow::Borrowed(&loads.factors),
+        let mut factors = match &self.shapes {
+            None => std::borrow::Cow::Borrowed(&loads.factors[..]),
             Some(Shapes { profiles, of }) => std::borrow::Cow::Owned(
                 loads.factors.iter().zip(of).map(|(&f, s)| s.map_or(f, |s| f * profiles[s].1.at(loads.time))).collect(),
             ),
+        };
+        if let Some(pv) = &self.pv {
+            let sun = pv.irradiance.at(loads.time);
+            factors.to_mut().extend(std::iter::repeat_n(sun, pv.systems.len()));
         }
+        factors
     }
-
     /// The uniform load multiplier a feeder's solve under `loads` starts
     /// its controls from ([`Starts`]); `None` for a MATPOWER case.
     pub fn start_level(&self, loads: &Loads) -> Option<f64> {
@@ -524,6 +564,37 @@ impl Grid {
     pub fn solver(&self, controls: bool) -> Solver {
         Solver { feeder: None, held: 0, controls }
     }
+}
+
+/// PV systems at some of a feeder's loads, all under one irradiance.
+#[derive(Clone, Debug)]
+pub struct Pv {
+    /// The load each stands at, and its rating at full sun, kW.
+    pub systems: Vec<(String, f64)>,
+    /// Full sun is 1 (see [`Profile::synthetic_pv`]).
+    pub irradiance: Profile,
+}
+
+/// Adds [`PowerConfig::pv_share`] of the feeder's loads a PV system each,
+/// `pv_size` kW per kW of the load's rated P, chosen by `pv_seed`.
+fn add_pv(f: &mut Feeder, cfg: &PowerConfig) -> Result<Option<Pv>> {
+    if cfg.pv_share <= 0.0 {
+        return Ok(None);
+    }
+    let loads: Vec<usize> = (0..f.load_groups.len()).filter(|&k| f.load_groups[k].0.starts_with("load.")).collect();
+    let count = (cfg.pv_share * loads.len() as f64).round() as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.pv_seed);
+    let mut chosen = rand::seq::index::sample(&mut rng, loads.len(), count).into_vec();
+    chosen.sort_unstable();
+    let mut systems = Vec::with_capacity(count);
+    for k in chosen {
+        let (name, range) = f.load_groups[loads[k]].clone();
+        let kw = cfg.pv_size * f.loads[range].iter().map(|l| l.s.re).sum::<f64>() / 1e3;
+        let load = name.trim_start_matches("load.");
+        f.add_pv(loads[k], &format!("pv_{load}"), kw)?;
+        systems.push((name, kw));
+    }
+    Ok(Some(Pv { systems, irradiance: Profile::synthetic_pv(cfg.pv_seed) }))
 }
 
 /// The correlation of a load factor's log from one 15-minute step to the next.
@@ -577,7 +648,15 @@ impl Solver {
             Model::Feeder { base, starts } => {
                 let factors = grid.load_factors(loads);
                 let start = starts.at(base, m, &factors)?;
-                let (v0, controls) = (&start.v, &start.controls);
+                // Held controls stay at their nominal settings, as `controls = false` says.
+                let nominal;
+                let controls = if self.controls {
+                    &start.controls
+                } else {
+                    nominal = base.control_state();
+                    &nominal
+                };
+                let v0 = &start.v;
                 let f = self.feeder.get_or_insert_with(|| (**base).clone());
                 f.controls_off = !self.controls;
                 f.set_control_state(controls)?;

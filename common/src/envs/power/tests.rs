@@ -76,6 +76,31 @@ fn a_feeder_solve_depends_on_nothing_but_its_loads() {
     assert_ne!(first.v, then.v);
 }
 
+/// PV at half of IEEE 123's loads: at night it adds nothing, at noon it
+/// lifts the voltages (the controls held, so that no regulator undoes it).
+#[test]
+fn pv_is_dark_at_night_and_lifts_the_voltages_at_noon() {
+    let cfg =
+        |pv_share| PowerConfig { pv_share, load_sigma: 0.0, controls: false, ..PowerConfig::with_case("ieee123") };
+    let (plain, sunny) = (PowerEnv::new(cfg(0.0)).unwrap(), PowerEnv::new(cfg(0.5)).unwrap());
+    let (g0, g1) = (plain.grid(), sunny.grid());
+    let pv = g1.pv.as_ref().unwrap();
+    assert_eq!(pv.systems.len(), (g0.load_names.len() as f64 * 0.5).round() as usize);
+    let sun = &pv.irradiance.values;
+    let noon = (0..sun.len()).max_by(|&a, &b| sun[a].total_cmp(&sun[b])).unwrap();
+    let night = (0..sun.len()).find(|&k| sun[k] == 0.0).unwrap();
+    let mean = |g: &Grid, time: usize| {
+        let loads = Loads { time, factors: vec![1.0; g.load_names.len()] };
+        let v = g.solver(false).solve(g, &loads, None).unwrap().v;
+        (v.iter().zip(&g.vbase).map(|(v, b)| v.norm() / b).sum::<f64>() / v.len() as f64, v)
+    };
+    let ((_, dark_plain), (_, dark_pv)) = (mean(g0, night), mean(g1, night));
+    let worst = dark_plain.iter().zip(&dark_pv).map(|(a, b)| (a - b).norm() / a.norm().max(1.0)).fold(0.0, f64::max);
+    assert!(worst < 1e-9, "PV in the dark moved the flow by {worst:.2e}");
+    let ((lit_plain, _), (lit_pv, _)) = (mean(g0, noon), mean(g1, noon));
+    assert!(lit_pv > lit_plain + 1e-3, "noon: {lit_pv} with PV, {lit_plain} without");
+}
+
 /// Under drift each step moves the loads and solves them again: a resume
 /// mid-episode on a feeder continues bit for bit, and the drift moves the
 /// readings.
@@ -250,6 +275,9 @@ fn malformed_configs_name_the_field() {
         ("case = \"case14\"\nsensors = [\"2\"]", "env.sensors"),
         ("case = \"case14\"\nchannels = 1\n[attack]\njam = 0.5", "env.attack.jam"),
         ("case = \"case14\"\n[attack]\nsensors = 40", "env.attack.sensors"),
+        ("case = \"case14\"\npv_share = 0.5", "env.pv_share"),
+        ("case = \"case14\"\npv_share = 1.5", "env.pv_share"),
+        ("case = \"case14\"\npv_size = -1.0", "env.pv_size"),
         // A PMU on every bus: one silenced sensor never darkens a bus, so
         // every episode would be a free success.
         (
