@@ -10,17 +10,18 @@
 //! magnitude part wrong by twice the load, so the iteration contracted
 //! slowly on a loaded feeder (54 iterations on IEEE 8500).
 //!
-//! J = Y + Σ D, with each D at the voltage the solve starts from, is
-//! factored once per solve ([`super::blocklu`]) and each iteration solves
+//! J = Y + Σ D, with each D at the voltage it is made at, is factored
+//! ([`super::blocklu`]), kept for the next solve while the network it was
+//! made on stands (a load change leaves it), and each iteration solves
 //!   J·V' = I_source + Σ (D·v_b − s·I(v_b)),
 //! whose fixed point is the balance itself, whatever D is; D sets only how
 //! fast it contracts. When a step shrinks by less than 4×, J is factored
 //! again at the present iterate (a Newton step). It stays a fixed point
 //! rather than Newton's V − J⁻¹·F(V) because F's Y·V cancels to round-off
 //! at a winding that floats on its 1e-12 S anti-float admittance, and J⁻¹
-//! multiplies that round-off by 1e12. J depends on nothing but the solve's
-//! own start, network and loads, so a solve gives the same bits wherever it
-//! runs.
+//! multiplies that round-off by 1e12. From a warm start set afresh (which
+//! drops a kept J), J depends on nothing but the solve's own start, network
+//! and loads, so such a solve gives the same bits wherever it runs.
 
 use std::sync::{Arc, Mutex};
 

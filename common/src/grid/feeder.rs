@@ -6,7 +6,8 @@
 //! `bus.phase` (node 0 is ground). The loaded flow is a current-injection
 //! fixed point on the node admittance matrix Y (the network and the
 //! source's Thévenin admittance) and the loads' currents, iterated with a
-//! real Jacobian factored at each flow's start ([`super::chord`]). Regulator
+//! real Jacobian ([`super::chord`]) that a solve goes on with from the last
+//! one while the network stands, as OpenDSS keeps its factored Y. Regulator
 //! taps are then moved as OpenDSS's static control mode moves them
 //! (`RegControl`, below) and the flow re-solved until no control acts.
 //!

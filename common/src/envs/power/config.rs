@@ -133,7 +133,7 @@ pub struct PowerConfig {
     pub drift: bool,
     /// Regulator and capacitor controls act in every episode's power flow;
     /// `false` holds them at their nominal settings (an operator who locks
-    /// them), which is about 10× faster on IEEE 8500.
+    /// them).
     pub controls: bool,
     /// Share of a feeder's loads that carry a PV system (which ones, seeded
     /// by `pv_seed`); 0, the default, is none.
