@@ -130,8 +130,8 @@ enum Model {
     },
 }
 
-/// Where a feeder's solves start: per load level (the load-weighted mean
-/// multiplier, in steps of [`LEVEL_STEP`]), the flow at that uniform
+/// Where a feeder's solves start: per load level (the net load over the
+/// rated loads, in steps of [`LEVEL_STEP`]), the flow at that uniform
 /// loading with the controls settled from the nominal settings. An
 /// episode's controls then start where they had settled at its level, as
 /// a feeder's controls stand when the load comes to it, and need a step or
@@ -175,10 +175,9 @@ impl Starts {
         Self { weights, pv_from, by_level: Mutex::default() }
     }
 
-    /// The level (in steps of [`LEVEL_STEP`]) of loads at multiplier `m`
-    /// with per-group `factors`.
-    /// The net load over the rated loads: what the loads draw less what
-    /// injections give.
+    /// The level of loads at multiplier `m` with per-group `factors`, in
+    /// steps of [`LEVEL_STEP`]: what the loads draw less what injections
+    /// give, over the rated loads.
     fn level(&self, m: f64, factors: &[f64]) -> u32 {
         let rated: f64 = self.weights.iter().map(|&(w, _)| w.max(0.0)).sum();
         let net: f64 =
@@ -205,9 +204,8 @@ impl Starts {
             }
             Err(e) => return Err(e),
         };
-        let start = Arc::new(start);
-        self.by_level.lock().unwrap_or_else(|p| p.into_inner()).entry(key).or_insert(start.clone());
-        Ok(start)
+        // Another instance may have made the same (bit-identical) start meanwhile.
+        Ok(self.by_level.lock().unwrap_or_else(|p| p.into_inner()).entry(key).or_insert(Arc::new(start)).clone())
     }
 }
 
