@@ -15,11 +15,11 @@
 //! made on stands (a load change leaves it), and each iteration solves
 //!   J·V' = I_source + Σ (D·v_b − s·I(v_b)),
 //! whose fixed point is the balance itself, whatever D is; D sets only how
-//! fast it contracts. When a step shrinks by less than 4×, J is factored
-//! again at the present iterate (a Newton step). It stays a fixed point
-//! rather than Newton's V − J⁻¹·F(V) because F's Y·V cancels to round-off
-//! at a winding that floats on its 1e-12 S anti-float admittance, and J⁻¹
-//! multiplies that round-off by 1e12. From a warm start set afresh (which
+//! fast it contracts. When a step shrinks by less than 4× the one before it
+//! with the same J, J is factored again at the present iterate (a Newton
+//! step). It stays a fixed point rather than Newton's V − J⁻¹·F(V) because
+//! F's Y·V cancels to round-off at a winding that floats on its 1e-12 S
+//! anti-float admittance, and J⁻¹ multiplies that round-off by 1e12. From a warm start set afresh (which
 //! drops a kept J), J depends on nothing but the solve's own start, network
 //! and loads, so such a solve gives the same bits wherever it runs.
 
@@ -28,7 +28,7 @@ use std::sync::{Arc, Mutex};
 use faer::c64;
 
 use super::blocklu::{Block, Factors, Pattern, complex_block};
-use super::feeder::{ANTI_FLOAT, Feeder, LoadBranch, czero};
+use super::feeder::{ANTI_FLOAT, Feeder, czero};
 use crate::{Error, Result};
 
 /// Where every entry of Y and of the loads' blocks lands in the factors,
@@ -70,16 +70,6 @@ const GROUND: u32 = u32::MAX;
 
 fn node_v(v: &[c64], n: Option<usize>) -> c64 {
     n.map_or(czero(), |k| v[k])
-}
-
-/// The real 2×2 derivative of a load's current at branch voltage `v`, by
-/// central differences: exact to ~1e-9 relative, which changes only the
-/// rate of contraction, never the solution.
-fn derivative(l: &LoadBranch, v: c64) -> Block {
-    let h = 1e-6 * v.norm().max(1e-3);
-    let dx = (l.current(v + c64::new(h, 0.0)) - l.current(v - c64::new(h, 0.0))) / (2.0 * h);
-    let dy = (l.current(v + c64::new(0.0, h)) - l.current(v - c64::new(0.0, h))) / (2.0 * h);
-    [dx.re, dy.re, dx.im, dy.im]
 }
 
 /// Adds an element's entries `y` into their `slots`.
@@ -197,7 +187,7 @@ impl Assembly {
         self.admittance(f, &mut val);
         blocks.clear();
         for (l, slots) in f.loads.iter().zip(&self.loads) {
-            let d = derivative(l, node_v(v, l.from) - node_v(v, l.to)).map(|x| x * f.scale(l));
+            let d = l.derivative(node_v(v, l.from) - node_v(v, l.to)).map(|x| x * f.scale(l));
             for (&s, sign) in slots.iter().zip([1.0, -1.0, -1.0, 1.0]) {
                 if s != GROUND {
                     (0..4).for_each(|c| val[s as usize][c] += sign * d[c]);
@@ -260,6 +250,10 @@ impl Assembly {
             if worst > 0.25 * previous {
                 j = self.jacobian(f, &v, Some(j))?;
                 factored += 1;
+                // A J's rate shows only over two of its own steps: judged
+                // on the step before it too, IEEE 8500 refactored twice
+                // after a load change where once does.
+                worst = f64::NAN;
             }
             for (r, i) in rhs.iter_mut().zip(i_src) {
                 *r = [i.re, i.im];
@@ -308,8 +302,8 @@ mod tests {
 
     /// On IEEE 8500 a 20% load change converges in a handful of iterations
     /// (the rated-admittance iteration took 54), starting from the J the
-    /// last solve ended with, and to the solution a cold start reaches: J
-    /// sets the path, never the answer.
+    /// last solve ended with and factoring once more, and to the solution a
+    /// cold start reaches: J sets the path, never the answer.
     #[test]
     fn a_load_change_on_ieee8500_converges_in_few_iterations() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/opendss/8500-Node/Master.dss");
@@ -321,6 +315,8 @@ mod tests {
         let warm = f.solve().unwrap();
         println!("{} iterations, {} factorizations after the load change", warm.iterations, warm.factorizations);
         assert!(warm.iterations <= 12, "{} iterations", warm.iterations);
+        // The old J contracts slowly at first; one Newton step mends it.
+        assert_eq!(warm.factorizations, 1);
         f.set_warm_start(None).unwrap();
         let cold = f.solve().unwrap();
         println!("cold: {} iterations, {} factorizations", cold.iterations, cold.factorizations);

@@ -118,6 +118,19 @@ pub struct LoadBranch {
     pub factor: f64,
 }
 
+/// `vm` to the power `e`, by multiplication for the small integers CVR
+/// exponents mostly are (ckt7's vars are 3): a `powf` was a fifth of a
+/// ckt7 step.
+fn power(vm: f64, e: f64) -> f64 {
+    match e {
+        0.0 => 1.0,
+        1.0 => vm,
+        2.0 => vm * vm,
+        3.0 => vm * vm * vm,
+        _ => vm.powf(e),
+    }
+}
+
 impl LoadBranch {
     fn y_rated(&self) -> c64 {
         self.s.conj() / (self.v_base * self.v_base)
@@ -151,10 +164,57 @@ impl LoadBranch {
             LoadModel::ConstantCurrent if vm > self.vmax => y / self.vmax * v,
             LoadModel::ConstantPower => (self.s / v).conj(),
             LoadModel::Exponential { watts, vars } => {
-                (c64::new(self.s.re * vm.powf(watts), self.s.im * vm.powf(vars)) / v).conj()
+                (c64::new(self.s.re * power(vm, watts), self.s.im * power(vm, vars)) / v).conj()
             }
             _ => (self.s / v).conj() * vm,
         }
+    }
+
+    /// The real 2×2 derivative of [`LoadBranch::current`] at `v`, in closed
+    /// form, region by region as `current` draws: rows (Re I, Im I) over
+    /// columns (Re v, Im v). A Jacobian used to take it by central
+    /// differences, four `current`s a load, two `powf`s each on a CVR load.
+    pub(super) fn derivative(&self, v: c64) -> [f64; 4] {
+        let i = c64::new(0.0, 1.0);
+        let block = |dx: c64, dy: c64| [dx.re, dy.re, dx.im, dy.im];
+        let linear = |y: c64| block(y, i * y);
+        let norm2 = v.norm_sqr();
+        let vm = norm2.sqrt() / self.v_base;
+        let y = self.y_rated();
+        let at_vmin = match self.model {
+            LoadModel::ConstantImpedance => return linear(y),
+            LoadModel::ConstantPower | LoadModel::Exponential { .. } => 1.0 / self.vmin,
+            LoadModel::ConstantCurrent => 1.0,
+        };
+        if vm <= self.vlow {
+            return linear(y);
+        }
+        // vm's gradient over (Re v, Im v), as a complex number.
+        let grad = v * (vm / norm2);
+        if vm <= self.vmin {
+            // I = y·g(vm)·v with g = i(vm)/vm and i linear in vm.
+            let slope = (at_vmin - self.vlow) / (self.vmin - self.vlow);
+            let i_vm = self.vlow + slope * (vm - self.vlow);
+            let g = i_vm / vm;
+            let dg = (slope * vm - i_vm) / (vm * vm);
+            return block(y * (g + v * dg * grad.re), y * (i * g + v * dg * grad.im));
+        }
+        let (a, b) = match self.model {
+            LoadModel::ConstantPower | LoadModel::Exponential { .. } if vm > self.vmax => {
+                return linear(y / (self.vmax * self.vmax));
+            }
+            LoadModel::ConstantCurrent if vm > self.vmax => return linear(y / self.vmax),
+            LoadModel::Exponential { watts, vars } => (watts, vars),
+            LoadModel::ConstantCurrent => (1.0, 1.0),
+            _ => (0.0, 0.0),
+        };
+        // I = conj(S(vm)) / conj(v), S(vm) = P·vm^a + jQ·vm^b.
+        let (pa, pb) = (power(vm, a), power(vm, b));
+        let s_vm = c64::new(self.s.re * pa, self.s.im * pb).conj();
+        let ds = c64::new(self.s.re * a * pa, self.s.im * b * pb).conj() / vm;
+        let vc = v.conj();
+        let over = s_vm / (vc * vc);
+        block(ds * grad.re / vc - over, ds * grad.im / vc + i * over)
     }
 }
 
@@ -1695,6 +1755,53 @@ mod tests {
             assert!((p(&current, knee - 1e-9) - p(&current, knee + 1e-9)).abs() < 1e-6, "jump at {knee}");
         }
         assert!((p(&mk(LoadModel::ConstantImpedance), 0.8) - 0.64).abs() < 1e-12);
+    }
+
+    /// The closed-form derivative of a load's current equals central
+    /// differences of `current` (a second method), for every model, in
+    /// every region of OpenDSS's voltage limits, at several angles.
+    #[test]
+    fn a_loads_derivative_equals_central_differences() {
+        let models = [
+            LoadModel::ConstantPower,
+            LoadModel::ConstantImpedance,
+            LoadModel::ConstantCurrent,
+            LoadModel::Exponential { watts: 0.8, vars: 3.0 },
+            LoadModel::Exponential { watts: 0.0, vars: 2.0 },
+        ];
+        for model in models {
+            let l = LoadBranch {
+                name: "load.x".into(),
+                from: Some(0),
+                to: None,
+                s: c64::new(8870.0, 2300.0),
+                v_base: 120.0,
+                model,
+                vmin: 0.88,
+                vmax: 1.05,
+                vlow: 0.5,
+                scaled: true,
+                factor: 1.0,
+            };
+            // Below vlow, on the ramp, within the limits, above vmax.
+            for pu in [0.3, 0.7, 0.95, 1.02, 1.2] {
+                for angle in [0.3, -2.1, 2.9] {
+                    let v = c64::from_polar(pu * 120.0, angle);
+                    let h = 1e-5 * v.norm();
+                    let dx = (l.current(v + c64::new(h, 0.0)) - l.current(v - c64::new(h, 0.0))) / (2.0 * h);
+                    let dy = (l.current(v + c64::new(0.0, h)) - l.current(v - c64::new(0.0, h))) / (2.0 * h);
+                    let numeric = [dx.re, dy.re, dx.im, dy.im];
+                    let closed = l.derivative(v);
+                    let scale = numeric.iter().map(|x| x.abs()).fold(0.0, f64::max);
+                    for (a, b) in closed.iter().zip(&numeric) {
+                        assert!(
+                            (a - b).abs() < 1e-6 * scale,
+                            "{model:?} at {pu} pu, {angle}: {closed:?} vs {numeric:?}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     /// Per-load factors all equal to m are the global multiplier m (a
