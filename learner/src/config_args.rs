@@ -4,7 +4,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use imsm_common::envs::EnvConfig;
 use imsm_common::train::TrainConfig;
 
 #[derive(Debug, Args)]
@@ -12,7 +11,7 @@ pub struct ConfigArgs {
     /// Run configuration (TOML); flags below override its fields.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Environment: `cartpole`, `deep_sea:N`, `threat:N` or `power:CASE[@COVERAGE]` (`power:ieee123@0.6`).
+    /// Environment: `cartpole`, `deep_sea:N`, `threat:N` or `power:CASE[@COVERAGE]` (`power:ieee123@0.6`). Over a `--config` of the same kind it sets only the size, or the case and coverage; the file's other fields stay.
     #[arg(long)]
     pub env: Option<String>,
     #[arg(long)]
@@ -50,7 +49,7 @@ impl ConfigArgs {
             (None, None) => TrainConfig::default(),
         };
         if let Some(e) = &self.env {
-            cfg.env = EnvConfig::parse(e)?;
+            cfg.env = cfg.env.overridden(e)?;
         }
         macro_rules! set {
             ($($flag:ident => $($field:ident).+),* $(,)?) => { $(if let Some(v) = self.$flag { cfg.$($field).+ = v; })* };

@@ -134,6 +134,14 @@ fn resolve(a: &PolicyArgs) -> Result<(TrainConfig, Option<Checkpoint>)> {
     Ok((cfg, ck))
 }
 
+/// `--print-config`: the effective config as TOML, instead of the command.
+fn printed(a: &PolicyArgs, cfg: &TrainConfig) -> Result<bool> {
+    if a.cfg.print_config {
+        print!("{}", toml::to_string(cfg)?);
+    }
+    Ok(a.cfg.print_config)
+}
+
 /// The threat config and the policy that `a` names.
 fn setup(cfg: TrainConfig, ck: Option<Checkpoint>, a: &PolicyArgs) -> Result<(ThreatConfig, u64, Box<dyn Planner>)> {
     let EnvConfig::Threat(threat) = &cfg.env else {
@@ -159,6 +167,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         bail!("--episodes must be > 0");
     }
     let (cfg, ck) = resolve(&a.policy)?;
+    if printed(&a.policy, &cfg)? {
+        return Ok(());
+    }
     if let EnvConfig::Power(p) = &cfg.env {
         if let Some(dir) = &a.dump_readings {
             return crate::power_cmd::dump_readings(&cfg, p, dir);
@@ -209,6 +220,9 @@ fn play(env: &mut ThreatEnv, policy: &mut dyn Planner, seed: u64) -> f64 {
 
 pub fn render(a: RenderArgs) -> Result<()> {
     let (cfg, ck) = resolve(&a.policy)?;
+    if printed(&a.policy, &cfg)? {
+        return Ok(());
+    }
     if let EnvConfig::Power(p) = &cfg.env {
         return crate::power_cmd::render(&cfg, p, &a.policy, ck, &a.out);
     }

@@ -75,6 +75,24 @@ fn print_config_round_trips() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("size = 12"));
 }
 
+/// `eval` and `render` print the config they would run, a file's fields
+/// kept under the flag's case, and run nothing.
+#[test]
+fn eval_and_render_print_their_config() {
+    let dir = scratch("evalcfg");
+    let path = dir.join("drift.toml");
+    std::fs::write(&path, "[env]\nname = \"power\"\ndrift = true\n").unwrap();
+    for cmd in ["eval", "render"] {
+        let out = learner(&[cmd, "--config", path.to_str().unwrap(), "--env", "power:ieee123@0.6", "--print-config"]);
+        assert!(out.status.success(), "{cmd}: {}", String::from_utf8_lossy(&out.stderr));
+        let toml = String::from_utf8_lossy(&out.stdout);
+        for line in ["drift = true", "coverage = 0.6", "case = \"ieee123\""] {
+            assert!(toml.contains(line), "{cmd}: no `{line}` in\n{toml}");
+        }
+        assert!(!toml.contains("success_rate"), "{cmd} ran: {toml}");
+    }
+}
+
 #[test]
 fn intrinsic_flag_sets_the_method_and_names_a_bad_one() {
     let threat = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/threat.toml");

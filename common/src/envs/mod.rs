@@ -86,6 +86,25 @@ impl EnvConfig {
         }
     }
 
+    /// The environment `s` names ([`EnvConfig::parse`]) over this one: of
+    /// the same kind, only what `s` names changes (a size; a case and a
+    /// coverage), and every other field stays, so that `--env` under a
+    /// config file keeps the file's settings.
+    pub fn overridden(&self, s: &str) -> Result<Self> {
+        Ok(match (self, Self::parse(s)?) {
+            (EnvConfig::Power(base), EnvConfig::Power(p)) => {
+                EnvConfig::Power(PowerConfig { case: p.case, coverage: p.coverage, ..base.clone() })
+            }
+            (EnvConfig::Threat(base), EnvConfig::Threat(t)) => {
+                EnvConfig::Threat(ThreatConfig { size: t.size, ..base.clone() })
+            }
+            (EnvConfig::DeepSea { mapping_seed, .. }, EnvConfig::DeepSea { size, .. }) => {
+                EnvConfig::DeepSea { size, mapping_seed: *mapping_seed }
+            }
+            (_, named) => named,
+        })
+    }
+
     pub fn validate(&self) -> Result<()> {
         match self {
             EnvConfig::DeepSea { size, .. } if *size < 2 => Err(Error::config("env.size", "Deep Sea needs size >= 2")),
