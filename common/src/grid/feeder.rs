@@ -1715,14 +1715,10 @@ mod tests {
         assert!(f.set_load_multiplier(f64::NAN).is_err());
     }
 
-    /// OpenDSS's voltage limits on a constant-power load: rated power down
-    /// to vminpu, then a current falling linearly to the rated admittance's
-    /// at vlowpu, continuous at both knees. The point at 0.8216 pu is OpenDSS's
-    /// own (load 21373784A0 of the IEEE 8500 feeder, controls off: 7.5696 of
-    /// 8.87 kW per phase).
-    #[test]
-    fn load_limits_follow_opendss() {
-        let mk = |model| LoadBranch {
+    /// A 120 V wye load of 8.87 kW at power factor 0.97 with IEEE 8500's
+    /// voltage limits.
+    fn branch(model: LoadModel) -> LoadBranch {
+        LoadBranch {
             name: "load.x".into(),
             from: Some(0),
             to: None,
@@ -1734,12 +1730,21 @@ mod tests {
             vlow: 0.5,
             scaled: true,
             factor: 1.0,
-        };
+        }
+    }
+
+    /// OpenDSS's voltage limits on a constant-power load: rated power down
+    /// to vminpu, then a current falling linearly to the rated admittance's
+    /// at vlowpu, continuous at both knees. The point at 0.8216 pu is OpenDSS's
+    /// own (load 21373784A0 of the IEEE 8500 feeder, controls off: 7.5696 of
+    /// 8.87 kW per phase).
+    #[test]
+    fn load_limits_follow_opendss() {
         let p = |l: &LoadBranch, pu: f64| {
             let v = c64::from_polar(pu * 120.0, 0.3);
             (v * l.current(v).conj()).re / l.s.re
         };
-        let power = mk(LoadModel::ConstantPower);
+        let power = branch(LoadModel::ConstantPower);
         assert!((p(&power, 0.82164602) - 7.5696 / 8.87).abs() < 2e-4, "{}", p(&power, 0.82164602));
         for knee in [0.5, 0.88, 1.05] {
             let (below, above) = (p(&power, knee - 1e-9), p(&power, knee + 1e-9));
@@ -1748,13 +1753,13 @@ mod tests {
         assert!((p(&power, 0.3) - 0.09).abs() < 1e-12, "rated admittance below vlow");
         assert!((p(&power, 0.95) - 1.0).abs() < 1e-12);
         assert!((p(&power, 1.1) - (1.1f64 / 1.05).powi(2)).abs() < 1e-12);
-        let current = mk(LoadModel::ConstantCurrent);
+        let current = branch(LoadModel::ConstantCurrent);
         assert!((p(&current, 0.95) - 0.95).abs() < 1e-12);
         assert!((p(&current, 1.1) - 1.1 * 1.1 / 1.05).abs() < 1e-12);
         for knee in [0.5, 0.88, 1.05] {
             assert!((p(&current, knee - 1e-9) - p(&current, knee + 1e-9)).abs() < 1e-6, "jump at {knee}");
         }
-        assert!((p(&mk(LoadModel::ConstantImpedance), 0.8) - 0.64).abs() < 1e-12);
+        assert!((p(&branch(LoadModel::ConstantImpedance), 0.8) - 0.64).abs() < 1e-12);
     }
 
     /// The closed-form derivative of a load's current equals central
@@ -1770,19 +1775,7 @@ mod tests {
             LoadModel::Exponential { watts: 0.0, vars: 2.0 },
         ];
         for model in models {
-            let l = LoadBranch {
-                name: "load.x".into(),
-                from: Some(0),
-                to: None,
-                s: c64::new(8870.0, 2300.0),
-                v_base: 120.0,
-                model,
-                vmin: 0.88,
-                vmax: 1.05,
-                vlow: 0.5,
-                scaled: true,
-                factor: 1.0,
-            };
+            let l = branch(model);
             // Below vlow, on the ramp, within the limits, above vmax.
             for pu in [0.3, 0.7, 0.95, 1.02, 1.2] {
                 for angle in [0.3, -2.1, 2.9] {
