@@ -19,9 +19,10 @@
 //! with the same J, J is factored again at the present iterate (a Newton
 //! step). It stays a fixed point rather than Newton's V − J⁻¹·F(V) because
 //! F's Y·V cancels to round-off at a winding that floats on its 1e-12 S
-//! anti-float admittance, and J⁻¹ multiplies that round-off by 1e12. From a warm start set afresh (which
-//! drops a kept J), J depends on nothing but the solve's own start, network
-//! and loads, so such a solve gives the same bits wherever it runs.
+//! anti-float admittance, and J⁻¹ multiplies that round-off by 1e12. From
+//! a warm start set afresh (which drops a kept J), J depends on nothing but
+//! the solve's own start, network and loads, so such a solve gives the same
+//! bits wherever it runs.
 
 use std::sync::{Arc, Mutex};
 
