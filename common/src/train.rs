@@ -680,6 +680,16 @@ mod tests {
         assert!(e.contains("beta_1") && e.contains("line 3"), "{e}");
     }
 
+    /// `[intrinsic.physics]` sets IMSM's latent; a misspelt key is named.
+    #[test]
+    fn the_physics_table_sets_the_virtual_nodes_and_names_a_misspelt_key() {
+        let cfg: TrainConfig = toml::from_str("[intrinsic.physics]\nvirtual_nodes = 64\n").unwrap();
+        assert_eq!(cfg.intrinsic.physics.virtual_nodes, 64);
+        assert_eq!(TrainConfig::default().intrinsic.physics.virtual_nodes, 0);
+        let e = toml::from_str::<TrainConfig>("[intrinsic.physics]\nvirtual_node = 64\n").unwrap_err().to_string();
+        assert!(e.contains("virtual_node") && e.contains("line 2"), "{e}");
+    }
+
     /// Each pass recomputes the target policy and values, so two epochs on a
     /// batch are exactly two one-epoch updates on it (with no intrinsic
     /// module, whose own update would also run twice).

@@ -233,7 +233,7 @@ mod noisy_tv {
 
     /// IMSM with the env's physics, built directly so the test can read its σ_φ.
     fn imsm(icfg: &IntrinsicConfig, env_cfg: &EnvConfig, obs_dim: usize) -> Imsm<f32> {
-        Imsm::new(icfg, Decoder::Physics(env_cfg.physics().unwrap().unwrap()), obs_dim, 4, 1)
+        Imsm::new(icfg, Decoder::Physics(env_cfg.physics(&Default::default()).unwrap().unwrap()), obs_dim, 4, 1)
     }
 
     /// The noisy TV: cells whose readings are pure N(0, τ²) noise, τ = 1, in
@@ -259,7 +259,7 @@ mod noisy_tv {
         let (mut env, env_cfg) = setup();
         let d = IntrinsicConfig::default();
         let obs_dim = env.layout().len();
-        let phys = env_cfg.physics().unwrap().unwrap();
+        let phys = env_cfg.physics(&Default::default()).unwrap().unwrap();
 
         let mut icm =
             intrinsic::build(&IntrinsicConfig { method: Method::Icm, ..d.clone() }, &env_cfg, obs_dim, 4, 1).unwrap();

@@ -8,6 +8,7 @@ pub mod threat;
 use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, Physics};
+use crate::intrinsic::PhysicsConfig;
 use crate::{Error, Result};
 
 pub use cartpole::CartPole;
@@ -168,13 +169,20 @@ impl EnvConfig {
         !matches!(self, EnvConfig::Cartpole)
     }
 
-    /// The environment's physical model, for IMSM's decoder, if it has one.
-    pub fn physics(&self) -> Result<Option<Box<dyn Physics>>> {
+    /// The environment's physical model, for IMSM's decoder, if it has one,
+    /// with its latent as `physics` asks.
+    pub fn physics(&self, physics: &PhysicsConfig) -> Result<Option<Box<dyn Physics>>> {
+        if physics.virtual_nodes > 0 && !matches!(self, EnvConfig::Power(_)) {
+            return Err(Error::config(
+                "intrinsic.physics.virtual_nodes",
+                format!("only a power network's latent has virtual nodes, not `{}`'s", self.id()),
+            ));
+        }
         Ok(match self {
             EnvConfig::Cartpole => None,
             EnvConfig::DeepSea { size, .. } => Some(Box::new(deep_sea::DeepSeaPhysics { size: *size })),
             EnvConfig::Threat(t) => Some(Box::new(threat::ThreatPhysics::new(t))),
-            EnvConfig::Power(p) => Some(Box::new(power::PowerPhysics::new(p)?)),
+            EnvConfig::Power(p) => Some(Box::new(power::PowerPhysics::new(p, physics.virtual_nodes)?)),
         })
     }
 

@@ -75,6 +75,8 @@ pub struct IntrinsicConfig {
     pub residual: bool,
     /// LBS: size of the latent state (IMSM takes the physics' own).
     pub latent_dim: usize,
+    /// IMSM: the `[intrinsic.physics]` table, how the physics' latent is built.
+    pub physics: PhysicsConfig,
     /// RND: output size of the target and predictor networks.
     pub rnd_dim: usize,
     /// ICM: feature size, forward-loss weight β and reward scale η.
@@ -101,12 +103,23 @@ impl Default for IntrinsicConfig {
             recon_weight: 1.0,
             residual: false,
             latent_dim: 16,
+            physics: PhysicsConfig::default(),
             rnd_dim: 32,
             icm_feature_dim: 32,
             icm_beta: 0.2,
             icm_eta: 1.0,
         }
     }
+}
+
+/// The `[intrinsic.physics]` table: IMSM's latent.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PhysicsConfig {
+    /// On a power network, z is this many virtual nodes, the leading modes
+    /// of the Kron latent over drawn episodes, and g is approximate (see
+    /// `envs::power::virtual_nodes`). 0, the default: the exact Kron latent.
+    pub virtual_nodes: usize,
 }
 
 fn adam_over_default<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<AdamConfig, D::Error> {
@@ -248,7 +261,7 @@ pub fn build(
             Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::learned(cfg, obs_dim), obs_dim, n_actions, seed))
         }
         Method::Imsm => {
-            let physics = env.physics()?.ok_or_else(|| {
+            let physics = env.physics(&cfg.physics)?.ok_or_else(|| {
                 Error::config(
                     "intrinsic.method",
                     format!("imsm needs an environment with physics; `{}` has none", env.id()),

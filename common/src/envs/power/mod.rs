@@ -46,6 +46,7 @@ pub mod config;
 pub mod grid;
 #[cfg(test)]
 mod tests;
+pub mod virtual_nodes;
 
 use std::sync::Arc;
 
@@ -63,6 +64,7 @@ use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
 pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
 use grid::{BusRows, Grid, Loads, Solver};
+use virtual_nodes::VirtualNodes;
 
 /// The largest network an episode's return is bounded by (the learner
 /// rejects episodes outside the bound).
@@ -297,7 +299,7 @@ impl PowerEnv {
         let net = grid.net.clone();
         let n = grid.net.len();
         let solver = grid.solver(cfg.controls);
-        let physics = PowerPhysics { grid: grid.clone(), layout };
+        let physics = PowerPhysics { grid: grid.clone(), layout, virtual_nodes: None };
         let mut env = Self {
             cfg,
             grid,
@@ -898,11 +900,38 @@ impl Env for PowerEnv {
 pub struct PowerPhysics {
     grid: Arc<Grid>,
     layout: ObsLayout,
+    /// With `[intrinsic.physics] virtual_nodes = k`, z is k virtual nodes'
+    /// weights and g = H·E·B (see [`virtual_nodes`]); otherwise z is the
+    /// Kron latent.
+    virtual_nodes: Option<Arc<VirtualNodes>>,
 }
 
 impl PowerPhysics {
-    pub fn new(cfg: &PowerConfig) -> Result<Self> {
-        Ok(PowerEnv::new(cfg.clone())?.physics)
+    /// The physics of `cfg`'s environment, over `virtual_nodes` virtual
+    /// nodes (0: the exact Kron latent).
+    pub fn new(cfg: &PowerConfig, virtual_nodes: usize) -> Result<Self> {
+        let mut p = PowerEnv::new(cfg.clone())?.physics;
+        if virtual_nodes > 0 {
+            p.virtual_nodes = Some(Arc::new(VirtualNodes::draw(&p.grid, cfg, virtual_nodes)?));
+        }
+        Ok(p)
+    }
+
+    /// The virtual nodes z stands for, if any.
+    pub fn virtual_nodes(&self) -> Option<&VirtualNodes> {
+        self.virtual_nodes.as_deref()
+    }
+
+    /// The latent z for per-unit grid states: the Kron latent as [Re; Im],
+    /// or the virtual nodes' best (real) weights.
+    pub fn latent_of(&self, states: &[c64]) -> Vec<f64> {
+        match &self.virtual_nodes {
+            Some(v) => v.weights(states),
+            None => {
+                let x = self.grid.latent.of(states);
+                x.iter().map(|c| c.re).chain(x.iter().map(|c| c.im)).collect()
+            }
+        }
     }
 
     /// The rows slot `j` of `obs` reads, if any.
@@ -913,9 +942,28 @@ impl PowerPhysics {
             return None;
         }
         let site = site_of(b[ObsLayout::SITE], self.grid.net.len())?;
-        let rows = &self.grid.latent.rows[site];
+        // Over virtual nodes, the rows over the states (sparse) meet B.
+        let rows = if self.virtual_nodes.is_some() { &self.grid.rows[site] } else { &self.grid.latent.rows[site] };
         let count = if b[l.full()] > 0.5 { rows.rows.len() } else { rows.voltages };
         Some(&rows.rows[..count])
+    }
+
+    /// Calls `each(a, b, c)` for every term of a row over z, which adds
+    /// c·(z_a + i·z_b) (c·z_a where `b` is `None`): the row's coefficients
+    /// over the Kron latent's complex states, or those over the grid states
+    /// through B onto the virtual nodes' real weights (repeats add up).
+    fn terms(&self, row: &grid::Row, mut each: impl FnMut(usize, Option<usize>, c64)) {
+        match &self.virtual_nodes {
+            None => {
+                let m = self.grid.latent.len();
+                row.coeffs.iter().for_each(|&(i, c)| each(i as usize, Some(m + i as usize), c));
+            }
+            Some(v) => {
+                for &(p, c) in &row.coeffs {
+                    v.mode_row(p as usize).iter().enumerate().for_each(|(j, &b)| each(j, None, c * b));
+                }
+            }
+        }
     }
 }
 
@@ -925,7 +973,7 @@ impl Physics for PowerPhysics {
     }
 
     fn latent_dim(&self) -> usize {
-        2 * self.grid.latent.len()
+        self.virtual_nodes.as_ref().map_or(2 * self.grid.latent.len(), |v| v.len())
     }
 
     fn features(&self, obs: &[f32], phi: &mut [f32]) {
@@ -937,12 +985,13 @@ impl Physics for PowerPhysics {
     }
 
     fn decode(&self, obs: &[f32], z: &[f64], phi: &mut [f64]) {
-        let (m, w) = (self.grid.latent.len(), 2 * self.layout.rows);
+        let w = 2 * self.layout.rows;
         phi.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
             for (r, row) in rows.iter().enumerate() {
-                let v: c64 = row.coeffs.iter().map(|&(i, c)| c * c64::new(z[i as usize], z[m + i as usize])).sum();
+                let mut v = c64::new(0.0, 0.0);
+                self.terms(row, |a, b, c| v += c * c64::new(z[a], b.map_or(0.0, |b| z[b])));
                 phi[j * w + 2 * r] = v.re;
                 phi[j * w + 2 * r + 1] = v.im;
             }
@@ -950,36 +999,38 @@ impl Physics for PowerPhysics {
     }
 
     fn jacobian(&self, obs: &[f32], _z: &[f64], jac: &mut [f64]) {
-        let (m, w, d) = (self.grid.latent.len(), 2 * self.layout.rows, self.latent_dim());
+        let (w, d) = (2 * self.layout.rows, self.latent_dim());
         jac.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
             for (r, row) in rows.iter().enumerate() {
                 let (re, im) = ((j * w + 2 * r) * d, (j * w + 2 * r + 1) * d);
-                for &(i, c) in &row.coeffs {
-                    let i = i as usize;
-                    // (a + ib)(x + iy) = (ax − by) + i(bx + ay)
-                    jac[re + i] += c.re;
-                    jac[re + m + i] -= c.im;
-                    jac[im + i] += c.im;
-                    jac[im + m + i] += c.re;
-                }
+                self.terms(row, |a, b, c| {
+                    // c·(x + iy) = (c.re·x − c.im·y) + i(c.im·x + c.re·y)
+                    jac[re + a] += c.re;
+                    jac[im + a] += c.im;
+                    if let Some(b) = b {
+                        jac[re + b] -= c.im;
+                        jac[im + b] += c.re;
+                    }
+                });
             }
         }
     }
 
     fn vjp(&self, obs: &[f32], _z: &[f64], r: &[f64], dz: &mut [f64]) {
-        let (m, w) = (self.grid.latent.len(), 2 * self.layout.rows);
+        let w = 2 * self.layout.rows;
         dz.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
             for (k, row) in rows.iter().enumerate() {
                 let (gr, gi) = (r[j * w + 2 * k], r[j * w + 2 * k + 1]);
-                for &(i, c) in &row.coeffs {
-                    let i = i as usize;
-                    dz[i] += c.re * gr + c.im * gi;
-                    dz[m + i] += -c.im * gr + c.re * gi;
-                }
+                self.terms(row, |a, b, c| {
+                    dz[a] += c.re * gr + c.im * gi;
+                    if let Some(b) = b {
+                        dz[b] += -c.im * gr + c.re * gi;
+                    }
+                });
             }
         }
     }

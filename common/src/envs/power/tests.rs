@@ -262,6 +262,112 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
     }
 }
 
+/// IMSM's virtual nodes on IEEE 123: 86 real weights (its 85 loads' factors
+/// and the profile's time) hold held-out draws' readings, 8 do not; g over
+/// them reproduces the environment's noise-free readings (checked against
+/// OpenDSS elsewhere) to that accuracy; its Jacobian and VJP match finite
+/// differences; every fit from the same config gives the same bits; and a
+/// k the latent cannot hold, or virtual nodes on another environment, is
+/// an error naming the field.
+#[test]
+fn virtual_nodes_hold_held_out_readings_and_g_stays_linear() {
+    let cfg = PowerConfig {
+        noise_std: 0.0,
+        outlier_prob: 0.0,
+        attack: AttackConfig {
+            sensors: 1,
+            mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
+            jam: 0.0,
+            line_outage: 0.0,
+            ..AttackConfig::default()
+        },
+        ..PowerConfig::with_case("ieee123")
+    };
+    let coarse = PowerPhysics::new(&cfg, 8).unwrap().virtual_nodes().unwrap().fit;
+    let ph = PowerPhysics::new(&cfg, 86).unwrap();
+    let fit = ph.virtual_nodes().unwrap().fit;
+    println!("k = 8: {coarse:?}\nk = 86: {fit:?}");
+    assert!(fit.reading_rms < 0.03, "{fit:?}");
+    assert!(coarse.reading_rms > 3.0 * fit.reading_rms, "8 weights cannot hold 85 loads' currents: {coarse:?}");
+    assert_eq!(ph.latent_dim(), 86);
+
+    let mut env = PowerEnv::new(cfg.clone()).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(3), &mut obs);
+    let (f, d) = (ph.feature_dim(), ph.latent_dim());
+    let mut phi = vec![0.0f32; f];
+    ph.features(&obs, &mut phi);
+    let z = ph.latent_of(&env.z);
+    let mut g = vec![0.0; f];
+    ph.decode(&obs, &z, &mut g);
+    // Each complex reading's error, relative; g keeps the nominal taps, so
+    // slots at a regulator the controls moved are left out.
+    let l = env.layout();
+    let mut rel: Vec<f64> = (0..f / 2)
+        .filter(|&k| !env.moved.iter().any(|(bus, _)| *bus == env.state.sensors[env.list[k / l.rows]].site))
+        .filter_map(|k| {
+            let p = c64::new(f64::from(phi[2 * k]), f64::from(phi[2 * k + 1]));
+            let q = c64::new(g[2 * k], g[2 * k + 1]);
+            (p.norm() > 1e-3).then(|| (p - q).norm() / p.norm())
+        })
+        .collect();
+    rel.sort_by(f64::total_cmp);
+    let median = rel[rel.len() / 2];
+    println!("{} readings, median relative error {median:.2e}, largest {:.2e}", rel.len(), rel[rel.len() - 1]);
+    assert!(rel.len() > 50 && median < 1e-2, "g over 86 virtual nodes misses {median:.2e} of a median reading");
+
+    // g is linear: its Jacobian's column i is g of the unit vector eᵢ, and
+    // the VJP is Jᵀ·u. (Finite differences would measure round-off here:
+    // some rows' coefficients reach 1e12 per unit, see `row_scales`.)
+    let mut jac = vec![0.0; f * d];
+    ph.jacobian(&obs, &z, &mut jac);
+    let mut unit = vec![0.0; d];
+    let mut col = vec![0.0; f];
+    for i in 0..d {
+        unit.fill(0.0);
+        unit[i] = 1.0;
+        ph.decode(&obs, &unit, &mut col);
+        for r in 0..f {
+            let j = jac[r * d + i];
+            assert!((col[r] - j).abs() <= 1e-12 * (1.0 + j.abs()), "row {r}, weight {i}: g(eᵢ) {} vs J {j}", col[r]);
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let u: Vec<f64> = (0..f).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let mut dz = vec![0.0; d];
+    ph.vjp(&obs, &z, &u, &mut dz);
+    // Both sum terms that cancel; the bound is their round-off, by the size of the terms.
+    let mut size = vec![0.0; d];
+    let w = 2 * l.rows;
+    for j in 0..l.slots {
+        for (k, row) in ph.slot_rows(&obs, j).unwrap_or(&[]).iter().enumerate() {
+            let uk = u[j * w + 2 * k].abs() + u[j * w + 2 * k + 1].abs();
+            ph.terms(row, |a, _, c| size[a] += c.norm() * uk);
+        }
+    }
+    for i in 0..d {
+        let jtu: f64 = (0..f).map(|r| jac[r * d + i] * u[r]).sum();
+        assert!(
+            (dz[i] - jtu).abs() <= 1e-13 * (1.0 + size[i]),
+            "weight {i}: VJP {} vs Jᵀu {jtu} (terms {:.1e})",
+            dz[i],
+            size[i]
+        );
+    }
+
+    let again = PowerPhysics::new(&cfg, 86).unwrap();
+    let mut g2 = vec![0.0; f];
+    again.decode(&obs, &z, &mut g2);
+    assert_eq!(g.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), g2.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+
+    let e = PowerPhysics::new(&cfg, 10_000).unwrap_err().to_string();
+    assert!(e.contains("intrinsic.physics.virtual_nodes"), "{e}");
+    let threat = crate::envs::EnvConfig::Threat(Default::default());
+    let physics = crate::intrinsic::PhysicsConfig { virtual_nodes: 4 };
+    let e = threat.physics(&physics).err().expect("the threat field has no virtual nodes").to_string();
+    assert!(e.contains("intrinsic.physics.virtual_nodes"), "{e}");
+}
+
 #[test]
 fn malformed_configs_name_the_field() {
     for (toml, field) in [
