@@ -688,6 +688,11 @@ mod tests {
         assert_eq!(TrainConfig::default().intrinsic.physics.virtual_nodes, 0);
         let e = toml::from_str::<TrainConfig>("[intrinsic.physics]\nvirtual_node = 64\n").unwrap_err().to_string();
         assert!(e.contains("virtual_node") && e.contains("line 2"), "{e}");
+        // Only IMSM has a physical latent: with another method the key would do nothing.
+        let e = cfg.intrinsic.validate().unwrap_err().to_string();
+        assert!(e.contains("intrinsic.physics.virtual_nodes"), "{e}");
+        let imsm = IntrinsicConfig { method: crate::intrinsic::Method::Imsm, ..cfg.intrinsic.clone() };
+        assert!(imsm.validate().is_ok());
     }
 
     /// Each pass recomputes the target policy and values, so two epochs on a

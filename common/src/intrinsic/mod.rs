@@ -161,6 +161,9 @@ impl IntrinsicConfig {
         if self.latent_dim == 0 || self.rnd_dim == 0 || self.icm_feature_dim == 0 {
             return f("latent_dim", "latent_dim, rnd_dim and icm_feature_dim must be > 0");
         }
+        if self.physics.virtual_nodes > 0 && self.method != Method::Imsm {
+            return f("physics.virtual_nodes", "sets IMSM's physical latent; with another method it would do nothing");
+        }
         if !(0.0..=1.0).contains(&self.icm_beta) {
             return f("icm_beta", "must be in [0, 1]");
         }

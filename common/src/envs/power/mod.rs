@@ -246,6 +246,8 @@ pub struct PowerEnv {
     /// ...and what they were solved for.
     solved_for: Option<(Loads, Option<usize>)>,
     solver: Solver,
+    /// Load draws whose flow did not converge, drawn again (see `reset`).
+    diverged: u64,
     observed: Vec<bool>,
     /// Sensor indices in work-list order.
     list: Vec<usize>,
@@ -311,6 +313,7 @@ impl PowerEnv {
             moved: Vec::new(),
             solved_for: None,
             solver,
+            diverged: 0,
             sections: section_of.iter().max().map_or(1, |m| m + 1),
             section_of,
             observed: vec![false; n],
@@ -577,10 +580,15 @@ impl PowerEnv {
         Ok(attack)
     }
 
-    /// Attack draws discarded so far because they left the network
-    /// observable (over every episode since the seed).
+    /// Draws discarded so far (over every episode since the seed): attacks
+    /// that left the network observable, and loads whose flow diverged.
     pub fn redraws(&self) -> u64 {
         self.state.redraws
+    }
+
+    /// Load draws of this instance whose flow did not converge, drawn again.
+    pub fn diverged(&self) -> u64 {
+        self.diverged
     }
 
     /// Starts an episode under `attack`.
@@ -803,13 +811,27 @@ impl Env for PowerEnv {
             self.state.rng = ChaCha8Rng::seed_from_u64(s);
         }
         let sigma = self.cfg.load_sigma;
-        self.state.loads = self.grid.draw_loads(&mut self.state.rng, sigma);
-        // The construction's probe found attacks that leave the network
-        // unobservable, so 4096 misses in a row do not happen in practice;
-        // if they do, the episode starts from the last draw, logged loudly.
-        if let Err(e) = self.sample_attack() {
-            tracing::error!(case = %self.cfg.case, "{e}");
+        // Loads whose flow does not converge (about 1 draw in 2 000 on IEEE
+        // 8500) are drawn again and counted as redraws: an episode never
+        // starts from the last one's voltages.
+        let mut diverged = 0u32;
+        loop {
+            self.state.loads = self.grid.draw_loads(&mut self.state.rng, sigma);
+            match self.sample_attack() {
+                Err(Error::NoConvergence { .. }) if (diverged as usize) < MAX_DRAWS => diverged += 1,
+                // The construction's probe found attacks that leave the network
+                // unobservable, so 4096 misses in a row do not happen in practice;
+                // if they do, the episode starts from the last draw, logged loudly.
+                Err(e) => {
+                    tracing::error!(case = %self.cfg.case, "{e}");
+                    break;
+                }
+                Ok(_) => break,
+            }
         }
+        self.state.redraws += u64::from(diverged);
+        self.state.episode_redraws += diverged;
+        self.diverged += u64::from(diverged);
         self.write_obs(obs);
     }
 

@@ -368,6 +368,31 @@ fn virtual_nodes_hold_held_out_readings_and_g_stays_linear() {
     assert!(e.contains("intrinsic.physics.virtual_nodes"), "{e}");
 }
 
+/// Loads whose flow does not converge are drawn again and counted: every
+/// episode's voltages are the solution of its own loads, never the last
+/// episode's. IEEE 8500 at the largest load spread diverges on about one
+/// reset in ten (about 1 in 2 000 at the default spread).
+#[test]
+fn a_reset_whose_flow_diverges_draws_its_loads_again() {
+    let cfg = PowerConfig { load_sigma: 2.0, ..PowerConfig::with_case("ieee8500") };
+    let mut env = PowerEnv::new(cfg).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(1), &mut obs);
+    for _ in 0..40 {
+        env.reset(None, &mut obs);
+        let a = &env.state.attack;
+        assert!(
+            matches!(&env.solved_for, Some((l, o)) if *l == env.state.loads && *o == a.outage),
+            "an episode started from another draw's voltages"
+        );
+        if env.diverged() > 0 {
+            break;
+        }
+    }
+    assert!(env.diverged() > 0, "no draw diverged in 40 resets");
+    assert!(env.redraws() >= env.diverged());
+}
+
 #[test]
 fn malformed_configs_name_the_field() {
     for (toml, field) in [
