@@ -168,21 +168,27 @@ fn a_seeded_episode_is_bit_for_bit_repeatable_and_resumes_from_saved_state() {
     assert!(c.load_state(&saved[..saved.len() - 3]).is_err());
 }
 
+/// `case` with noise-free readings and one silenced sensor as the only
+/// attack, so that every other reading is the physics alone.
+fn noise_free(case: &str) -> PowerConfig {
+    PowerConfig {
+        noise_std: 0.0,
+        outlier_prob: 0.0,
+        attack: AttackConfig {
+            sensors: 1,
+            mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
+            jam: 0.0,
+            line_outage: 0.0,
+            ..AttackConfig::default()
+        },
+        ..PowerConfig::with_case(case)
+    }
+}
+
 #[test]
 fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite_differences() {
     for case in ["case14", "ieee123"] {
-        let cfg = PowerConfig {
-            noise_std: 0.0,
-            outlier_prob: 0.0,
-            attack: AttackConfig {
-                sensors: 1,
-                mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
-                jam: 0.0,
-                line_outage: 0.0,
-                ..AttackConfig::default()
-            },
-            ..PowerConfig::with_case(case)
-        };
+        let cfg = noise_free(case);
         let mut env = PowerEnv::new(cfg).unwrap();
         let mut obs = vec![0.0; env.layout().len()];
         env.reset(Some(3), &mut obs);
@@ -271,18 +277,7 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
 /// an error naming the field.
 #[test]
 fn virtual_nodes_hold_held_out_readings_and_g_stays_linear() {
-    let cfg = PowerConfig {
-        noise_std: 0.0,
-        outlier_prob: 0.0,
-        attack: AttackConfig {
-            sensors: 1,
-            mix: AttackMix { silence: 1.0, false_data: 0.0, ct_fault: 0.0 },
-            jam: 0.0,
-            line_outage: 0.0,
-            ..AttackConfig::default()
-        },
-        ..PowerConfig::with_case("ieee123")
-    };
+    let cfg = noise_free("ieee123");
     let coarse = PowerPhysics::new(&cfg, 8).unwrap().virtual_nodes().unwrap().fit;
     let ph = PowerPhysics::new(&cfg, 86).unwrap();
     let fit = ph.virtual_nodes().unwrap().fit;
