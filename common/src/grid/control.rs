@@ -26,7 +26,7 @@ fn num(o: &Object, key: &str, default: f64) -> Result<f64> {
 /// Where a feeder's controls stand: each regulator's tap (per unit, on
 /// its tapped winding), each capacitor's closed steps, and which capacitor
 /// controls have opened their bank (a reclose then waits for the dead time).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ControlState {
     pub taps: Vec<f64>,
     pub closed: Vec<usize>,

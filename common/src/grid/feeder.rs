@@ -131,6 +131,18 @@ fn power(vm: f64, e: f64) -> f64 {
     }
 }
 
+/// (vm^a, vm^b) with one logarithm between them: a CVR load's two `powf`s
+/// were a tenth of a drift step on ckt7.
+fn powers(vm: f64, a: f64, b: f64) -> (f64, f64) {
+    let simple = |e: f64| [0.0, 1.0, 2.0, 3.0].contains(&e);
+    if simple(a) && simple(b) {
+        return (power(vm, a), power(vm, b));
+    }
+    let ln = vm.ln();
+    let raise = |e: f64| if simple(e) { power(vm, e) } else { (e * ln).exp() };
+    (raise(a), raise(b))
+}
+
 impl LoadBranch {
     fn y_rated(&self) -> c64 {
         self.s.conj() / (self.v_base * self.v_base)
@@ -164,7 +176,8 @@ impl LoadBranch {
             LoadModel::ConstantCurrent if vm > self.vmax => y / self.vmax * v,
             LoadModel::ConstantPower => (self.s / v).conj(),
             LoadModel::Exponential { watts, vars } => {
-                (c64::new(self.s.re * power(vm, watts), self.s.im * power(vm, vars)) / v).conj()
+                let (pa, pb) = powers(vm, watts, vars);
+                (c64::new(self.s.re * pa, self.s.im * pb) / v).conj()
             }
             _ => (self.s / v).conj() * vm,
         }
@@ -209,7 +222,7 @@ impl LoadBranch {
             _ => (0.0, 0.0),
         };
         // I = conj(S(vm)) / conj(v), S(vm) = P·vm^a + jQ·vm^b.
-        let (pa, pb) = (power(vm, a), power(vm, b));
+        let (pa, pb) = powers(vm, a, b);
         let s_vm = c64::new(self.s.re * pa, self.s.im * pb).conj();
         let ds = c64::new(self.s.re * a * pa, self.s.im * b * pb).conj() / vm;
         let vc = v.conj();

@@ -560,7 +560,7 @@ impl Grid {
 
     /// A solver of this network for one environment instance.
     pub fn solver(&self, controls: bool) -> Solver {
-        Solver { feeder: None, held: 0, controls }
+        Solver { controls, ..Solver::default() }
     }
 }
 
@@ -603,6 +603,9 @@ fn lognormal(x: f64, sigma: f64) -> f64 {
     (sigma * x - sigma * sigma / 2.0).exp()
 }
 
+/// The PMU rows of the buses at regulators whose taps the controls moved.
+pub type MovedRows = Arc<Vec<(usize, BusRows)>>;
+
 /// One instance's copy of the feeder, whose controls move as it solves.
 #[derive(Clone, Default)]
 pub struct Solver {
@@ -611,6 +614,11 @@ pub struct Solver {
     pub held: u64,
     /// Whether the controls act ([`PowerConfig::controls`]).
     controls: bool,
+    /// The PMU rows the last solve's controls gave, and those controls
+    /// (the elements' admittances depend on nothing else): a drift step's
+    /// taps mostly stand, and rebuilding the rows cost IEEE 123 a sixth of
+    /// its step.
+    rows_for: Option<(ControlState, MovedRows)>,
 }
 
 impl std::fmt::Debug for Solver {
@@ -619,40 +627,53 @@ impl std::fmt::Debug for Solver {
     }
 }
 
-/// A solved episode: node voltages (the file's units) and, where the
-/// controls moved a regulator's taps, the PMU rows of the buses at it.
+/// A solved episode: node voltages (the file's units), where the
+/// controls moved a regulator's taps the PMU rows of the buses at it, and
+/// where the controls settled (`None` on a MATPOWER case, or with the
+/// controls held).
 #[derive(Clone, Debug, Default)]
 pub struct Solved {
     pub v: Vec<c64>,
-    pub rows: Vec<(usize, BusRows)>,
+    pub rows: MovedRows,
+    pub controls: Option<ControlState>,
 }
 
 impl Solver {
-    /// The network under `loads` with `outage` out, solved with controls
-    /// from where they settle at the loads' level ([`Starts`]), so that the
-    /// result depends on nothing but its arguments: the same bits on every
-    /// instance and after a resume. Where the controls still do not settle
-    /// within the file's control iterations, they are held at the level's
-    /// settings, as an operator would lock them, and [`Solver::held`]
-    /// counts it.
-    pub fn solve(&mut self, grid: &Grid, loads: &Loads, outage: Option<usize>) -> Result<Solved> {
+    /// The network under `loads` with `outage` out, solved with controls.
+    /// They start from `from` where given (a drift step: where the last
+    /// step left them, as a feeder's regulators stand from one quarter
+    /// hour to the next), else from where they settle at the loads' level
+    /// ([`Starts`]). Either way the result depends on nothing but the
+    /// arguments: the same bits on every instance and after a resume.
+    /// Where the controls still do not settle within the file's control
+    /// iterations, they are held where they started, as an operator would
+    /// lock them, and [`Solver::held`] counts it.
+    pub fn solve(
+        &mut self,
+        grid: &Grid,
+        loads: &Loads,
+        outage: Option<usize>,
+        from: Option<&ControlState>,
+    ) -> Result<Solved> {
         let m = grid.profile.at(loads.time);
         match &grid.model {
             Model::Matpower { case, ybus, load_buses } => {
                 let out = outage.map(|k| grid.outages[k]);
                 let v = solve_matpower(case, ybus, load_buses, m, Some(&loads.factors), out)?;
-                Ok(Solved { v, rows: Vec::new() })
+                Ok(Solved { v, ..Solved::default() })
             }
             Model::Feeder { base, starts } => {
                 let factors = grid.load_factors(loads);
                 let start = starts.at(base, m, &factors)?;
                 // Held controls stay at their nominal settings, as `controls = false` says.
                 let nominal;
-                let controls = if self.controls {
-                    &start.controls
-                } else {
-                    nominal = base.control_state();
-                    &nominal
+                let controls = match from {
+                    _ if !self.controls => {
+                        nominal = base.control_state();
+                        &nominal
+                    }
+                    Some(c) => c,
+                    None => &start.controls,
                 };
                 let v0 = &start.v;
                 let f = self.feeder.get_or_insert_with(|| (**base).clone());
@@ -672,16 +693,26 @@ impl Solver {
                     }
                     Err(e) => return Err(e),
                 };
-                // The PMU rows across a regulator whose taps differ from the
-                // nominal get its admittance as it stands.
-                let mut buses: Vec<usize> = (0..f.elements.len())
-                    .filter(|&k| f.elements[k].y != base.elements[k].y && f.elements[k].buses.len() > 1)
-                    .flat_map(|k| f.elements[k].buses.iter().copied())
-                    .collect();
-                buses.sort_unstable();
-                buses.dedup();
-                let rows = buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
-                Ok(Solved { v: solved.v, rows })
+                let settled = f.control_state();
+                let rows = match &self.rows_for {
+                    Some((at, rows)) if *at == settled => rows.clone(),
+                    _ => {
+                        // The PMU rows across a regulator whose taps differ from
+                        // the nominal get its admittance as it stands.
+                        let mut buses: Vec<usize> = (0..f.elements.len())
+                            .filter(|&k| f.elements[k].y != base.elements[k].y && f.elements[k].buses.len() > 1)
+                            .flat_map(|k| f.elements[k].buses.iter().copied())
+                            .collect();
+                        buses.sort_unstable();
+                        buses.dedup();
+                        let rows: Vec<_> =
+                            buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
+                        let rows = Arc::new(rows);
+                        self.rows_for = Some((settled.clone(), rows.clone()));
+                        rows
+                    }
+                };
+                Ok(Solved { v: solved.v, rows, controls: self.controls.then_some(settled) })
             }
         }
     }

@@ -59,6 +59,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, Physics, Space, Step};
 use crate::grid::Network;
+use crate::grid::control::ControlState;
 use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
@@ -226,8 +227,12 @@ struct State {
     redraws: u64,
     /// ...of which this episode's reset.
     episode_redraws: u32,
-    /// The episode's loads (the physical state's cause).
+    /// The episode's loads (the physical state's cause)...
     loads: Loads,
+    /// ...and where the controls stood when they came: after a drift step,
+    /// where the last step's solve left them (`None`: at a reset, where
+    /// they settle at the loads' level).
+    controls: Option<ControlState>,
 }
 
 pub struct PowerEnv {
@@ -242,9 +247,11 @@ pub struct PowerEnv {
     /// Per-unit states of the episode's power flow...
     z: Vec<c64>,
     /// ...the PMU rows at buses whose admittances the controls moved...
-    moved: Vec<(usize, BusRows)>,
-    /// ...and what they were solved for.
-    solved_for: Option<(Loads, Option<usize>)>,
+    moved: grid::MovedRows,
+    /// ...where the controls settled...
+    settled: Option<ControlState>,
+    /// ...and what they were solved for: loads, outage, starting controls.
+    solved_for: Option<(Loads, Option<usize>, Option<ControlState>)>,
     solver: Solver,
     /// Load draws whose flow did not converge, drawn again (see `reset`).
     diverged: u64,
@@ -297,6 +304,7 @@ impl PowerEnv {
             redraws: 0,
             episode_redraws: 0,
             loads: grid.nominal_loads(),
+            controls: None,
         };
         let net = grid.net.clone();
         let n = grid.net.len();
@@ -310,7 +318,8 @@ impl PowerEnv {
             net,
             net_outage: None,
             z: Vec::new(),
-            moved: Vec::new(),
+            moved: Arc::default(),
+            settled: None,
             solved_for: None,
             solver,
             diverged: 0,
@@ -454,11 +463,13 @@ impl PowerEnv {
         {
             return Err(Error::State(format!("the loads need {} finite factors ≥ 0", self.grid.load_names.len())));
         }
-        if !matches!(&self.solved_for, Some((l, o)) if l == loads && *o == a.outage) {
-            let solved = self.solver.solve(&self.grid, loads, a.outage)?;
+        let from = &self.state.controls;
+        if !matches!(&self.solved_for, Some((l, o, c)) if l == loads && *o == a.outage && c == from) {
+            let solved = self.solver.solve(&self.grid, loads, a.outage, from.as_ref())?;
             self.z = self.grid.per_unit(&solved.v);
             self.moved = solved.rows;
-            self.solved_for = Some((loads.clone(), a.outage));
+            self.settled = solved.controls;
+            self.solved_for = Some((loads.clone(), a.outage, from.clone()));
         }
         self.observe();
         self.rank();
@@ -496,21 +507,31 @@ impl PowerEnv {
 
     /// The nearest buses without a sensor, by hops then index, at most `relocations`.
     pub fn targets(&self, sensor: usize) -> Vec<usize> {
-        self.targets_given(sensor, &self.occupied())
+        self.targets_given(sensor, &self.occupied(), &mut vec![false; self.grid.net.len()])
     }
 
-    fn targets_given(&self, sensor: usize, taken: &[bool]) -> Vec<usize> {
+    /// [`PowerEnv::targets`] with the buses `taken`, and `seen` all false,
+    /// one per bus, which it leaves all false: one scratch for every slot
+    /// of an observation (a hash set per slot was a tenth of a step).
+    fn targets_given(&self, sensor: usize, taken: &[bool], seen: &mut [bool]) -> Vec<usize> {
         let want = self.cfg.relocations;
         let adj = &self.grid.net.adjacency;
         let start = self.state.sensors[sensor].site;
-        let (mut out, mut layer, mut seen) = (Vec::new(), vec![start], std::collections::HashSet::from([start]));
-        while out.len() < want && !layer.is_empty() && seen.len() < 4096 {
-            let mut next: Vec<usize> =
-                layer.iter().flat_map(|&b| adj[b].iter().copied()).filter(|j| seen.insert(*j)).collect();
+        let (mut out, mut layer, mut visited) = (Vec::new(), vec![start], vec![start]);
+        seen[start] = true;
+        while out.len() < want && !layer.is_empty() && visited.len() < 4096 {
+            let mut next = Vec::new();
+            for j in layer.iter().flat_map(|&b| adj[b].iter().copied()) {
+                if !std::mem::replace(&mut seen[j], true) {
+                    next.push(j);
+                }
+            }
+            visited.extend_from_slice(&next);
             next.sort_unstable();
             out.extend(next.iter().copied().filter(|&b| !taken[b]).take(want - out.len()));
             layer = next;
         }
+        visited.into_iter().for_each(|b| seen[b] = false);
         out
     }
 
@@ -610,6 +631,7 @@ impl PowerEnv {
     /// Starts an episode under a given attack and loads, for hand-built scenarios.
     pub fn reset_to(&mut self, attack: Attack, loads: Loads, obs: &mut [f32]) -> Result<()> {
         self.state.loads = loads;
+        self.state.controls = None;
         self.apply(attack)?;
         self.write_obs(obs);
         Ok(())
@@ -740,6 +762,7 @@ impl PowerEnv {
         obs.fill(0.0);
         let mut rng = NoiseRng(ChaCha8Rng::seed_from_u64(self.state.noise_seed));
         let taken = if l.relocations > 0 { self.occupied() } else { Vec::new() };
+        let mut seen = vec![false; self.grid.net.len()];
         for (j, &k) in self.list.iter().enumerate() {
             let b = &mut obs[j * l.block()..(j + 1) * l.block()];
             let s = &self.state.sensors[k];
@@ -751,7 +774,7 @@ impl PowerEnv {
             b[ObsLayout::CHANNEL + s.channel] = 1.0;
             b[l.full()] = f32::from(u8::from(s.full));
             b[l.covered()] = f32::from(u8::from(covered));
-            for (t, bus) in self.targets_given(k, &taken).into_iter().enumerate() {
+            for (t, bus) in self.targets_given(k, &taken, &mut seen).into_iter().enumerate() {
                 b[l.targets() + t] = site_code(bus, n);
             }
             if silent || !covered {
@@ -817,6 +840,7 @@ impl Env for PowerEnv {
         let mut diverged = 0u32;
         loop {
             self.state.loads = self.grid.draw_loads(&mut self.state.rng, sigma);
+            self.state.controls = None;
             match self.sample_attack() {
                 Err(Error::NoConvergence { .. }) if (diverged as usize) < MAX_DRAWS => diverged += 1,
                 // The construction's probe found attacks that leave the network
@@ -851,6 +875,7 @@ impl Env for PowerEnv {
         if self.cfg.drift {
             let sigma = self.cfg.load_sigma;
             self.state.loads = self.grid.drift(&self.state.loads, &mut self.state.rng, sigma);
+            self.state.controls = self.settled.clone();
             if let Err(e) = self.rebuild() {
                 // The last solution stands; a drift step that diverges is logged, not fatal.
                 tracing::warn!(case = %self.cfg.case, "drift: {e}");

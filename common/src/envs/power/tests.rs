@@ -69,11 +69,37 @@ fn a_feeder_solve_depends_on_nothing_but_its_loads() {
     let (heavy, light) = (at(1.6), at(0.4));
     let mut after = grid.solver(true);
     // The light loads move the taps far from where the heavy ones settle.
-    let first = after.solve(grid, &light, None).unwrap();
-    let then = after.solve(grid, &heavy, None).unwrap();
-    let fresh = grid.solver(true).solve(grid, &heavy, None).unwrap();
+    let first = after.solve(grid, &light, None, None).unwrap();
+    let then = after.solve(grid, &heavy, None, None).unwrap();
+    let fresh = grid.solver(true).solve(grid, &heavy, None, None).unwrap();
     assert_eq!(then.v, fresh.v);
     assert_ne!(first.v, then.v);
+}
+
+/// A drift step's controls start where the last step left them, as a
+/// regulator's taps stand from one quarter hour to the next: within its
+/// band a regulator does not move, so heavy loads reached from light ones
+/// keep taps that a solve from the heavy level's own settings does not
+/// reach. Such a solve too depends on nothing but its arguments, and its
+/// PMU rows are the ones its taps give.
+#[test]
+fn a_drift_step_starts_its_controls_where_the_last_one_left_them() {
+    let env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let grid = env.grid();
+    let at = |f: f64| Loads { time: 0, factors: vec![f; grid.load_names.len()] };
+    let (light, heavy) = (at(0.4), at(1.6));
+    let mut solver = grid.solver(true);
+    let left = solver.solve(grid, &light, None, None).unwrap().controls.unwrap();
+    let carried = solver.solve(grid, &heavy, None, Some(&left)).unwrap();
+    let own = grid.solver(true).solve(grid, &heavy, None, None).unwrap();
+    let taps = |s: &super::grid::Solved| s.controls.as_ref().unwrap().taps.clone();
+    assert_ne!(taps(&carried), taps(&own), "the taps forgot where they stood");
+    let again = grid.solver(true).solve(grid, &heavy, None, Some(&left)).unwrap();
+    assert_eq!((&carried.v, taps(&carried)), (&again.v, taps(&again)));
+    // The rows come from the taps as they stand, cached or not.
+    let fresh = |s: &super::grid::Solved| s.rows.iter().map(|(b, r)| (*b, format!("{r:?}"))).collect::<Vec<_>>();
+    assert_eq!(fresh(&carried), fresh(&again));
+    assert_ne!(fresh(&carried), fresh(&own));
 }
 
 /// PV at half of IEEE 123's loads: at night it adds nothing, at noon it
@@ -91,7 +117,7 @@ fn pv_is_dark_at_night_and_lifts_the_voltages_at_noon() {
     let night = (0..sun.len()).find(|&k| sun[k] == 0.0).unwrap();
     let mean = |g: &Grid, time: usize| {
         let loads = Loads { time, factors: vec![1.0; g.load_names.len()] };
-        let v = g.solver(false).solve(g, &loads, None).unwrap().v;
+        let v = g.solver(false).solve(g, &loads, None, None).unwrap().v;
         (v.iter().zip(&g.vbase).map(|(v, b)| v.norm() / b).sum::<f64>() / v.len() as f64, v)
     };
     let ((_, dark_plain), (_, dark_pv)) = (mean(g0, night), mean(g1, night));
@@ -130,6 +156,9 @@ fn a_drifting_feeder_episode_resumes_bit_for_bit() {
     let mut b = PowerEnv::new(cfg).unwrap();
     b.load_state(&saved).unwrap();
     assert_eq!(after_a, run(&mut b, &mut obs));
+    // The flow's bits too, and the controls it left, which the next step starts from.
+    assert!(a.settled.is_some());
+    assert_eq!((&a.z, &a.settled), (&b.z, &b.settled));
 }
 
 #[test]
@@ -377,7 +406,7 @@ fn a_reset_whose_flow_diverges_draws_its_loads_again() {
         env.reset(None, &mut obs);
         let a = &env.state.attack;
         assert!(
-            matches!(&env.solved_for, Some((l, o)) if *l == env.state.loads && *o == a.outage),
+            matches!(&env.solved_for, Some((l, o, _)) if *l == env.state.loads && *o == a.outage),
             "an episode started from another draw's voltages"
         );
         if env.diverged() > 0 {

@@ -266,7 +266,7 @@ pub fn states(grid: &Grid, cfg: &PowerConfig, count: usize, seed: u64) -> Result
     let (mut out, mut skipped) = (Vec::with_capacity(count), 0);
     while out.len() < count {
         let loads = grid.draw_loads(&mut rng, cfg.load_sigma);
-        match solver.solve(grid, &loads, None) {
+        match solver.solve(grid, &loads, None, None) {
             Ok(solved) => out.push(grid.per_unit(&solved.v)),
             Err(Error::NoConvergence { .. }) if skipped < count / 10 + 1 => skipped += 1,
             Err(e) => return Err(e),
