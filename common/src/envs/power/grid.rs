@@ -40,6 +40,11 @@ pub struct Row {
     pub node: Option<usize>,
     /// The branch or element a current flows into.
     pub branch: Option<usize>,
+    /// A current into a transformer whose taps the controls move. IMSM's g
+    /// keeps the nominal taps, and one step of 0.625% across a regulator's
+    /// low impedance moves such a reading by up to 10⁴ times its base
+    /// (IEEE 123's 25–25r), so g leaves these rows out while the controls act.
+    pub tapped: bool,
 }
 
 /// What a PMU at a bus reads: first its voltage rows, then its current rows.
@@ -431,7 +436,12 @@ impl Grid {
         // reduction take the admittances at those settings.
         let nominal = f.solve()?.v;
         let other = |b: usize, k: usize| f.elements[k].buses.iter().copied().find(|&o| o != b).unwrap_or(b);
-        let rows = bus_rows(&measure::feeder_pmu_rows(&f), other);
+        let mut rows = bus_rows(&measure::feeder_pmu_rows(&f), other);
+        let mut tapped = vec![false; f.elements.len()];
+        f.regulators.iter().for_each(|r| tapped[f.transformers[r.transformer].element] = true);
+        for row in rows.iter_mut().flat_map(|b| &mut b.rows) {
+            row.tapped = row.branch.is_some_and(|k| tapped[k]);
+        }
         let reduction = Reduction::new(&f)?;
         let source_bus = f.source.nodes.iter().flatten().next().map_or(0, |&n| bus_of_state[n]);
         let mut g = Self {
@@ -746,6 +756,7 @@ fn bus_rows(pmu: &[Vec<PmuRow>], other: impl Fn(usize, usize) -> usize) -> Vec<B
                     base: 1.0,
                     node: r.node,
                     branch: r.branch,
+                    tapped: false,
                 })
                 .collect();
             BusRows { rows, voltages }

@@ -309,7 +309,7 @@ impl PowerEnv {
         let net = grid.net.clone();
         let n = grid.net.len();
         let solver = grid.solver(cfg.controls);
-        let physics = PowerPhysics { grid: grid.clone(), layout, virtual_nodes: None };
+        let physics = PowerPhysics { grid: grid.clone(), layout, virtual_nodes: None, controls: cfg.controls };
         let mut env = Self {
             cfg,
             grid,
@@ -792,7 +792,8 @@ impl PowerEnv {
                 if s.fault == Fault::FalseData || (s.fault == Fault::CtFault && r >= rows.voltages) {
                     t *= d;
                 }
-                let v = t + rng.error(t.norm(), &self.cfg);
+                // |t| without libm's hypot, a sixth of an observation on IEEE 123.
+                let v = t + rng.error(t.norm_sqr().sqrt(), &self.cfg);
                 b[l.readings() + 2 * r] = v.re as f32;
                 b[l.readings() + 2 * r + 1] = v.im as f32;
             }
@@ -941,8 +942,10 @@ impl Env for PowerEnv {
 /// rebuilding the eliminated nodes; zero elsewhere. Both are linear and
 /// exact at every loading, so g is exact at every operating point; what it
 /// does not know is the attack (an open line, false data, a false CT),
-/// which is what surprise measures, and a regulator tap that the controls
-/// moved this episode (g keeps the nominal taps).
+/// which is what surprise measures. It keeps the nominal taps, so while the
+/// controls act it leaves out, in φ and in g alike, the current rows into a
+/// regulated transformer ([`grid::Row::tapped`]): on IEEE 123 those were off
+/// by up to 10⁴ times their base in 194 of 200 episodes.
 #[derive(Clone, Debug)]
 pub struct PowerPhysics {
     grid: Arc<Grid>,
@@ -951,6 +954,8 @@ pub struct PowerPhysics {
     /// weights and g = H·E·B (see [`virtual_nodes`]); otherwise z is the
     /// Kron latent.
     virtual_nodes: Option<Arc<VirtualNodes>>,
+    /// Whether the controls act, so that tapped rows are left out.
+    controls: bool,
 }
 
 impl PowerPhysics {
@@ -979,6 +984,11 @@ impl PowerPhysics {
                 x.iter().map(|c| c.re).chain(x.iter().map(|c| c.im)).collect()
             }
         }
+    }
+
+    /// Whether g leaves `row` out (see [`PowerPhysics`]).
+    fn left_out(&self, row: &grid::Row) -> bool {
+        self.controls && row.tapped
     }
 
     /// The rows slot `j` of `obs` reads, if any.
@@ -1028,6 +1038,10 @@ impl Physics for PowerPhysics {
         for j in 0..l.slots {
             let start = j * l.block() + l.readings();
             phi[j * w..(j + 1) * w].copy_from_slice(&obs[start..start + w]);
+            for (r, _) in self.slot_rows(obs, j).into_iter().flatten().enumerate().filter(|(_, row)| self.left_out(row))
+            {
+                phi[j * w + 2 * r..j * w + 2 * r + 2].fill(0.0);
+            }
         }
     }
 
@@ -1036,7 +1050,7 @@ impl Physics for PowerPhysics {
         phi.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
-            for (r, row) in rows.iter().enumerate() {
+            for (r, row) in rows.iter().enumerate().filter(|(_, row)| !self.left_out(row)) {
                 let mut v = c64::new(0.0, 0.0);
                 self.terms(row, |a, b, c| v += c * c64::new(z[a], b.map_or(0.0, |b| z[b])));
                 phi[j * w + 2 * r] = v.re;
@@ -1050,7 +1064,7 @@ impl Physics for PowerPhysics {
         jac.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
-            for (r, row) in rows.iter().enumerate() {
+            for (r, row) in rows.iter().enumerate().filter(|(_, row)| !self.left_out(row)) {
                 let (re, im) = ((j * w + 2 * r) * d, (j * w + 2 * r + 1) * d);
                 self.terms(row, |a, b, c| {
                     // c·(x + iy) = (c.re·x − c.im·y) + i(c.im·x + c.re·y)
@@ -1070,7 +1084,7 @@ impl Physics for PowerPhysics {
         dz.fill(0.0);
         for j in 0..self.layout.slots {
             let Some(rows) = self.slot_rows(obs, j) else { continue };
-            for (k, row) in rows.iter().enumerate() {
+            for (k, row) in rows.iter().enumerate().filter(|(_, row)| !self.left_out(row)) {
                 let (gr, gi) = (r[j * w + 2 * k], r[j * w + 2 * k + 1]);
                 self.terms(row, |a, b, c| {
                     dz[a] += c.re * gr + c.im * gi;

@@ -246,16 +246,9 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
                 assert!((0.85..1.15).contains(&m), "{case}: slot {j} reads |V| = {m} pu");
             }
         }
-        // g knows the nominal taps: slots at a regulator the controls moved
-        // this episode read its new ratio, which g does not (see the README).
-        let moved: Vec<usize> = (0..l.slots)
-            .filter(|&j| env.moved.iter().any(|(bus, _)| *bus == env.state.sensors[env.list[j]].site))
-            .collect();
-        assert!(moved.len() <= 4, "{case}: {} slots at moved regulators", moved.len());
+        // Every reading, slots at a regulator the controls moved too: g
+        // leaves out the rows into it, in φ as well.
         for (k, (&p, &q)) in phi.iter().zip(&g).enumerate() {
-            if moved.contains(&(k / (2 * l.rows))) {
-                continue;
-            }
             // A current through a switch is a 1e7 pu admittance times a
             // voltage difference near zero. E comes from a dense solve of the
             // passive group, whose condition that switch sets (~1e7), so the
@@ -297,6 +290,57 @@ fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite
     }
 }
 
+/// With the controls acting, IMSM's g keeps the nominal taps; where they
+/// moved a regulator, its current rows read a ratio g does not know, off by
+/// up to 10⁴ times their base on IEEE 123. So g leaves the rows into a
+/// regulated transformer out, in φ too, and every other reading of every
+/// slot is g(z_true) over 200 episodes, the slots at moved regulators too.
+#[test]
+fn imsm_leaves_out_the_rows_into_a_regulator_the_controls_move() {
+    let mut env = PowerEnv::new(noise_free("ieee123")).unwrap();
+    let ph = env.physics.clone();
+    let (f, l) = (ph.feature_dim(), env.layout());
+    let mut obs = vec![0.0; l.len()];
+    let (mut at_moved, mut left_out, mut kept) = (0, 0, 0);
+    for seed in 0..200 {
+        env.reset(Some(seed), &mut obs);
+        let mut phi = vec![0.0f32; f];
+        ph.features(&obs, &mut phi);
+        let z = ph.latent_of(&env.z);
+        let mut g = vec![0.0; f];
+        ph.decode(&obs, &z, &mut g);
+        for (j, &k) in env.list.iter().enumerate().take(l.slots) {
+            let site = env.state.sensors[k].site;
+            at_moved += usize::from(env.moved.iter().any(|(b, _)| *b == site));
+            let Some(rows) = ph.slot_rows(&obs, j) else { continue };
+            for (r, row) in rows.iter().enumerate() {
+                let i = 2 * (j * l.rows + r);
+                let p = c64::new(f64::from(phi[i]), f64::from(phi[i + 1]));
+                let q = c64::new(g[i], g[i + 1]);
+                if row.tapped {
+                    left_out += 1;
+                    assert_eq!((p, q), (c64::new(0.0, 0.0), c64::new(0.0, 0.0)), "seed {seed}: a tapped row kept");
+                } else {
+                    kept += 1;
+                    // A switch's row carries round-off of its Σ|c|·|V| (see the test above).
+                    let carried: f64 = env.grid.rows[site].rows[r]
+                        .coeffs
+                        .iter()
+                        .map(|&(i, c)| c.norm() * env.z[i as usize].norm())
+                        .sum();
+                    let bound = 1e-3 * p.norm().max(0.1) + 1e-10 * carried;
+                    assert!(
+                        (p - q).norm() < bound,
+                        "seed {seed}, slot {j} at bus {site}, row {r}: {p} against g(z) {q}"
+                    );
+                }
+            }
+        }
+    }
+    println!("{at_moved} slots at moved regulators, {left_out} rows left out, {kept} kept");
+    assert!(at_moved > 100 && left_out > 100 && kept > 10 * left_out);
+}
+
 /// IMSM's virtual nodes on IEEE 123: 86 real weights (its 85 loads' factors
 /// and the profile's time) hold held-out draws' readings, 8 do not; g over
 /// them reproduces the environment's noise-free readings (checked against
@@ -324,11 +368,9 @@ fn virtual_nodes_hold_held_out_readings_and_g_stays_linear() {
     let z = ph.latent_of(&env.z);
     let mut g = vec![0.0; f];
     ph.decode(&obs, &z, &mut g);
-    // Each complex reading's error, relative; g keeps the nominal taps, so
-    // slots at a regulator the controls moved are left out.
-    let l = env.layout();
+    // Each complex reading's error, relative, at every slot (g leaves out
+    // the rows into a regulator, in φ too).
     let mut rel: Vec<f64> = (0..f / 2)
-        .filter(|&k| !env.moved.iter().any(|(bus, _)| *bus == env.state.sensors[env.list[k / l.rows]].site))
         .filter_map(|k| {
             let p = c64::new(f64::from(phi[2 * k]), f64::from(phi[2 * k + 1]));
             let q = c64::new(g[2 * k], g[2 * k + 1]);
@@ -362,6 +404,7 @@ fn virtual_nodes_hold_held_out_readings_and_g_stays_linear() {
     ph.vjp(&obs, &z, &u, &mut dz);
     // Both sum terms that cancel; the bound is their round-off, by the size of the terms.
     let mut size = vec![0.0; d];
+    let l = env.layout();
     let w = 2 * l.rows;
     for j in 0..l.slots {
         for (k, row) in ph.slot_rows(&obs, j).unwrap_or(&[]).iter().enumerate() {

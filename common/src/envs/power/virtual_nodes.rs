@@ -85,10 +85,17 @@ impl VirtualNodes {
                 format!("must be in 1..={m}: {} has {m} nodes after Kron reduction", grid.name),
             ));
         }
+        // The rows g reads: with the controls acting, not those into a
+        // regulated transformer (see `PowerPhysics`).
+        let rows: Vec<BusRows> = grid
+            .rows
+            .iter()
+            .map(|b| BusRows { rows: b.rows.iter().filter(|r| !(cfg.controls && r.tapped)).cloned().collect(), ..*b })
+            .collect();
         let (fitted, a) = states(grid, cfg, Self::snapshots(k), FIT_SEED)?;
-        let mut v = Self::fit(&grid.rows, &fitted, k)?;
+        let mut v = Self::fit(&rows, &fitted, k)?;
         let (held, b) = states(grid, cfg, 32, HELD_OUT_SEED)?;
-        v.fit = v.measure(&grid.rows, &held);
+        v.fit = v.measure(&rows, &held);
         v.fit.skipped = a + b;
         Ok(v)
     }
@@ -228,9 +235,11 @@ impl VirtualNodes {
 /// Each row's weight: 1 / its RMS reading over the snapshots, floored at a
 /// thousandth of the median RMS and at 1e-9 of what the row carries
 /// (Σ|c|·|x|, whose round-off its reading holds); 0 for a row that never
-/// reads anything. Unweighted, a few rows dominate: on IEEE 123 some current
-/// rows read 1 000–5 000 times their nominal base, and modes fitted to them
-/// missed 12% of a median row while the RMS over all rows said 2e-4. And a
+/// reads anything. Unweighted, a few rows dominate: the rows into a
+/// regulator, read at the nominal taps on states solved at others, read
+/// 1 000–5 000 times their base on IEEE 123 (they are left out now), and
+/// modes fitted to them missed 12% of a median row while the RMS over all
+/// rows said 2e-4. And a
 /// link with almost no nominal current has coefficients near 1e12 per unit,
 /// so its reading is round-off: weighted by its RMS alone, it swamped the fit.
 fn row_scales(h: &[&Row], snapshots: &[Vec<c64>]) -> Vec<f64> {
