@@ -255,6 +255,8 @@ pub struct PowerEnv {
     solver: Solver,
     /// Load draws whose flow did not converge, drawn again (see `reset`).
     diverged: u64,
+    /// Drift steps whose flow did not converge (see `step`).
+    drift_held: u64,
     observed: Vec<bool>,
     /// Sensor indices in work-list order.
     list: Vec<usize>,
@@ -323,6 +325,7 @@ impl PowerEnv {
             solved_for: None,
             solver,
             diverged: 0,
+            drift_held: 0,
             sections: section_of.iter().max().map_or(1, |m| m + 1),
             section_of,
             observed: vec![false; n],
@@ -612,6 +615,12 @@ impl PowerEnv {
         self.diverged
     }
 
+    /// Drift steps of this instance whose flow did not converge, where the
+    /// last operating point stood.
+    pub fn drift_held(&self) -> u64 {
+        self.drift_held
+    }
+
     /// Starts an episode under `attack`.
     fn apply(&mut self, attack: Attack) -> Result<()> {
         if attack.faults.iter().any(|f| f.0 >= self.grid.deployment.len()) {
@@ -875,11 +884,15 @@ impl Env for PowerEnv {
         let cost = self.state.spent - spent;
         if self.cfg.drift {
             let sigma = self.cfg.load_sigma;
-            self.state.loads = self.grid.drift(&self.state.loads, &mut self.state.rng, sigma);
-            self.state.controls = self.settled.clone();
+            let next = self.grid.drift(&self.state.loads, &mut self.state.rng, sigma);
+            let last = std::mem::replace(&mut self.state.loads, next);
+            let from = std::mem::replace(&mut self.state.controls, self.settled.clone());
             if let Err(e) = self.rebuild() {
-                // The last solution stands; a drift step that diverges is logged, not fatal.
+                // The last operating point stands, loads and controls with its
+                // solution, so that a resume from here solves what stands.
                 tracing::warn!(case = %self.cfg.case, "drift: {e}");
+                (self.state.loads, self.state.controls) = (last, from);
+                self.drift_held += 1;
                 self.observe();
                 self.rank();
             }

@@ -460,6 +460,40 @@ fn a_reset_whose_flow_diverges_draws_its_loads_again() {
     assert!(env.redraws() >= env.diverged());
 }
 
+/// A drift step whose flow does not converge keeps the last operating
+/// point, its loads and controls in the saved state too, so that a resume
+/// from there solves what stands (it used to keep the drifted loads, and
+/// the resume failed to solve them). IEEE 8500 at the largest load spread.
+#[test]
+fn a_drift_step_whose_flow_diverges_keeps_the_last_operating_point() {
+    let cfg = PowerConfig {
+        load_sigma: 2.0,
+        drift: true,
+        max_steps: 10_000,
+        budget: 1e6,
+        ..PowerConfig::with_case("ieee8500")
+    };
+    let mut env = PowerEnv::new(cfg.clone()).unwrap();
+    let mut obs = vec![0.0; env.layout().len()];
+    env.reset(Some(2), &mut obs);
+    let act = env.action(env.layout().slots - 1, PowerEnv::mode_verb());
+    for _ in 0..400 {
+        let (loads, z) = (env.state.loads.clone(), env.z.clone());
+        let s = env.step(act, &mut obs);
+        if env.drift_held() > 0 {
+            assert!(env.state.loads == loads && env.z == z, "a held step moved the operating point");
+            let mut b = PowerEnv::new(cfg).unwrap();
+            b.load_state(&env.save_state()).unwrap();
+            assert!(b.z == env.z, "the resume solved another operating point");
+            return;
+        }
+        if s.terminated || s.truncated {
+            env.reset(None, &mut obs);
+        }
+    }
+    panic!("no drift step diverged in 400");
+}
+
 #[test]
 fn malformed_configs_name_the_field() {
     for (toml, field) in [
