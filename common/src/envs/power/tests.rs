@@ -58,15 +58,22 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     assert!((ret - 5.6).abs() < 1e-6, "{ret}");
 }
 
+/// IEEE 123 with every load at 0.4 and at 1.6 of its rating: far enough
+/// apart that the regulators settle at different taps.
+fn light_and_heavy_ieee123() -> (PowerEnv, Loads, Loads) {
+    let env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let at = |f: f64| Loads { time: 0, factors: vec![f; env.grid().load_names.len()] };
+    let (light, heavy) = (at(0.4), at(1.6));
+    (env, light, heavy)
+}
+
 /// A feeder's solve starts its controls where they settle at the loads'
 /// level, never where the instance's last solve left them: the same loads
 /// give the same bits after any history.
 #[test]
 fn a_feeder_solve_depends_on_nothing_but_its_loads() {
-    let env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let (env, light, heavy) = light_and_heavy_ieee123();
     let grid = env.grid();
-    let at = |f: f64| Loads { time: 0, factors: vec![f; grid.load_names.len()] };
-    let (heavy, light) = (at(1.6), at(0.4));
     let mut after = grid.solver(true);
     // The light loads move the taps far from where the heavy ones settle.
     let first = after.solve(grid, &light, None, None).unwrap();
@@ -84,10 +91,8 @@ fn a_feeder_solve_depends_on_nothing_but_its_loads() {
 /// PMU rows are the ones its taps give.
 #[test]
 fn a_drift_step_starts_its_controls_where_the_last_one_left_them() {
-    let env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let (env, light, heavy) = light_and_heavy_ieee123();
     let grid = env.grid();
-    let at = |f: f64| Loads { time: 0, factors: vec![f; grid.load_names.len()] };
-    let (light, heavy) = (at(0.4), at(1.6));
     let mut solver = grid.solver(true);
     let left = solver.solve(grid, &light, None, None).unwrap().controls.unwrap();
     let carried = solver.solve(grid, &heavy, None, Some(&left)).unwrap();
