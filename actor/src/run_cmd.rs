@@ -14,7 +14,7 @@ use imsm_common::agent::ActorCritic;
 use imsm_common::env::EpisodeStats;
 use imsm_common::intrinsic::{self, IntrinsicModule};
 use imsm_common::rl::Rollout;
-use imsm_common::train::{Collector, TrainConfig, env_dims};
+use imsm_common::train::{Collector, EnvDims, TrainConfig, env_dims};
 use imsm_common::transport::{DEFAULT_LEARNER_ENDPOINT, Keys, ZenohArgs, actor_seed};
 use imsm_common::wire::{
     AcksMsg, ActorStatsMsg, DEFAULT_MAX_MESSAGE_BYTES, RunConfigMsg, TrajectoryMsg, WeightsMsg, decode, encode,
@@ -208,7 +208,7 @@ impl Rollouts {
 
     fn run(self, publish: impl Fn(Vec<u8>) -> Result<()>, report: impl Fn(&ActorStatsMsg)) -> Result<()> {
         let cfg = &self.cfg;
-        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
         let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, &cfg.policy, &mut rng);
         // The run's seed fixes the problem, this actor's seed only its episodes.

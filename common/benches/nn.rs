@@ -40,7 +40,7 @@ fn main() {
                 logits[r * ACTIONS..(r + 1) * ACTIONS].copy_from_slice(&row[..ACTIONS]);
                 values[r] = row[ACTIONS];
             }
-            actor_critic_loss(&logits, &values, &actions, &adv, &ret, &loss_cfg, &mut dlogits, &mut dvalues);
+            actor_critic_loss(&logits, None, &values, &actions, &adv, &ret, &loss_cfg, &mut dlogits, &mut dvalues);
             for (r, row) in dy.chunks_exact_mut(ACTIONS + 1).enumerate() {
                 row[..ACTIONS].copy_from_slice(&dlogits[r * ACTIONS..(r + 1) * ACTIONS]);
                 row[ACTIONS] = dvalues[r];

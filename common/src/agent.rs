@@ -97,24 +97,29 @@ impl<T: Real> ActorCritic<T> {
         self.critic.backward(p, g, &mut cache.critic, dvalues, None);
     }
 
-    /// Samples one action per observation; writes actions and their log-probs.
+    /// Samples one action per observation among those `masks` allows
+    /// (`n × A`, if given); writes actions and their log-probs.
+    #[allow(clippy::too_many_arguments)]
     pub fn act<R: Rng + ?Sized>(
         &self,
         obs: &[T],
+        masks: Option<&[bool]>,
         n: usize,
         rng: &mut R,
         cache: &mut AcCache<T>,
         actions: &mut Vec<u32>,
         logp: &mut Vec<f32>,
     ) {
+        let a = self.n_actions;
         let logits = self.actor.forward(&self.params.values, obs, n, &mut cache.actor);
         actions.clear();
         logp.clear();
-        for row in logits.chunks_exact(self.n_actions) {
-            let c = Categorical::from_logits(row);
-            let a = c.sample_with(rng.random());
-            actions.push(a as u32);
-            logp.push(c.log_prob(a).f64() as f32);
+        let mut c = Categorical::from_logits(&logits[..a]);
+        for (k, row) in logits.chunks_exact(a).enumerate() {
+            c.set_masked_logits(row, masks.map(|m| &m[k * a..(k + 1) * a]));
+            let x = c.sample_with(rng.random());
+            actions.push(x as u32);
+            logp.push(c.log_prob(x).f64() as f32);
         }
     }
 }
@@ -145,13 +150,13 @@ mod tests {
             let mut cache = AcCache::default();
             let (l, v) = ac.forward(&obs, n, &mut cache);
             let (mut dl, mut dv) = (vec![0.0; l.len()], vec![0.0; n]);
-            actor_critic_loss(l, v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv).total
+            actor_critic_loss(l, None, v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv).total
         };
         let mut cache = AcCache::default();
         let (l, v) = ac.forward(&obs, n, &mut cache);
         let (l, v) = (l.to_vec(), v.to_vec());
         let (mut dl, mut dv) = (vec![0.0; l.len()], vec![0.0; n]);
-        actor_critic_loss(&l, &v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv);
+        actor_critic_loss(&l, None, &v, &actions, &adv, &tgt, &lc, &mut dl, &mut dv);
         ac.params.zero_grad();
         ac.backward(&mut cache, &dl, &dv);
         let grads = ac.params.grads.clone();

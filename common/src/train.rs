@@ -209,16 +209,25 @@ impl TrainConfig {
     }
 }
 
+/// An environment's sizes, as the policy and the trajectories take them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EnvDims {
+    pub obs: usize,
+    pub actions: usize,
+    /// Whether it reports valid actions ([`crate::env::Env::masks_actions`]).
+    pub masked: bool,
+}
+
 /// Observation and action sizes of an environment, checked for what the
 /// policy supports (flat box observations, discrete actions).
-pub fn env_dims(env: &EnvConfig, seed: u64) -> Result<(usize, usize)> {
+pub fn env_dims(env: &EnvConfig, seed: u64) -> Result<EnvDims> {
     let probe = env.make(seed)?;
-    let obs_dim = match probe.observation_space() {
+    let obs = match probe.observation_space() {
         Space::Box { low, .. } => low.len(),
         Space::Discrete(_) => return Err(Error::config("env", "discrete observations are not supported")),
     };
     match probe.action_space() {
-        Space::Discrete(n) => Ok((obs_dim, n)),
+        Space::Discrete(actions) => Ok(EnvDims { obs, actions, masked: probe.masks_actions() }),
         Space::Box { .. } => Err(Error::config("env", "continuous actions are not supported")),
     }
 }
@@ -273,7 +282,9 @@ impl Collector {
         out.intrinsic.resize(m * len, 0.0);
         for t in 0..len {
             out.obs.extend_from_slice(self.venv.obs());
-            agent.act(self.venv.obs(), m, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
+            let masks = self.venv.masks();
+            agent.act(self.venv.obs(), masks, m, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
+            out.masks.extend_from_slice(masks.unwrap_or_default());
             out.actions.extend_from_slice(&self.actions);
             out.behaviour_logp.extend_from_slice(&self.logp);
             self.step_actions.clear();
@@ -346,7 +357,7 @@ impl std::fmt::Debug for Box<dyn IntrinsicModule> {
 impl Learner {
     pub fn new(cfg: &TrainConfig) -> Result<Self> {
         cfg.validate()?;
-        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let agent = ActorCritic::new(obs_dim, n_actions, &cfg.policy, &mut rng);
         let adam = Adam::new(cfg.adam.clone(), agent.params.len());
@@ -435,20 +446,31 @@ impl Learner {
         // Target policy on the batch.
         let (logits, values) = self.agent.forward(&r.obs, n, &mut self.cache);
         let (logits, values) = (logits.to_vec(), values.to_vec());
-        let log_rhos: Vec<f32> = logits
-            .chunks_exact(a)
-            .zip(&r.actions)
-            .zip(&r.behaviour_logp)
-            .map(|((row, &act), &mu)| Categorical::from_logits(row).log_prob(act as usize) - mu)
+        let masks = r.masks();
+        let mut c = Categorical::from_logits(&logits[..a]);
+        let log_rhos: Vec<f32> = (0..n)
+            .map(|k| {
+                c.set_masked_logits(&logits[k * a..(k + 1) * a], masks.map(|m| &m[k * a..(k + 1) * a]));
+                c.log_prob(r.actions[k] as usize) - r.behaviour_logp[k]
+            })
             .collect();
         let vt = vtrace(&log_rhos, &rewards, discounts, &values, &bootstrap, &self.vtrace);
 
         // Loss, backprop, Adam.
         let (mut dlogits, mut dvalues) = (vec![0.0; n * a], vec![0.0; n]);
-        let mut loss =
-            actor_critic_loss(&logits, &values, &r.actions, &vt.pg_adv, &vt.vs, &self.loss, &mut dlogits, &mut dvalues);
+        let mut loss = actor_critic_loss(
+            &logits,
+            masks,
+            &values,
+            &r.actions,
+            &vt.pg_adv,
+            &vt.vs,
+            &self.loss,
+            &mut dlogits,
+            &mut dvalues,
+        );
         if self.ent_floor.weight > 0.0 {
-            loss.total += uniform_cross_entropy(&logits, a, self.ent_floor.weight as f32, &mut dlogits);
+            loss.total += uniform_cross_entropy(&logits, a, masks, self.ent_floor.weight as f32, &mut dlogits);
         }
         self.ent_floor.observe(&self.loss, loss.entropy);
         self.agent.params.zero_grad();

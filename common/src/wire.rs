@@ -18,7 +18,7 @@ use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
 /// Bumped on any incompatible change of a message body.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;
 const HEADER: usize = 7;
 /// Default cap on one message, in bytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -341,6 +341,7 @@ mod tests {
                 obs_dim: d,
                 obs: (0..n * d).map(|i| i as f32).collect(),
                 actions: vec![1; n],
+                masks: vec![],
                 rewards: vec![1.0; n],
                 intrinsic: vec![0.0; n],
                 behaviour_logp: vec![-0.7; n],
@@ -374,6 +375,7 @@ mod tests {
                 obs_dim: 1,
                 obs: vec![0.5; n],
                 actions: vec![1; n],
+                masks: vec![],
                 rewards: vec![0.0; n],
                 intrinsic: vec![0.0; n],
                 behaviour_logp: vec![-0.7; n],

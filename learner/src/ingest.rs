@@ -4,7 +4,7 @@
 use std::time::{Duration, Instant};
 
 use imsm_common::envs::EpisodeLimits;
-use imsm_common::train::TrainConfig;
+use imsm_common::train::{EnvDims, TrainConfig};
 use imsm_common::transport::Keys;
 use imsm_common::wire::{TrajectoryMsg, decode};
 
@@ -17,6 +17,8 @@ pub struct Expect {
     pub env: String,
     pub obs_dim: usize,
     pub n_actions: usize,
+    /// Whether every step carries a mask of `n_actions`, or none does.
+    pub masked: bool,
     pub num_envs: usize,
     pub rollout_len: usize,
     pub max_bytes: usize,
@@ -26,13 +28,14 @@ pub struct Expect {
 }
 
 impl Expect {
-    pub fn new(cfg: &TrainConfig, obs_dim: usize, n_actions: usize) -> Self {
+    pub fn new(cfg: &TrainConfig, dims: EnvDims) -> Self {
         let d = &cfg.distributed;
         Self {
             run: d.run.clone(),
             env: cfg.env.id(),
-            obs_dim,
-            n_actions,
+            obs_dim: dims.obs,
+            n_actions: dims.actions,
+            masked: dims.masked,
             num_envs: cfg.num_envs,
             rollout_len: cfg.rollout_len,
             max_bytes: d.max_message_bytes,
@@ -103,6 +106,13 @@ impl Ingest {
         if r.actions.iter().any(|&a| a as usize >= e.n_actions) {
             return self.reject(ledger, "action_range", key, "action out of range");
         }
+        // Rollout::validate has checked the rows; here, that they are this
+        // environment's (masks of its width, or none).
+        let width = if e.masked { e.n_actions } else { 0 };
+        if r.masks.len() != width * r.steps() {
+            let detail = format!("{} mask values for {} steps of {width} actions", r.masks.len(), r.steps());
+            return self.reject(ledger, "mask", key, &detail);
+        }
         let (max_obs, max_reward, max_intrinsic) = e.max_abs;
         if let Err(detail) = r.check_magnitudes(max_obs, max_reward, max_intrinsic) {
             return self.reject(ledger, "magnitude", key, &detail);
@@ -121,5 +131,68 @@ impl Ingest {
             return self.reject(ledger, "stale", key, &detail);
         }
         Some((msg, lag))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use imsm_common::agent::{ActorCritic, PolicyConfig};
+    use imsm_common::envs::{EnvConfig, PowerConfig};
+    use imsm_common::rl::Rollout;
+    use imsm_common::train::{Collector, env_dims};
+    use imsm_common::wire::encode;
+    use rand::SeedableRng;
+
+    use super::*;
+
+    /// An actor's trajectory on `env`, and what the learner expects of it.
+    fn trajectory(env: EnvConfig) -> (TrajectoryMsg, Expect) {
+        let dims = env_dims(&env, 0).unwrap();
+        let cfg = TrainConfig { env: env.clone(), num_envs: 2, rollout_len: 8, ..TrainConfig::default() };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let agent = ActorCritic::<f32>::new(dims.obs, dims.actions, &PolicyConfig::default(), &mut rng);
+        let mut rollout = Rollout::default();
+        Collector::new(&env, 2, 0, 1).unwrap().collect(&agent, 8, &mut rollout).unwrap();
+        let (run, actor) = (cfg.distributed.run.clone(), "a0".to_string());
+        let msg = TrajectoryMsg { run, actor, seq: 0, policy_version: 0, env: env.id(), rollout, resume_state: None };
+        (msg, Expect::new(&cfg, dims))
+    }
+
+    /// The reason `msg` is refused for, if it is.
+    fn refused(expect: &Expect, msg: &TrajectoryMsg) -> Option<&'static str> {
+        let mut ledger = Ledger::new(8, Duration::ZERO);
+        let key = format!("imsm/{}/traj/{}", msg.run, msg.actor);
+        let accepted = Ingest::new(expect.clone()).accept(&mut ledger, &key, &encode(msg), 0).is_some();
+        assert_eq!(accepted, ledger.rejected.is_empty());
+        ledger.rejected.keys().next().copied()
+    }
+
+    /// A masked environment's trajectory is taken with its masks and
+    /// refused without them, with masks of another width, with a row that
+    /// allows nothing or with a masked action taken; an unmasked one is
+    /// refused with masks. Each refusal is counted under its reason.
+    #[test]
+    fn a_trajectory_with_a_malformed_mask_is_refused_and_counted() {
+        let (good, expect) = trajectory(EnvConfig::Power(PowerConfig::with_case("case14")));
+        assert!(expect.masked && good.rollout.masks.contains(&false), "the power environment masks actions");
+        assert_eq!(refused(&expect, &good), None);
+        let a = expect.n_actions;
+        let with = |f: &dyn Fn(&mut Rollout)| {
+            let mut m = good.clone();
+            f(&mut m.rollout);
+            m
+        };
+        assert_eq!(refused(&expect, &with(&|r| r.masks.clear())), Some("mask"));
+        assert_eq!(refused(&expect, &with(&|r| r.masks = vec![true; r.steps() * (a + 1)])), Some("mask"));
+        assert_eq!(refused(&expect, &with(&|r| r.masks[a..2 * a].fill(false))), Some("invalid"));
+        let masked_pick =
+            |r: &mut Rollout| r.actions[3] = r.masks[3 * a..4 * a].iter().position(|ok| !ok).unwrap() as u32;
+        assert_eq!(refused(&expect, &with(&masked_pick)), Some("invalid"));
+        let (plain, expect) = trajectory(EnvConfig::Cartpole);
+        assert!(!expect.masked && plain.rollout.masks.is_empty());
+        assert_eq!(refused(&expect, &plain), None);
+        let mut m = plain.clone();
+        m.rollout.masks = vec![true; 2 * m.rollout.steps()];
+        assert_eq!(refused(&expect, &m), Some("mask"));
     }
 }

@@ -13,8 +13,9 @@ use plotters::prelude::*;
 use crate::render::font;
 use crate::threat_cmd::{PolicyArgs, PolicyPlanner, wilson};
 
-/// A trained policy acting on the power environment's observation.
-struct Trained(PolicyPlanner, Vec<f32>);
+/// A trained policy acting on the power environment's observation, among
+/// the actions its mask allows.
+struct Trained(PolicyPlanner, Vec<f32>, Vec<bool>);
 
 impl Operator for Trained {
     fn name(&self) -> &'static str {
@@ -23,7 +24,12 @@ impl Operator for Trained {
     fn act(&mut self, env: &PowerEnv) -> imsm_common::Result<usize> {
         self.1.resize(env.layout().len(), 0.0);
         env.write_obs(&mut self.1);
-        Ok(self.0.act_on(&self.1))
+        let mask = env.masks_actions().then(|| {
+            self.2.resize(env.layout().actions(), true);
+            env.action_mask(&mut self.2);
+            &self.2[..]
+        });
+        Ok(self.0.act_on(&self.1, mask))
     }
 }
 
@@ -34,7 +40,7 @@ fn operator(
 ) -> Result<Box<dyn Operator>> {
     Ok(match (ck, a.policy.as_str()) {
         (Some((ck_cfg, blob)), _) => {
-            Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?.greedy(a.greedy), Vec::new()))
+            Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?.greedy(a.greedy), Vec::new(), Vec::new()))
         }
         (None, "baseline1") => Box::new(Baseline1::new()),
         (None, "random") => Box::new(RandomOperator::new(cfg.seed)),

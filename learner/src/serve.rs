@@ -499,8 +499,8 @@ impl TrainLoop {
 
     fn run(mut self, mut core: Core) -> Result<()> {
         let cfg = core.cfg.clone();
-        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
-        let mut ingest = Ingest::new(Expect::new(&cfg, obs_dim, n_actions));
+        let dims = env_dims(&cfg.env, cfg.seed)?;
+        let mut ingest = Ingest::new(Expect::new(&cfg, dims));
         let mut last_prune = Instant::now();
         let mut last_skip_warning: Option<Instant> = None;
         let sync = cfg.distributed.sync_actors;

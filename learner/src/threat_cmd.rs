@@ -11,7 +11,7 @@ use imsm_common::checkpoint;
 use imsm_common::env::Env;
 use imsm_common::envs::EnvConfig;
 use imsm_common::envs::threat::{Planner, ThreatConfig, ThreatEnv, planner};
-use imsm_common::train::{TrainConfig, env_dims};
+use imsm_common::train::{EnvDims, TrainConfig, env_dims};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -80,7 +80,7 @@ impl Planner for PolicyPlanner {
         let mut obs = std::mem::take(&mut self.obs);
         obs.resize(env.layout().len(), 0.0);
         env.write_obs(&mut obs);
-        let a = self.act_on(&obs);
+        let a = self.act_on(&obs, None);
         self.obs = obs;
         a
     }
@@ -92,19 +92,24 @@ impl PolicyPlanner {
         Self { greedy, ..self }
     }
 
-    /// The policy's action at `obs`: sampled, or the most likely one (the first on a tie).
-    pub(crate) fn act_on(&mut self, obs: &[f32]) -> usize {
+    /// The policy's action at `obs` among those `mask` allows: sampled, or
+    /// the most likely one (the first on a tie).
+    pub(crate) fn act_on(&mut self, obs: &[f32], mask: Option<&[bool]>) -> usize {
         if self.greedy {
             let (logits, _) = self.agent.forward(obs, 1, &mut self.cache);
-            return logits.iter().enumerate().fold(0, |best, (i, &l)| if l > logits[best] { i } else { best });
+            let valid = |i: usize| mask.is_none_or(|m| m[i]);
+            let first = (0..logits.len()).find(|&i| valid(i)).unwrap_or(0);
+            return (0..logits.len())
+                .filter(|&i| valid(i))
+                .fold(first, |b, i| if logits[i] > logits[b] { i } else { b });
         }
-        self.agent.act(obs, 1, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
+        self.agent.act(obs, mask, 1, &mut self.rng, &mut self.cache, &mut self.actions, &mut self.logp);
         self.actions[0] as usize
     }
 
     /// The policy in `blob`, shaped by the config it was trained with, run on `cfg`'s env.
     pub(crate) fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
-        let (obs_dim, n_actions) = env_dims(&cfg.env, cfg.seed)?;
+        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut agent = ActorCritic::new(obs_dim, n_actions, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0));
         agent.load_blob(blob).context("the checkpoint's policy does not fit this environment")?;
         Ok(Self {

@@ -55,6 +55,7 @@ fn trajectory(kib: usize) -> Vec<u8> {
         obs_dim,
         obs: (0..n * obs_dim).map(|i| (i % 97) as f32 * 0.01).collect(),
         actions: vec![1; n],
+        masks: vec![],
         rewards: vec![1.0; n],
         intrinsic: vec![0.0; n],
         behaviour_logp: vec![-0.69; n],

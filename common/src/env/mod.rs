@@ -113,6 +113,19 @@ pub trait Env: Send {
     fn episode_redraws(&self) -> u32 {
         0
     }
+    /// Whether this environment reports which actions are valid each step
+    /// ([`Env::action_mask`]). Fixed for its lifetime.
+    fn masks_actions(&self) -> bool {
+        false
+    }
+    /// Which actions are valid in the present state (`true`: valid; at
+    /// least one is), one per action: after a reset, and after each step
+    /// for the observation it wrote. The actor samples only valid actions
+    /// and the learner's π is 0 elsewhere. Only called when
+    /// [`Env::masks_actions`].
+    fn action_mask(&self, mask: &mut [bool]) {
+        mask.fill(true);
+    }
     /// Whether the episode that just ended met the environment's goal.
     fn success(&self) -> bool {
         false

@@ -31,6 +31,9 @@ pub struct VecEnv {
     envs: Vec<Box<dyn Env>>,
     obs_dim: usize,
     obs: Vec<f32>,
+    /// `num_envs × actions`, each environment's [`Env::action_mask`] for
+    /// its present observation; empty when the environments do not mask.
+    masks: Vec<bool>,
     ep_ret: Vec<f64>,
     ep_len: Vec<u32>,
     step: VecStep,
@@ -51,7 +54,25 @@ impl VecEnv {
             env.reset(Some(seed.wrapping_add(i as u64)), o);
         }
         let m = envs.len();
-        Self { envs, obs_dim, obs, ep_ret: vec![0.0; m], ep_len: vec![0; m], step: VecStep::default() }
+        let masks = if envs[0].masks_actions() { vec![true; m * envs[0].action_space().dim()] } else { Vec::new() };
+        let mut v =
+            Self { envs, obs_dim, obs, masks, ep_ret: vec![0.0; m], ep_len: vec![0; m], step: VecStep::default() };
+        (0..m).for_each(|i| v.refresh_mask(i));
+        v
+    }
+
+    /// Environment `i`'s mask, read again after its state changed.
+    fn refresh_mask(&mut self, i: usize) {
+        if !self.masks.is_empty() {
+            let a = self.masks.len() / self.envs.len();
+            self.envs[i].action_mask(&mut self.masks[i * a..(i + 1) * a]);
+        }
+    }
+
+    /// Each environment's valid actions for its present observation,
+    /// `num_envs × actions` row-major, if the environments mask actions.
+    pub fn masks(&self) -> Option<&[bool]> {
+        (!self.masks.is_empty()).then_some(&self.masks[..])
     }
 
     pub fn num_envs(&self) -> usize {
@@ -116,6 +137,7 @@ impl VecEnv {
                 env.reset(None, o);
             }
         }
+        (0..self.envs.len()).for_each(|i| self.refresh_mask(i));
         Ok(&self.step)
     }
 
@@ -140,6 +162,7 @@ impl VecEnv {
             env.load_state(b)?;
         }
         (self.obs, self.ep_ret, self.ep_len) = (obs, ep_ret, ep_len);
+        (0..self.envs.len()).for_each(|i| self.refresh_mask(i));
         Ok(())
     }
 }

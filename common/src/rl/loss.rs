@@ -76,17 +76,33 @@ impl EntropyFloor {
     }
 }
 
+/// The mask of row `k` of `masks` (`N × A`, `true`: valid), if any.
+fn row_mask(masks: Option<&[bool]>, k: usize, a: usize) -> Option<&[bool]> {
+    masks.map(|m| &m[k * a..(k + 1) * a])
+}
+
 /// Adds `weight · mean_rows CE(uniform, softmax(row))` to a loss: its value
 /// is returned, and its gradient `weight · (p − 1/A) / N` added to `dlogits`.
-pub fn uniform_cross_entropy<T: Real>(logits: &[T], n_actions: usize, weight: T, dlogits: &mut [T]) -> f64 {
+/// With `masks`, uniform is over each row's valid actions.
+pub fn uniform_cross_entropy<T: Real>(
+    logits: &[T],
+    n_actions: usize,
+    masks: Option<&[bool]>,
+    weight: T,
+    dlogits: &mut [T],
+) -> f64 {
     let n = logits.len() / n_actions;
-    let (s, u) = (weight / T::c(n as f64), T::c(1.0 / n_actions as f64));
+    let s = weight / T::c(n as f64);
     let mut ce = 0.0;
     let mut c = Categorical::from_logits(&logits[..n_actions]);
-    for (row, drow) in logits.chunks_exact(n_actions).zip(dlogits.chunks_exact_mut(n_actions)) {
-        c.set_logits(row);
-        ce -= c.log_probs().iter().map(|l| l.f64()).sum::<f64>() / n_actions as f64;
-        for (a, d) in drow.iter_mut().enumerate() {
+    for (k, (row, drow)) in logits.chunks_exact(n_actions).zip(dlogits.chunks_exact_mut(n_actions)).enumerate() {
+        let mask = row_mask(masks, k, n_actions);
+        c.set_masked_logits(row, mask);
+        let valid = |a: usize| mask.is_none_or(|m| m[a]);
+        let count = (0..n_actions).filter(|&a| valid(a)).count();
+        let u = T::c(1.0 / count as f64);
+        ce -= (0..n_actions).filter(|&a| valid(a)).map(|a| c.log_prob(a).f64()).sum::<f64>() / count as f64;
+        for (a, d) in drow.iter_mut().enumerate().filter(|(a, _)| valid(*a)) {
             *d += s * (c.prob(a) - u);
         }
     }
@@ -115,12 +131,14 @@ pub fn value_loss<T: Real>(values: &[T], targets: &[T], dv: &mut [T]) -> T {
 
 /// `L = mean[−A log π(a)] + c_v · mean[(V − v_s)²] − c_e · mean[H(π)]`.
 ///
-/// `logits` is `N × A` row-major; advantages and targets are constants (the
-/// caller computes them, e.g. by V-trace, without gradient). Gradients are
-/// written into `dlogits` and `dvalues`.
+/// `logits` is `N × A` row-major, and `masks`, if given, says which of
+/// them are valid (π is 0 elsewhere, see [`Categorical`]); advantages and
+/// targets are constants (the caller computes them, e.g. by V-trace,
+/// without gradient). Gradients are written into `dlogits` and `dvalues`.
 #[allow(clippy::too_many_arguments)]
 pub fn actor_critic_loss<T: Real>(
     logits: &[T],
+    masks: Option<&[bool]>,
     values: &[T],
     actions: &[u32],
     advantages: &[T],
@@ -132,12 +150,13 @@ pub fn actor_critic_loss<T: Real>(
     let n = values.len();
     let a = logits.len() / n;
     assert!(actions.len() == n && advantages.len() == n && targets.len() == n && dlogits.len() == logits.len());
+    assert!(masks.is_none_or(|m| m.len() == logits.len()));
     let inv_n = T::c(1.0 / n as f64);
     let ent = T::c(cfg.ent_coef);
     let (mut pg, mut h) = (0.0, 0.0);
     let mut c = Categorical::from_logits(&logits[..a]);
     for (k, (row, drow)) in logits.chunks_exact(a).zip(dlogits.chunks_exact_mut(a)).enumerate() {
-        c.set_logits(row);
+        c.set_masked_logits(row, row_mask(masks, k, a));
         let act = actions[k] as usize;
         pg -= (advantages[k] * c.log_prob(act)).f64();
         h += c.entropy().f64();
@@ -165,32 +184,48 @@ mod tests {
         }
     }
 
-    /// The floor term's gradient against finite differences; its value is
-    /// ln A, its least, at uniform, and its gradient stays of order 1 where
-    /// the entropy's has vanished.
+    /// A mask per row of `n × a` that allows `keep` (if given) and about
+    /// half the rest.
+    fn random_masks(rng: &mut impl Rng, n: usize, a: usize, keep: Option<&[u32]>) -> Vec<bool> {
+        let mut m: Vec<bool> = (0..n * a).map(|_| rng.random_bool(0.5)).collect();
+        for k in 0..n {
+            m[k * a + keep.map_or(0, |act| act[k] as usize)] = true;
+        }
+        m
+    }
+
+    /// The floor term's gradient against finite differences, with and
+    /// without masks; its value is ln A, its least, at uniform, and its
+    /// gradient stays of order 1 where the entropy's has vanished.
     #[test]
     fn uniform_cross_entropy_matches_finite_differences() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
         let (n, a, w) = (5, 4, 0.7);
         let logits: Vec<f64> = (0..n * a).map(|_| rng.random_range(-3.0..3.0)).collect();
-        let value = |l: &[f64]| uniform_cross_entropy(l, a, w, &mut vec![0.0; n * a]);
-        let mut d = vec![0.0; n * a];
-        uniform_cross_entropy(&logits, a, w, &mut d);
-        for i in 0..n * a {
-            let mut p = logits.clone();
-            p[i] += 1e-6;
-            let up = value(&p);
-            p[i] -= 2e-6;
-            let fd = (up - value(&p)) / 2e-6;
-            assert!((fd - d[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", d[i]);
+        let masks = random_masks(&mut rng, n, a, None);
+        for masks in [None, Some(&masks[..])] {
+            let value = |l: &[f64]| uniform_cross_entropy(l, a, masks, w, &mut vec![0.0; n * a]);
+            let mut d = vec![0.0; n * a];
+            uniform_cross_entropy(&logits, a, masks, w, &mut d);
+            for i in 0..n * a {
+                let mut p = logits.clone();
+                p[i] += 1e-6;
+                let up = value(&p);
+                p[i] -= 2e-6;
+                let fd = (up - value(&p)) / 2e-6;
+                assert!((fd - d[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", d[i]);
+            }
         }
-        // Uniform rows: CE = ln A, the least it can be; gradient 0.
+        // Uniform rows: CE = ln A, the least it can be; gradient 0. Masked,
+        // ln of the valid count.
         let mut d = vec![0.0f64; a];
-        let v = uniform_cross_entropy(&[0.5; 4], a, 1.0, &mut d);
+        let v = uniform_cross_entropy(&[0.5; 4], a, None, 1.0, &mut d);
         assert!((v - (a as f64).ln()).abs() < 1e-12 && d.iter().all(|g| g.abs() < 1e-15));
+        let v = uniform_cross_entropy(&[0.5, 9.0, 0.5, 0.5], a, Some(&[true, false, true, true]), 1.0, &mut d);
+        assert!((v - 3f64.ln()).abs() < 1e-12 && d.iter().all(|g| g.abs() < 1e-15), "{v} {d:?}");
         // A saturated row keeps a gradient of order 1, unlike the entropy's.
         let mut d = vec![0.0f64; a];
-        uniform_cross_entropy(&[40.0, 0.0, 0.0, 0.0], a, 1.0, &mut d);
+        uniform_cross_entropy(&[40.0, 0.0, 0.0, 0.0], a, None, 1.0, &mut d);
         assert!((d[0] - 0.75).abs() < 1e-9 && (d[1] + 0.25).abs() < 1e-9, "{d:?}");
         let c = Categorical::from_logits(&[40.0f64, 0.0, 0.0, 0.0]);
         let mut dh = vec![0.0f64; a];
@@ -198,6 +233,8 @@ mod tests {
         assert!(dh.iter().all(|g| g.abs() < 1e-15), "the entropy's gradient has vanished: {dh:?}");
     }
 
+    /// The loss's gradients against finite differences, unmasked and
+    /// masked: a masked logit changes nothing, so its gradient is 0.
     #[test]
     fn gradients_match_finite_differences() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
@@ -207,30 +244,38 @@ mod tests {
         let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..a as u32)).collect();
         let adv: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let tgt: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let masks = random_masks(&mut rng, n, a, Some(&actions));
+        assert!(masks.contains(&false));
         // A large entropy weight so its gradient is visible in the check.
         let cfg = LossConfig { vf_coef: 0.5, ent_coef: 0.3, ..LossConfig::default() };
-        let loss = |l: &[f64], v: &[f64]| {
-            let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
-            actor_critic_loss(l, v, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv).total
-        };
-        let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
-        actor_critic_loss(&logits, &values, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv);
         let eps = 1e-6;
-        for i in 0..n * a {
-            let mut p = logits.clone();
-            p[i] += eps;
-            let up = loss(&p, &values);
-            p[i] -= 2.0 * eps;
-            let fd = (up - loss(&p, &values)) / (2.0 * eps);
-            assert!((fd - dl[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", dl[i]);
-        }
-        for i in 0..n {
-            let mut p = values.clone();
-            p[i] += eps;
-            let up = loss(&logits, &p);
-            p[i] -= 2.0 * eps;
-            let fd = (up - loss(&logits, &p)) / (2.0 * eps);
-            assert!((fd - dv[i]).abs() < 1e-8, "value {i}: {fd} vs {}", dv[i]);
+        for masks in [None, Some(&masks[..])] {
+            let loss = |l: &[f64], v: &[f64]| {
+                let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
+                actor_critic_loss(l, masks, v, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv).total
+            };
+            let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
+            let stats = actor_critic_loss(&logits, masks, &values, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv);
+            assert!(stats.total.is_finite());
+            for i in 0..n * a {
+                let mut p = logits.clone();
+                p[i] += eps;
+                let up = loss(&p, &values);
+                p[i] -= 2.0 * eps;
+                let fd = (up - loss(&p, &values)) / (2.0 * eps);
+                assert!((fd - dl[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", dl[i]);
+                if masks.is_some_and(|m| !m[i]) {
+                    assert_eq!(dl[i], 0.0, "masked logit {i}");
+                }
+            }
+            for i in 0..n {
+                let mut p = values.clone();
+                p[i] += eps;
+                let up = loss(&logits, &p);
+                p[i] -= 2.0 * eps;
+                let fd = (up - loss(&logits, &p)) / (2.0 * eps);
+                assert!((fd - dv[i]).abs() < 1e-8, "value {i}: {fd} vs {}", dv[i]);
+            }
         }
         // The value loss on its own.
         let mut g = vec![0.0; n];

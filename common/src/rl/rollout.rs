@@ -13,6 +13,10 @@ pub struct Rollout {
     /// `T × M × obs_dim`: the observation each action was taken in.
     pub obs: Vec<f32>,
     pub actions: Vec<u32>,
+    /// `T × M × A`: which actions were valid in each observation
+    /// ([`crate::env::Env::action_mask`]); empty where the environment
+    /// does not mask.
+    pub masks: Vec<bool>,
     /// Extrinsic rewards.
     pub rewards: Vec<f32>,
     /// Intrinsic rewards, computed on the actor, already scaled.
@@ -34,6 +38,7 @@ impl Rollout {
     pub fn clear(&mut self) {
         self.obs.clear();
         self.actions.clear();
+        self.masks.clear();
         self.rewards.clear();
         self.intrinsic.clear();
         self.behaviour_logp.clear();
@@ -47,6 +52,17 @@ impl Rollout {
     /// Number of transitions, `T × M`.
     pub fn steps(&self) -> usize {
         self.num_envs * self.len
+    }
+
+    /// The actions a mask row covers (0 without masks); [`Rollout::validate`]
+    /// checks that the masks divide into whole rows.
+    pub fn mask_width(&self) -> usize {
+        self.masks.len().checked_div(self.steps()).unwrap_or(0)
+    }
+
+    /// All masks, if the rollout has them.
+    pub fn masks(&self) -> Option<&[bool]> {
+        (!self.masks.is_empty()).then_some(&self.masks[..])
     }
 
     /// Checks that every buffer has the size the header claims and that every
@@ -71,6 +87,22 @@ impl Rollout {
         for (name, got, want) in sizes {
             if Some(got) != want {
                 return Err(format!("{name} has {got} values, expected {want:?}"));
+            }
+        }
+        // A mask row per step, each allowing something, and the action taken
+        // among what it allows: a behaviour policy never draws a masked one.
+        if !self.masks.is_empty() {
+            if !self.masks.len().is_multiple_of(n) {
+                return Err(format!("masks has {} values, not a whole row for each of {n} steps", self.masks.len()));
+            }
+            let a = self.masks.len() / n;
+            for (k, row) in self.masks.chunks_exact(a).enumerate() {
+                if !row.contains(&true) {
+                    return Err(format!("mask row {k} allows no action"));
+                }
+                if !row.get(self.actions[k] as usize).is_some_and(|&ok| ok) {
+                    return Err(format!("action {} at step {k} is masked", self.actions[k]));
+                }
             }
         }
         // Strictly increasing: a duplicate entry would bootstrap its step twice.
@@ -120,6 +152,8 @@ impl Rollout {
         let first = parts.first().expect("at least one rollout");
         let (t, d) = (first.len, first.obs_dim);
         assert!(parts.iter().all(|p| p.len == t && p.obs_dim == d), "rollouts must agree in T and obs_dim");
+        let w = first.mask_width();
+        assert!(parts.iter().all(|p| p.mask_width() == w), "rollouts must agree in their masks");
         let m: usize = parts.iter().map(|p| p.num_envs).sum();
         let mut out = Rollout { num_envs: m, len: t, obs_dim: d, ..Default::default() };
         for step in 0..t {
@@ -127,6 +161,7 @@ impl Rollout {
                 let (a, b) = (step * p.num_envs, (step + 1) * p.num_envs);
                 out.obs.extend_from_slice(&p.obs[a * d..b * d]);
                 out.actions.extend_from_slice(&p.actions[a..b]);
+                out.masks.extend_from_slice(&p.masks[a * w..b * w]);
                 out.rewards.extend_from_slice(&p.rewards[a..b]);
                 out.intrinsic.extend_from_slice(&p.intrinsic[a..b]);
                 out.behaviour_logp.extend_from_slice(&p.behaviour_logp[a..b]);
@@ -164,6 +199,7 @@ mod tests {
             obs_dim: 1,
             obs: (0..n).map(idx).collect(),
             actions: (0..n as u32).collect(),
+            masks: vec![],
             rewards: (0..n).map(idx).collect(),
             intrinsic: vec![0.0; n],
             behaviour_logp: vec![-0.5; n],
@@ -212,5 +248,38 @@ mod tests {
         let mut r = good;
         r.num_envs = usize::MAX;
         assert!(r.validate().is_err());
+    }
+
+    /// Masks travel with their steps through `concat_envs`, and a mask that
+    /// is not whole rows, allows nothing, or masks the action taken is refused.
+    #[test]
+    fn masks_are_checked_and_travel_with_their_steps() {
+        let masked = |r: &mut Rollout, a: usize| {
+            r.actions.iter_mut().for_each(|x| *x %= a as u32);
+            r.masks = r.actions.iter().flat_map(|&x| (0..a).map(move |j| j == x as usize || j == a - 1)).collect();
+        };
+        let (mut x, mut y) = (tagged(2, 3, 0.0), tagged(1, 3, 1000.0));
+        masked(&mut x, 4);
+        masked(&mut y, 4);
+        assert!(x.validate().is_ok() && y.validate().is_ok());
+        let c = Rollout::concat_envs(&[&x, &y]);
+        assert!(c.validate().is_ok(), "{:?}", c.validate());
+        assert_eq!(c.mask_width(), 4);
+        for (k, row) in c.masks.chunks_exact(4).enumerate() {
+            assert!(row[c.actions[k] as usize] && row[3], "step {k}: the mask moved off its action");
+        }
+        let mut r = x.clone();
+        r.masks.pop();
+        assert!(r.validate().unwrap_err().contains("whole row"));
+        let mut r = x.clone();
+        r.masks[..4].fill(false);
+        assert!(r.validate().unwrap_err().contains("allows no action"));
+        let mut r = x.clone();
+        r.actions[1] = 0;
+        r.masks[4..8].copy_from_slice(&[false, true, false, true]);
+        assert!(r.validate().unwrap_err().contains("is masked"));
+        let mut r = x;
+        r.actions[0] = 9;
+        assert!(r.validate().unwrap_err().contains("is masked"), "an action past the mask's row");
     }
 }

@@ -682,6 +682,24 @@ impl PowerEnv {
         RELOCATE + t
     }
 
+    /// Whether `verb` on sensor `k` is affordable and can change something,
+    /// judged on what the operator sees (the alarms, the mode, the free
+    /// buses nearby), never on the hidden fault: re-enabling needs an alarm,
+    /// a replacement an alarm or a voltage-only sensor, a channel change a
+    /// second channel, a relocation its target. `targets` are `k`'s.
+    fn can(&self, k: usize, verb: usize, targets: &[usize]) -> bool {
+        let s = &self.state.sensors[k];
+        let alarm = self.silent(s) || self.flagged(s);
+        self.cost(verb) <= self.budget_left() + 1e-9
+            && match verb {
+                REENABLE => alarm,
+                CHANNEL => self.cfg.channels > 1,
+                MODE => true,
+                REPLACE => alarm || !s.full,
+                v => v - RELOCATE < targets.len(),
+            }
+    }
+
     /// Applies `verb` to sensor `k`; false if refused.
     fn act(&mut self, k: usize, verb: usize) -> bool {
         let cost = self.cost(verb);
@@ -917,6 +935,25 @@ impl Env for PowerEnv {
 
     fn success(&self) -> bool {
         self.state.done && self.state.count == self.net.len()
+    }
+
+    fn masks_actions(&self) -> bool {
+        true
+    }
+
+    /// Empty slots, unaffordable verbs and verbs that cannot change
+    /// anything are masked ([`PowerEnv::can`]); `finish` never is.
+    fn action_mask(&self, mask: &mut [bool]) {
+        let verbs = self.layout.verbs();
+        mask.fill(false);
+        let (occupied, mut seen) = (self.occupied(), vec![false; self.grid.net.len()]);
+        for (j, &k) in self.list.iter().enumerate() {
+            let targets = self.targets_given(k, &occupied, &mut seen);
+            for verb in 0..verbs {
+                mask[j * verbs + verb] = self.can(k, verb, &targets);
+            }
+        }
+        mask[self.finish_action()] = true;
     }
 
     fn physics(&self) -> Option<&dyn Physics> {

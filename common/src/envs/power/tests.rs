@@ -649,3 +649,65 @@ fn a_false_ct_at_a_hub_is_mended_by_replacing_it() {
     }
     assert!(env.success(), "Baseline 1 left {} buses dark", n - env.state.count);
 }
+
+/// The mask is what the observation says can help: over IEEE 123 episodes
+/// of random valid play it allows `finish`, and on a present slot, if
+/// affordable, a re-enable where the slot shows an alarm, a replacement
+/// where it shows an alarm or voltage-only mode, a mode toggle, a channel
+/// change, and each relocation whose target the slot lists; nothing else.
+/// And stepping any masked action (each from the same saved state) leaves
+/// every sensor as it was.
+#[test]
+fn a_masked_action_changes_no_sensor() {
+    let mut env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    assert!(env.masks_actions());
+    let (a, verbs) = (env.layout().actions(), env.layout().verbs());
+    let mut obs = vec![0.0; env.layout().len()];
+    let mut mask = vec![false; a];
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let (mut masked, mut valid, mut unaffordable) = (0, 0, 0);
+    env.reset(Some(11), &mut obs);
+    for _ in 0..3 {
+        loop {
+            env.action_mask(&mut mask);
+            assert!(mask[env.finish_action()]);
+            let saved = env.save_state();
+            let sensors = env.sensors().to_vec();
+            let l = env.layout();
+            for action in 0..a - 1 {
+                let (slot, verb) = (action / verbs, action % verbs);
+                let b = &obs[slot * l.block()..(slot + 1) * l.block()];
+                let alarm = b[ObsLayout::SILENT] == 1.0 || b[ObsLayout::FLAGGED] == 1.0;
+                let affordable = env.cost(verb) <= env.budget_left() + 1e-9;
+                unaffordable += usize::from(!affordable);
+                let helps = match verb {
+                    REENABLE => alarm,
+                    REPLACE => alarm || b[l.full()] == 0.0,
+                    MODE | CHANNEL => true,
+                    v => b[l.targets() + v - RELOCATE] != 0.0,
+                };
+                let present = b[ObsLayout::PRESENT] == 1.0;
+                assert_eq!(mask[action], present && affordable && helps, "action {action}: slot {slot}, verb {verb}");
+                if slot >= env.work_list().len() {
+                    continue;
+                }
+                if mask[action] {
+                    valid += 1;
+                    continue;
+                }
+                masked += 1;
+                env.step(action, &mut vec![0.0; obs.len()]);
+                assert_eq!(env.sensors(), &sensors[..], "masked action {action} (verb {verb}) changed a sensor");
+                env.load_state(&saved).unwrap();
+            }
+            let allowed: Vec<usize> = (0..a).filter(|&x| mask[x]).collect();
+            let s = env.step(allowed[rng.random_range(0..allowed.len())], &mut obs);
+            if s.terminated || s.truncated {
+                env.reset(None, &mut obs);
+                break;
+            }
+        }
+    }
+    println!("{masked} masked ({unaffordable} unaffordable), {valid} allowed");
+    assert!(masked > 0 && valid > 0 && unaffordable > 0);
+}
