@@ -173,6 +173,7 @@ pub fn actor_critic_loss<T: Real>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::num::central_diff;
     use rand::{Rng, SeedableRng};
 
     #[test]
@@ -204,16 +205,11 @@ mod tests {
         let logits: Vec<f64> = (0..n * a).map(|_| rng.random_range(-3.0..3.0)).collect();
         let masks = random_masks(&mut rng, n, a, None);
         for masks in [None, Some(&masks[..])] {
-            let value = |l: &[f64]| uniform_cross_entropy(l, a, masks, w, &mut vec![0.0; n * a]);
             let mut d = vec![0.0; n * a];
             uniform_cross_entropy(&logits, a, masks, w, &mut d);
-            for i in 0..n * a {
-                let mut p = logits.clone();
-                p[i] += 1e-6;
-                let up = value(&p);
-                p[i] -= 2e-6;
-                let fd = (up - value(&p)) / 2e-6;
-                assert!((fd - d[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", d[i]);
+            let fd = central_diff(|l| uniform_cross_entropy(l, a, masks, w, &mut vec![0.0; n * a]), &logits);
+            for (i, (fd, d)) in fd.iter().zip(&d).enumerate() {
+                assert!((fd - d).abs() < 1e-8, "logit {i}: {fd} vs {d}");
             }
         }
         // Uniform rows: CE = ln A, the least it can be; gradient 0. Masked,
@@ -257,24 +253,16 @@ mod tests {
             let (mut dl, mut dv) = (vec![0.0; n * a], vec![0.0; n]);
             let stats = actor_critic_loss(&logits, masks, &values, &actions, &adv, &tgt, &cfg, &mut dl, &mut dv);
             assert!(stats.total.is_finite());
-            for i in 0..n * a {
-                let mut p = logits.clone();
-                p[i] += eps;
-                let up = loss(&p, &values);
-                p[i] -= 2.0 * eps;
-                let fd = (up - loss(&p, &values)) / (2.0 * eps);
-                assert!((fd - dl[i]).abs() < 1e-8, "logit {i}: {fd} vs {}", dl[i]);
+            let fd = central_diff(|l| loss(l, &values), &logits);
+            for (i, (fd, d)) in fd.iter().zip(&dl).enumerate() {
+                assert!((fd - d).abs() < 1e-8, "logit {i}: {fd} vs {d}");
                 if masks.is_some_and(|m| !m[i]) {
-                    assert_eq!(dl[i], 0.0, "masked logit {i}");
+                    assert_eq!(*d, 0.0, "masked logit {i}");
                 }
             }
-            for i in 0..n {
-                let mut p = values.clone();
-                p[i] += eps;
-                let up = loss(&logits, &p);
-                p[i] -= 2.0 * eps;
-                let fd = (up - loss(&logits, &p)) / (2.0 * eps);
-                assert!((fd - dv[i]).abs() < 1e-8, "value {i}: {fd} vs {}", dv[i]);
+            let fd = central_diff(|v| loss(&logits, v), &values);
+            for (i, (fd, d)) in fd.iter().zip(&dv).enumerate() {
+                assert!((fd - d).abs() < 1e-8, "value {i}: {fd} vs {d}");
             }
         }
         // The value loss on its own.
