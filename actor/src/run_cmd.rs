@@ -208,9 +208,9 @@ impl Rollouts {
 
     fn run(self, publish: impl Fn(Vec<u8>) -> Result<()>, report: impl Fn(&ActorStatsMsg)) -> Result<()> {
         let cfg = &self.cfg;
-        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
+        let EnvDims { obs: obs_dim, actions: n_actions, slots, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
-        let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, &cfg.policy, &mut rng);
+        let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, slots, &cfg.policy, &mut rng)?;
         // The run's seed fixes the problem, this actor's seed only its episodes.
         let mut collector = Collector::new(&cfg.env, cfg.num_envs, cfg.seed, self.seed)?;
         let sync = cfg.distributed.sync_actors.is_some();

@@ -1,11 +1,13 @@
-//! The bundle an actor runs and a learner trains: actor and critic MLPs in
-//! one flat parameter vector (the `policy` blob of the weights message).
+//! The bundle an actor runs and a learner trains: actor and critic networks
+//! in one flat parameter vector (the `policy` blob of the weights message),
+//! MLPs over the flat observation or, where the observation is made of
+//! slots, [`SlotNet`]s.
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::dist::Categorical;
-use crate::nn::{Activation, Mlp, MlpCache, Params};
+use crate::nn::{Activation, Mlp, MlpCache, Params, SlotCache, SlotNet, SlotShape};
 use crate::num::Real;
 use crate::wire::Blob;
 use crate::{Error, Result};
@@ -13,14 +15,29 @@ use crate::{Error, Result};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyConfig {
-    /// Hidden widths, shared by actor and critic.
+    pub kind: PolicyKind,
+    /// Hidden widths, shared by actor and critic (a slot network's encoder).
     pub hidden: Vec<usize>,
     pub activation: Activation,
 }
 
+/// Which network reads the observation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKind {
+    /// `slots` where the environment's observation is made of slots (the
+    /// power environment's work list), `mlp` elsewhere.
+    #[default]
+    Auto,
+    /// An MLP over the flat observation.
+    Mlp,
+    /// A [`SlotNet`]: one shared network scores each slot.
+    Slots,
+}
+
 impl Default for PolicyConfig {
     fn default() -> Self {
-        Self { hidden: vec![64, 64], activation: Activation::Relu }
+        Self { kind: PolicyKind::Auto, hidden: vec![64, 64], activation: Activation::Relu }
     }
 }
 
@@ -38,29 +55,91 @@ impl PolicyConfig {
 #[derive(Clone, Debug)]
 pub struct ActorCritic<T = f32> {
     pub params: Params<T>,
-    actor: Mlp,
-    critic: Mlp,
+    actor: Net,
+    critic: Net,
     pub obs_dim: usize,
     pub n_actions: usize,
+}
+
+#[derive(Clone, Debug)]
+enum Net {
+    Mlp(Mlp),
+    Slots(SlotNet),
+}
+
+/// One network's forward cache, of either kind.
+#[derive(Clone, Debug, Default)]
+struct NetCache<T> {
+    mlp: MlpCache<T>,
+    slots: SlotCache<T>,
+}
+
+impl Net {
+    fn forward<'c, T: Real>(&self, p: &[T], obs: &[T], n: usize, c: &'c mut NetCache<T>) -> &'c [T] {
+        match self {
+            Net::Mlp(m) => m.forward(p, obs, n, &mut c.mlp),
+            Net::Slots(s) => s.forward(p, obs, n, &mut c.slots),
+        }
+    }
+
+    fn backward<T: Real>(&self, p: &[T], g: &mut [T], c: &mut NetCache<T>, dy: &[T]) {
+        match self {
+            Net::Mlp(m) => m.backward(p, g, &mut c.mlp, dy, None),
+            Net::Slots(s) => s.backward(p, g, &mut c.slots, dy),
+        }
+    }
 }
 
 /// Forward caches for one batch.
 #[derive(Clone, Debug, Default)]
 pub struct AcCache<T> {
-    actor: MlpCache<T>,
-    critic: MlpCache<T>,
+    actor: NetCache<T>,
+    critic: NetCache<T>,
 }
 
 impl<T: Real> ActorCritic<T> {
-    pub fn new<R: Rng + ?Sized>(obs_dim: usize, n_actions: usize, cfg: &PolicyConfig, rng: &mut R) -> Self {
+    /// The networks `cfg` names for an environment of `obs_dim` inputs and
+    /// `n_actions` actions, whose observation is made of `slots` if any.
+    pub fn new<R: Rng + ?Sized>(
+        obs_dim: usize,
+        n_actions: usize,
+        slots: Option<SlotShape>,
+        cfg: &PolicyConfig,
+        rng: &mut R,
+    ) -> Result<Self> {
         let mut params = Params::new();
-        let sizes = |out| [&[obs_dim][..], &cfg.hidden, &[out]].concat();
-        let actor = Mlp::new(&mut params, "actor", &sizes(n_actions), cfg.activation, Activation::Identity);
-        let critic = Mlp::new(&mut params, "critic", &sizes(1), cfg.activation, Activation::Identity);
-        // CleanRL's gains: 0.01 on the policy head (near-uniform start), 1 on the value head.
-        actor.init(&mut params, rng, 0.01);
-        critic.init(&mut params, rng, 1.0);
-        Self { params, actor, critic, obs_dim, n_actions }
+        let slots = match (cfg.kind, slots) {
+            (PolicyKind::Mlp, _) | (PolicyKind::Auto, None) => None,
+            (_, Some(s)) if s.obs_dim() == obs_dim && s.actions() == n_actions => Some(s),
+            (_, Some(s)) => {
+                return Err(Error::State(format!("slots {s:?} do not make {obs_dim} inputs and {n_actions} actions")));
+            }
+            (PolicyKind::Slots, None) => {
+                return Err(Error::config(
+                    "policy.kind",
+                    "`slots` needs an environment whose observation is made of slots (power); use `mlp`",
+                ));
+            }
+        };
+        let (actor, critic) = match slots {
+            None => {
+                let sizes = |out| [&[obs_dim][..], &cfg.hidden, &[out]].concat();
+                let a = Mlp::new(&mut params, "actor", &sizes(n_actions), cfg.activation, Activation::Identity);
+                let c = Mlp::new(&mut params, "critic", &sizes(1), cfg.activation, Activation::Identity);
+                // CleanRL's gains: 0.01 on the policy head (near-uniform start), 1 on the value head.
+                a.init(&mut params, rng, 0.01);
+                c.init(&mut params, rng, 1.0);
+                (Net::Mlp(a), Net::Mlp(c))
+            }
+            Some(s) => {
+                let a = SlotNet::new(&mut params, "actor", s, &cfg.hidden, cfg.activation, true, 1);
+                let c = SlotNet::new(&mut params, "critic", s, &cfg.hidden, cfg.activation, false, 1);
+                a.init(&mut params, rng, 0.01);
+                c.init(&mut params, rng, 1.0);
+                (Net::Slots(a), Net::Slots(c))
+            }
+        };
+        Ok(Self { params, actor, critic, obs_dim, n_actions })
     }
 
     /// Logits (`n × A`) and values (`n`) for `n` observations.
@@ -93,8 +172,8 @@ impl<T: Real> ActorCritic<T> {
     /// forward's logits and values.
     pub fn backward(&mut self, cache: &mut AcCache<T>, dlogits: &[T], dvalues: &[T]) {
         let (p, g) = (&self.params.values, &mut self.params.grads);
-        self.actor.backward(p, g, &mut cache.actor, dlogits, None);
-        self.critic.backward(p, g, &mut cache.critic, dvalues, None);
+        self.actor.backward(p, g, &mut cache.actor, dlogits);
+        self.critic.backward(p, g, &mut cache.critic, dvalues);
     }
 
     /// Samples one action per observation among those `masks` allows
@@ -133,16 +212,40 @@ mod tests {
     /// The full loss, through both networks, against finite differences.
     #[test]
     fn full_actor_critic_gradient_matches_finite_differences() {
+        check_gradient(4, 3, None);
+        let shape = SlotShape { slots: 3, block: 4, tail: 2, verbs: 2 };
+        check_gradient(shape.obs_dim(), shape.actions(), Some(shape));
+    }
+
+    /// `auto` picks the slot network where the environment offers slots,
+    /// `mlp` overrides it, and `slots` without them is a config error.
+    #[test]
+    fn the_policy_kind_follows_the_environment() {
+        let shape = SlotShape { slots: 3, block: 4, tail: 2, verbs: 2 };
+        let with = |kind, slots| {
+            let cfg = PolicyConfig { kind, ..PolicyConfig::default() };
+            ActorCritic::<f32>::new(14, 7, slots, &cfg, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1))
+        };
+        let names =
+            |ac: ActorCritic<f32>| ac.params.layout().tensors().iter().map(|t| t.name.clone()).collect::<Vec<_>>();
+        assert!(names(with(PolicyKind::Auto, Some(shape)).unwrap()).iter().any(|n| n.starts_with("actor.head")));
+        assert!(names(with(PolicyKind::Mlp, Some(shape)).unwrap()).iter().all(|n| !n.contains("head")));
+        assert!(names(with(PolicyKind::Auto, None).unwrap()).iter().all(|n| !n.contains("head")));
+        let e = with(PolicyKind::Slots, None).unwrap_err().to_string();
+        assert!(e.contains("policy.kind"), "{e}");
+    }
+
+    fn check_gradient(obs_dim: usize, n_actions: usize, slots: Option<SlotShape>) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        let cfg = PolicyConfig { hidden: vec![8, 6], activation: Activation::Tanh };
-        let mut ac = ActorCritic::<f64>::new(4, 3, &cfg, &mut rng);
+        let cfg = PolicyConfig { hidden: vec![8, 6], activation: Activation::Tanh, ..PolicyConfig::default() };
+        let mut ac = ActorCritic::<f64>::new(obs_dim, n_actions, slots, &cfg, &mut rng).unwrap();
         // Bigger policy-head weights so the check is not dominated by the near-uniform start.
         for v in ac.params.values.iter_mut() {
             *v += 0.2 * rng.random_range(-1.0..1.0);
         }
         let n = 5;
-        let obs: Vec<f64> = (0..n * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..3)).collect();
+        let obs: Vec<f64> = (0..n * obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let actions: Vec<u32> = (0..n).map(|_| rng.random_range(0..n_actions as u32)).collect();
         let adv: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let tgt: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         let lc = LossConfig { vf_coef: 0.5, ent_coef: 0.1, ..LossConfig::default() };

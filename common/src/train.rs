@@ -216,6 +216,8 @@ pub struct EnvDims {
     pub actions: usize,
     /// Whether it reports valid actions ([`crate::env::Env::masks_actions`]).
     pub masked: bool,
+    /// How its observation splits into slots, if it does ([`crate::env::Env::slot_shape`]).
+    pub slots: Option<crate::nn::SlotShape>,
 }
 
 /// Observation and action sizes of an environment, checked for what the
@@ -227,7 +229,9 @@ pub fn env_dims(env: &EnvConfig, seed: u64) -> Result<EnvDims> {
         Space::Discrete(_) => return Err(Error::config("env", "discrete observations are not supported")),
     };
     match probe.action_space() {
-        Space::Discrete(actions) => Ok(EnvDims { obs, actions, masked: probe.masks_actions() }),
+        Space::Discrete(actions) => {
+            Ok(EnvDims { obs, actions, masked: probe.masks_actions(), slots: probe.slot_shape() })
+        }
         Space::Box { .. } => Err(Error::config("env", "continuous actions are not supported")),
     }
 }
@@ -293,11 +297,7 @@ impl Collector {
             out.rewards.extend_from_slice(&s.rewards);
             out.terminated.extend_from_slice(&s.terminated);
             out.truncated.extend_from_slice(&s.truncated);
-            for (i, o) in &s.final_obs {
-                if s.truncated[*i] {
-                    out.truncated_obs.push((t * m + i, o.clone()));
-                }
-            }
+            out.final_obs.extend(s.final_obs.iter().map(|(i, o)| (t * m + i, o.clone())));
             out.episodes.extend_from_slice(&s.finished);
         }
         out.bootstrap_obs.extend_from_slice(self.venv.obs());
@@ -357,9 +357,9 @@ impl std::fmt::Debug for Box<dyn IntrinsicModule> {
 impl Learner {
     pub fn new(cfg: &TrainConfig) -> Result<Self> {
         cfg.validate()?;
-        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
+        let EnvDims { obs: obs_dim, actions: n_actions, slots, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let agent = ActorCritic::new(obs_dim, n_actions, &cfg.policy, &mut rng);
+        let agent = ActorCritic::new(obs_dim, n_actions, slots, &cfg.policy, &mut rng)?;
         let adam = Adam::new(cfg.adam.clone(), agent.params.len());
         let module = intrinsic::build(&cfg.intrinsic, &cfg.env, obs_dim, n_actions, cfg.seed)?;
         Ok(Self {
@@ -431,13 +431,14 @@ impl Learner {
         r: &Rollout,
         rewards: &[f32],
         discounts: &[f32],
-        truncated_obs: &[f32],
+        truncated: &[(usize, &[f32])],
     ) -> (LossStats, AdamStats, Vec<f32>) {
         let (n, m, a, gamma) = (r.steps(), r.num_envs, self.agent.n_actions, self.gamma);
         let mut rewards = rewards.to_vec();
-        if !r.truncated_obs.is_empty() {
-            let v = self.agent.values(truncated_obs, r.truncated_obs.len(), &mut self.aux);
-            for ((k, _), v) in r.truncated_obs.iter().zip(v) {
+        if !truncated.is_empty() {
+            let obs: Vec<f32> = truncated.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+            let v = self.agent.values(&obs, truncated.len(), &mut self.aux);
+            for ((k, _), v) in truncated.iter().zip(v) {
                 rewards[*k] += gamma * v;
             }
         }
@@ -512,10 +513,12 @@ impl Learner {
         let rewards: Vec<f32> = r.rewards.iter().zip(&r.intrinsic).map(|(e, i)| c1 * e + c2 * i).collect();
         let discounts: Vec<f32> =
             r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
-        let truncated_obs: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+        // A time-limit cut bootstraps from its final observation; a terminal one does not.
+        let truncated: Vec<(usize, &[f32])> =
+            r.final_obs.iter().filter(|(k, _)| r.truncated[*k]).map(|(k, o)| (*k, &o[..])).collect();
         let mut stats = Vec::with_capacity(self.epochs);
         for _ in 0..self.epochs {
-            stats.push(self.policy_step(r, &rewards, &discounts, &truncated_obs));
+            stats.push(self.policy_step(r, &rewards, &discounts, &truncated));
         }
         // The report is the first pass's, on the behaviour policy's batch.
         let skipped = stats.iter().any(|(_, s, _)| s.skipped);

@@ -18,7 +18,7 @@ use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
 /// Bumped on any incompatible change of a message body.
-pub const PROTOCOL_VERSION: u16 = 4;
+pub const PROTOCOL_VERSION: u16 = 5;
 const HEADER: usize = 7;
 /// Default cap on one message, in bytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -347,7 +347,7 @@ mod tests {
                 behaviour_logp: vec![-0.7; n],
                 terminated: vec![false; n],
                 truncated: vec![false; n],
-                truncated_obs: vec![],
+                final_obs: vec![],
                 bootstrap_obs: vec![0.5; m * d],
                 episodes: vec![EpisodeStats { ret: 3.0, len: 3, success: false, redraws: 0 }],
             },
@@ -381,7 +381,7 @@ mod tests {
                 behaviour_logp: vec![-0.7; n],
                 terminated: vec![false; n],
                 truncated: vec![true; n],
-                truncated_obs: (0..n).map(|k| (k, vec![0.0])).collect(),
+                final_obs: (0..n).map(|k| (k, vec![0.0])).collect(),
                 bootstrap_obs: vec![0.0; m],
                 episodes: vec![],
             };

@@ -150,7 +150,8 @@ mod tests {
         let dims = env_dims(&env, 0).unwrap();
         let cfg = TrainConfig { env: env.clone(), num_envs: 2, rollout_len: 8, ..TrainConfig::default() };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let agent = ActorCritic::<f32>::new(dims.obs, dims.actions, &PolicyConfig::default(), &mut rng);
+        let agent =
+            ActorCritic::<f32>::new(dims.obs, dims.actions, dims.slots, &PolicyConfig::default(), &mut rng).unwrap();
         let mut rollout = Rollout::default();
         Collector::new(&env, 2, 0, 1).unwrap().collect(&agent, 8, &mut rollout).unwrap();
         let (run, actor) = (cfg.distributed.run.clone(), "a0".to_string());

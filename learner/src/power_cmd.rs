@@ -133,12 +133,18 @@ pub fn eval(
         mean_return = format_args!("{:.3}", e.mean_return),
         "evaluated"
     );
+    let scenarios: serde_json::Map<String, serde_json::Value> = e
+        .scenarios
+        .iter()
+        .map(|(k, &(n, w))| ((*k).to_string(), serde_json::json!({ "episodes": n, "successes": w })))
+        .collect();
     println!(
         "{}",
         serde_json::json!({
             "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
             "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
             "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered, "redraws": e.redraws,
+            "scenarios": scenarios,
             "buses": buses, "sensors": sensors, "obs_dim": l.len(), "actions": l.actions(),
         })
     );

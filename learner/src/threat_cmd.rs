@@ -109,8 +109,9 @@ impl PolicyPlanner {
 
     /// The policy in `blob`, shaped by the config it was trained with, run on `cfg`'s env.
     pub(crate) fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
-        let EnvDims { obs: obs_dim, actions: n_actions, .. } = env_dims(&cfg.env, cfg.seed)?;
-        let mut agent = ActorCritic::new(obs_dim, n_actions, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0));
+        let EnvDims { obs: obs_dim, actions: n_actions, slots, .. } = env_dims(&cfg.env, cfg.seed)?;
+        let mut agent =
+            ActorCritic::new(obs_dim, n_actions, slots, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0))?;
         agent.load_blob(blob).context("the checkpoint's policy does not fit this environment")?;
         Ok(Self {
             agent,

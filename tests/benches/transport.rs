@@ -61,7 +61,7 @@ fn trajectory(kib: usize) -> Vec<u8> {
         behaviour_logp: vec![-0.69; n],
         terminated: vec![false; n],
         truncated: vec![false; n],
-        truncated_obs: vec![],
+        final_obs: vec![],
         bootstrap_obs: vec![0.0; m * obs_dim],
         episodes: vec![EpisodeStats { ret: 10.0, len: 10, success: false, redraws: 0 }],
     };

@@ -171,7 +171,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_actors_reconnect() {
 /// A trajectory the learner of run `run` would accept.
 fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
+    let agent = ActorCritic::<f32>::new(4, 2, None, &PolicyConfig::default(), &mut rng).unwrap();
     let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
     c.collect(&agent, 32, &mut rollout).unwrap();
@@ -209,8 +209,7 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
     shape.rollout.obs_dim = 2;
     shape.rollout.obs.truncate(shape.rollout.steps() * 2);
     shape.rollout.bootstrap_obs.truncate(16);
-    shape.rollout.truncated_obs.clear();
-    shape.rollout.truncated.iter_mut().for_each(|t| *t = false);
+    shape.rollout.final_obs.iter_mut().for_each(|(_, o)| o.truncate(2));
     let weights = encode(&WeightsMsg { run: "bad".into(), learner: 0, version: 0, blobs: Default::default() });
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let mut payloads: Vec<(&str, Vec<u8>)> =

@@ -32,7 +32,7 @@ fn runtime() -> tokio::runtime::Runtime {
 /// A CartPole trajectory from actor `actor` of run `run`.
 fn trajectory(run: &str, actor: &str, seq: u64, policy_version: u64) -> TrajectoryMsg {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
+    let agent = ActorCritic::<f32>::new(4, 2, None, &PolicyConfig::default(), &mut rng).unwrap();
     let mut c = Collector::new(&EnvConfig::Cartpole, 8, 0, seq).unwrap();
     let mut rollout = Rollout::default();
     c.collect(&agent, 32, &mut rollout).unwrap();
@@ -295,7 +295,7 @@ fn a_flood_of_spoofed_and_malformed_messages_leaves_the_learner_flat() {
     }
     small.rollout.terminated.truncate(1);
     small.rollout.truncated = vec![false];
-    small.rollout.truncated_obs.clear();
+    small.rollout.final_obs.clear();
     small.rollout.episodes.clear();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
     let t0 = Instant::now();

@@ -8,28 +8,35 @@ use imsm_common::envs::power::{self, Baseline1, PowerConfig, RandomOperator, Rew
 use imsm_common::train::{TrainConfig, train};
 use imsm_tests::{Proc, scratch};
 
-/// IEEE 123 at coverage 1.0 with the dense reward, which the trainer learns
-/// in 300 k steps with an entropy weight of 0.01: over seeds 1–10, success
-/// 0.22–0.48 over the last 1000 episodes (at the default 0.001, 3 of 10
-/// seeds collapse onto `finish`; README, "Power-system environment").
-fn ieee123_dense() -> PowerConfig {
-    PowerConfig { reward: RewardMode::Dense, ..PowerConfig::with_case("ieee123") }
+/// IEEE 123 at coverage 1.0 with the sparse reward (the default) and
+/// `configs/power.toml`'s training settings (the slot policy, an entropy
+/// weight of 0.01, a learning rate of 3·10⁻⁴), which the trainer learns in
+/// 300 k steps: over seeds 1–10, evaluation success 0.80–0.81 (README,
+/// "Power-system environment"), against 0.01 for random play among the
+/// allowed actions.
+fn ieee123_sparse() -> TrainConfig {
+    let mut cfg = TrainConfig {
+        env: EnvConfig::Power(PowerConfig::with_case("ieee123")),
+        total_steps: 300_000,
+        ..TrainConfig::default()
+    };
+    cfg.loss.ent_coef = 0.01;
+    cfg.adam.lr = 3e-4;
+    cfg
 }
 
 #[test]
-fn a_trained_agent_restores_ieee123_more_often_than_random_reconfiguration() {
-    let env = ieee123_dense();
+fn a_trained_agent_restores_ieee123_under_the_sparse_reward_far_more_often_than_random_play() {
+    let env = PowerConfig::with_case("ieee123");
+    assert_eq!(env.reward, RewardMode::Sparse, "the default reward");
     let random = power::evaluate(&env, &mut RandomOperator::new(9), 400, 5000).unwrap();
-    assert!(random.success_rate < 0.05, "random reconfiguration succeeds {}", random.success_rate);
+    assert!(random.success_rate < 0.05, "random play among the allowed actions succeeds {}", random.success_rate);
     for seed in [1, 2] {
-        let mut cfg =
-            TrainConfig { seed, env: EnvConfig::Power(env.clone()), total_steps: 300_000, ..TrainConfig::default() };
-        cfg.loss.ent_coef = 0.01;
-        let s = train(&cfg, |_, _| {}).unwrap();
+        let s = train(&TrainConfig { seed, ..ieee123_sparse() }, |_, _| {}).unwrap();
         let last: Vec<_> = s.episodes.iter().rev().take(1000).collect();
         let success = last.iter().filter(|e| e.success).count() as f64 / last.len() as f64;
         assert!(
-            success > random.success_rate + 0.2,
+            success > random.success_rate + 0.4,
             "seed {seed}: success {success} over the last 1000 episodes vs random {}",
             random.success_rate
         );

@@ -89,7 +89,7 @@ fn wrong_credentials_deliver_nothing() {
     assert_eq!(answered, 0, "the learner answered a peer with wrong credentials");
 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let agent = ActorCritic::<f32>::new(4, 2, &PolicyConfig::default(), &mut rng);
+    let agent = ActorCritic::<f32>::new(4, 2, None, &PolicyConfig::default(), &mut rng).unwrap();
     let mut collector = Collector::new(&EnvConfig::Cartpole, 8, 0, 0).unwrap();
     let mut rollout = Rollout::default();
     collector.collect(&agent, 32, &mut rollout).unwrap();

@@ -134,6 +134,12 @@ pub trait Env: Send {
     fn physics(&self) -> Option<&dyn Physics> {
         None
     }
+    /// How the observation splits into slots that each own some actions
+    /// (the power environment's work list), for a policy that shares one
+    /// network across slots; `None` for a flat observation.
+    fn slot_shape(&self) -> Option<crate::nn::SlotShape> {
+        None
+    }
     /// Everything the environment will do next depends on (its RNG included),
     /// so synchronous runs resume bit for bit. [`impl_state!`] writes both.
     fn save_state(&self) -> Vec<u8>;

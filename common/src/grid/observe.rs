@@ -100,23 +100,30 @@ pub fn direct(net: &Network, pmus: &[usize]) -> Vec<bool> {
 /// that reports only its bus voltage adds e_p and no neighbours.
 pub fn numerical_from(net: &Network, mut seen: Vec<bool>, zero_injection: bool) -> (Vec<bool>, usize) {
     let n = net.len();
-    let direct = seen.iter().filter(|&&s| s).count();
-    if !zero_injection || direct == n {
+    let unseen: Vec<usize> = (0..n).filter(|&b| !seen[b]).collect();
+    let direct = n - unseen.len();
+    if !zero_injection || unseen.is_empty() {
         return (seen, direct);
     }
-    // Columns: the buses outside D, leaves first, so that eliminating a
-    // radial feeder's KCL rows fills in little.
+    // Columns: the buses outside D, leaves first among themselves, so that
+    // eliminating a radial feeder's KCL rows fills in little. Everything
+    // below scales with them, not with the network: a sensor's gain on IEEE
+    // 8500 checks 60 or so of 4 876 buses.
     let mut col = vec![u32::MAX; n];
-    let mut bus_of = Vec::new();
-    for b in leaves_first(net) {
-        if !seen[b] {
-            col[b] = bus_of.len() as u32;
-            bus_of.push(b);
-        }
-    }
+    let bus_of = leaves_first(net, &unseen, &seen);
+    bus_of.iter().enumerate().for_each(|(k, &b)| col[b] = k as u32);
+    // Rows: the zero-injection buses with an unseen bus in their group, in
+    // index order (the others' rows hold no column).
+    let mut rows: Vec<usize> = unseen
+        .iter()
+        .flat_map(|&b| std::iter::once(b).chain(net.adjacency[b].iter().copied()))
+        .filter(|&z| net.zero_injection[z])
+        .collect();
+    rows.sort_unstable();
+    rows.dedup();
     let mut basis = Echelon::new(bus_of.len());
     let mut row = Vec::new();
-    for z in (0..n).filter(|&z| net.zero_injection[z]) {
+    for z in rows {
         row.clear();
         let mut total = 0;
         for &j in &net.adjacency[z] {
@@ -154,28 +161,30 @@ fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// Buses in the order a tree is pruned, leaves first (which eliminates a
-/// tree without fill), then whatever loops remain, in index order.
-fn leaves_first(net: &Network) -> Vec<usize> {
-    let n = net.len();
-    let mut degree: Vec<usize> = net.adjacency.iter().map(Vec::len).collect();
-    let mut done = vec![false; n];
-    let mut order: Vec<usize> = (0..n).filter(|&b| degree[b] <= 1).collect();
-    order.iter().for_each(|&b| done[b] = true);
+/// The buses `unseen` (ascending; `seen` false there) in the order the
+/// forest they induce is pruned, leaves first (which eliminates a tree
+/// without fill), then whatever loops remain, in index order.
+fn leaves_first(net: &Network, unseen: &[usize], seen: &[bool]) -> Vec<usize> {
+    let at = |b: usize| unseen.binary_search(&b).ok();
+    let mut degree: Vec<usize> =
+        unseen.iter().map(|&b| net.adjacency[b].iter().filter(|&&j| !seen[j]).count()).collect();
+    let mut done = vec![false; unseen.len()];
+    let mut order: Vec<usize> = (0..unseen.len()).filter(|&i| degree[i] <= 1).collect();
+    order.iter().for_each(|&i| done[i] = true);
     let mut next = 0;
     while next < order.len() {
-        let b = order[next];
+        let b = unseen[order[next]];
         next += 1;
-        for &j in &net.adjacency[b] {
-            degree[j] = degree[j].saturating_sub(1);
-            if degree[j] <= 1 && !done[j] {
-                done[j] = true;
-                order.push(j);
+        for i in net.adjacency[b].iter().filter_map(|&j| at(j)) {
+            degree[i] = degree[i].saturating_sub(1);
+            if degree[i] <= 1 && !done[i] {
+                done[i] = true;
+                order.push(i);
             }
         }
     }
-    order.extend((0..n).filter(|&b| !done[b]));
-    order
+    order.extend((0..unseen.len()).filter(|&i| !done[i]));
+    order.into_iter().map(|i| unseen[i]).collect()
 }
 
 /// The Mersenne prime 2⁶¹ − 1.

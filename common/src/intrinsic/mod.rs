@@ -283,8 +283,7 @@ pub fn score(module: &mut dyn IntrinsicModule, rollout: &mut Rollout) {
     rollout.intrinsic = out;
 }
 
-/// The transitions (o, a, o') of a rollout that stay inside an episode,
-/// with their time-major index.
+/// The transitions (o, a, o') of a rollout, with their time-major index.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Transitions<T> {
     pub obs_dim: usize,
@@ -295,14 +294,24 @@ pub struct Transitions<T> {
 }
 
 impl<T: crate::num::Real> Transitions<T> {
+    /// Every transition of `r`, the last of each episode included, with the
+    /// observation it led to: the episode's final one where it ended (so
+    /// that the step that finishes the task is scored like any other; KL ≥
+    /// 0 elsewhere, so leaving it out would pay for delay). A rollout
+    /// without an ended step's final observation, which `validate` refuses,
+    /// loses that step alone.
     pub fn from_rollout(r: &Rollout) -> Self {
         let (m, d) = (r.num_envs, r.obs_dim);
         let mut tr = Transitions { obs_dim: d, ..Self::default() };
+        let mut finals = r.final_obs.iter().peekable();
         for k in 0..r.steps() {
-            if r.terminated[k] || r.truncated[k] {
-                continue;
-            }
-            let next = if k + m < r.steps() {
+            let next = if r.terminated[k] || r.truncated[k] {
+                while finals.next_if(|(j, _)| *j < k).is_some() {}
+                match finals.next_if(|(j, _)| *j == k) {
+                    Some((_, o)) if o.len() == d => &o[..],
+                    _ => continue,
+                }
+            } else if k + m < r.steps() {
                 &r.obs[(k + m) * d..(k + m + 1) * d]
             } else {
                 let i = k % m;
@@ -322,5 +331,52 @@ impl<T: crate::num::Real> Transitions<T> {
 
     pub fn is_empty(&self) -> bool {
         self.actions.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::{ActorCritic, PolicyConfig};
+    use crate::train::Collector;
+    use rand::SeedableRng;
+
+    /// The step that ends an episode is scored against the episode's final
+    /// observation, by every module: its J_i moves when that observation
+    /// does, and nothing else's J_i does. (Before, such a step got J_i = 0
+    /// whatever it led to.)
+    #[test]
+    fn every_module_scores_the_last_step_of_an_episode_against_its_final_observation() {
+        let env = EnvConfig::DeepSea { size: 5, mapping_seed: None };
+        let mut c = Collector::new(&env, 4, 0, 0).unwrap();
+        let dims = crate::train::env_dims(&env, 0).unwrap();
+        let (d, a) = (dims.obs, dims.actions);
+        let agent = ActorCritic::<f32>::new(
+            d,
+            a,
+            None,
+            &PolicyConfig::default(),
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        )
+        .unwrap();
+        let mut r = Rollout::default();
+        c.collect(&agent, 12, &mut r).unwrap();
+        r.validate().unwrap();
+        let (k, _) = r.final_obs[0];
+        assert!(r.terminated[k] || r.truncated[k]);
+        for method in [Method::Icm, Method::Rnd, Method::Lbs, Method::Imsm] {
+            let cfg = IntrinsicConfig { method, ..IntrinsicConfig::default() };
+            let mut m = build(&cfg, &env, d, a, 3).unwrap();
+            let mut before = vec![0.0; r.steps()];
+            m.rewards(&r, &mut before);
+            let mut moved = r.clone();
+            moved.final_obs[0].1.iter_mut().for_each(|v| *v = 1.0 - *v);
+            let mut after = vec![0.0; r.steps()];
+            m.rewards(&moved, &mut after);
+            assert!(before[k].is_finite() && before[k] != after[k], "{method:?}: J_i {} then {}", before[k], after[k]);
+            for j in (0..r.steps()).filter(|&j| j != k) {
+                assert_eq!(before[j], after[j], "{method:?}: step {j} moved with step {k}'s final observation");
+            }
+        }
     }
 }

@@ -10,6 +10,7 @@ mod init;
 mod linear;
 mod mlp;
 mod params;
+mod slots;
 
 pub use activation::Activation;
 pub use adam::{Adam, AdamConfig, AdamStats};
@@ -17,3 +18,4 @@ pub use init::orthogonal;
 pub use linear::Linear;
 pub use mlp::{Mlp, MlpCache};
 pub use params::{Layout, Params, TensorInfo};
+pub use slots::{SlotCache, SlotNet, SlotShape};

@@ -25,9 +25,12 @@ pub struct Rollout {
     pub behaviour_logp: Vec<f32>,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
-    /// Final observation of each truncated step, by flat index: a time-limit
-    /// cut bootstraps from here, not from the next episode's first state.
-    pub truncated_obs: Vec<(usize, Vec<f32>)>,
+    /// The final observation of each step that ended its episode, by flat
+    /// index, ascending (`obs` already holds the next episode's first): a
+    /// time-limit cut bootstraps its value from here, not from the next
+    /// episode's start, and the intrinsic modules score the episode's last
+    /// transition against it.
+    pub final_obs: Vec<(usize, Vec<f32>)>,
     /// `M × obs_dim`: the observation after the last step.
     pub bootstrap_obs: Vec<f32>,
     /// Episodes that finished during the rollout.
@@ -44,7 +47,7 @@ impl Rollout {
         self.behaviour_logp.clear();
         self.terminated.clear();
         self.truncated.clear();
-        self.truncated_obs.clear();
+        self.final_obs.clear();
         self.bootstrap_obs.clear();
         self.episodes.clear();
     }
@@ -105,13 +108,19 @@ impl Rollout {
                 }
             }
         }
-        // Strictly increasing: a duplicate entry would bootstrap its step twice.
+        // One per ended step, strictly increasing: a duplicate entry would
+        // bootstrap its step twice.
         let mut last = None;
-        for (k, o) in &self.truncated_obs {
-            if *k >= n || !self.truncated[*k] || o.len() != d || last.is_some_and(|l| l >= *k) {
-                return Err(format!("truncated_obs entry {k} does not match a truncated step, or repeats"));
+        for (k, o) in &self.final_obs {
+            if *k >= n || !(self.terminated[*k] || self.truncated[*k]) || o.len() != d || last.is_some_and(|l| l >= *k)
+            {
+                return Err(format!("final_obs entry {k} does not match an ended step, or repeats"));
             }
             last = Some(*k);
+        }
+        let ended = self.terminated.iter().zip(&self.truncated).filter(|(a, b)| **a || **b).count();
+        if self.final_obs.len() != ended {
+            return Err(format!("{ended} steps ended an episode, but final_obs holds {}", self.final_obs.len()));
         }
         let finite = |name: &str, v: &[f32]| match v.iter().position(|x| !x.is_finite()) {
             Some(i) => Err(format!("{name}[{i}] is not finite")),
@@ -121,7 +130,7 @@ impl Rollout {
         finite("rewards", &self.rewards)?;
         finite("intrinsic", &self.intrinsic)?;
         finite("bootstrap_obs", &self.bootstrap_obs)?;
-        self.truncated_obs.iter().try_for_each(|(_, o)| finite("truncated_obs", o))?;
+        self.final_obs.iter().try_for_each(|(_, o)| finite("final_obs", o))?;
         // A log-probability is ≤ 0; anything else is a corrupt or foreign message.
         if let Some(i) = self.behaviour_logp.iter().position(|x| !(x.is_finite() && *x <= 0.0)) {
             return Err(format!("behaviour_logp[{i}] = {} is not a log-probability", self.behaviour_logp[i]));
@@ -141,7 +150,7 @@ impl Rollout {
         };
         over("obs", &self.obs, max_obs)?;
         over("bootstrap_obs", &self.bootstrap_obs, max_obs)?;
-        self.truncated_obs.iter().try_for_each(|(_, o)| over("truncated_obs", o, max_obs))?;
+        self.final_obs.iter().try_for_each(|(_, o)| over("final_obs", o, max_obs))?;
         over("rewards", &self.rewards, max_reward)?;
         over("intrinsic", &self.intrinsic, max_intrinsic)
     }
@@ -171,14 +180,15 @@ impl Rollout {
         }
         let mut offset = 0;
         for p in parts {
-            for (k, o) in &p.truncated_obs {
+            for (k, o) in &p.final_obs {
                 let (step, env) = (k / p.num_envs, k % p.num_envs);
-                out.truncated_obs.push((step * m + offset + env, o.clone()));
+                out.final_obs.push((step * m + offset + env, o.clone()));
             }
             out.bootstrap_obs.extend_from_slice(&p.bootstrap_obs);
             out.episodes.extend_from_slice(&p.episodes);
             offset += p.num_envs;
         }
+        out.final_obs.sort_by_key(|e| e.0);
         out
     }
 }
@@ -205,7 +215,7 @@ mod tests {
             behaviour_logp: vec![-0.5; n],
             terminated: vec![false; n],
             truncated,
-            truncated_obs: vec![(n - 1, vec![tag])],
+            final_obs: vec![(n - 1, vec![tag])],
             bootstrap_obs: (0..m).map(|i| tag + 100.0 + i as f32).collect(),
             episodes: vec![],
         }
@@ -220,7 +230,7 @@ mod tests {
         assert_eq!(c.num_envs, 3);
         assert_eq!(c.rewards, vec![0.0, 1.0, 1000.0, 10.0, 11.0, 1010.0, 20.0, 21.0, 1020.0]);
         assert_eq!(c.bootstrap_obs, vec![100.0, 101.0, 1100.0]);
-        assert_eq!(c.truncated_obs, vec![(7, vec![0.0]), (8, vec![1000.0])]);
+        assert_eq!(c.final_obs, vec![(7, vec![0.0]), (8, vec![1000.0])]);
         assert!(c.truncated[7] && c.truncated[8]);
     }
 
@@ -237,11 +247,16 @@ mod tests {
         r.behaviour_logp[0] = 0.5;
         assert!(r.validate().unwrap_err().contains("behaviour_logp"));
         let mut r = good.clone();
-        r.truncated_obs[0].0 = 0;
+        r.final_obs[0].0 = 0;
         assert!(r.validate().is_err());
         let mut r = good.clone();
-        r.truncated_obs.push(r.truncated_obs[0].clone());
+        r.final_obs.push(r.final_obs[0].clone());
         assert!(r.validate().unwrap_err().contains("repeats"), "a duplicate would bootstrap twice");
+        let mut r = good.clone();
+        r.terminated[0] = true;
+        assert!(r.validate().unwrap_err().contains("final_obs holds 1"), "an ended step without its final observation");
+        r.final_obs.insert(0, (0, vec![0.0]));
+        assert!(r.validate().is_ok());
         let mut r = good.clone();
         r.obs[2] = 1e30;
         assert!(r.validate().is_ok() && r.check_magnitudes(1e6, 1e6, 1e6).unwrap_err().contains("obs[2]"));

@@ -26,7 +26,6 @@ use rand_chacha::ChaCha8Rng;
 use super::{PowerConfig, PowerEnv};
 use crate::Result;
 use crate::env::Env;
-use crate::grid::Network;
 use crate::grid::place::{self, Repair};
 
 /// A policy over the power environment.
@@ -38,13 +37,15 @@ pub trait Operator {
     fn act(&mut self, env: &PowerEnv) -> Result<usize>;
 }
 
-/// Uniform random actions, `finish` included.
+/// Uniform random actions among those the mask allows, `finish` included:
+/// the learned agents' starting point, not a strawman that spends its
+/// steps on empty slots and sound sensors.
 #[derive(Debug)]
-pub struct RandomOperator(ChaCha8Rng);
+pub struct RandomOperator(ChaCha8Rng, Vec<bool>);
 
 impl RandomOperator {
     pub fn new(seed: u64) -> Self {
-        Self(ChaCha8Rng::seed_from_u64(seed))
+        Self(ChaCha8Rng::seed_from_u64(seed), Vec::new())
     }
 }
 
@@ -53,7 +54,11 @@ impl Operator for RandomOperator {
         "random"
     }
     fn act(&mut self, env: &PowerEnv) -> Result<usize> {
-        Ok(self.0.random_range(0..env.layout().actions()))
+        self.1.resize(env.layout().actions(), false);
+        env.action_mask(&mut self.1);
+        let allowed = self.1.iter().filter(|&&m| m).count();
+        let pick = self.0.random_range(0..allowed);
+        Ok(self.1.iter().enumerate().filter(|(_, m)| **m).nth(pick).map_or(env.finish_action(), |(a, _)| a))
     }
 }
 
@@ -66,24 +71,6 @@ pub struct Baseline1 {
 impl Baseline1 {
     pub fn new() -> Self {
         Self::default()
-    }
-
-    /// The model network: covered buses (renumbered), the links among them.
-    fn model(env: &PowerEnv) -> (Network, Vec<usize>) {
-        let g = env.grid();
-        let net = env.network();
-        let mut index = vec![usize::MAX; net.len()];
-        let buses: Vec<usize> = (0..net.len()).filter(|&b| g.covered[b]).collect();
-        buses.iter().enumerate().for_each(|(i, &b)| index[b] = i);
-        let links: Vec<(usize, usize)> = buses
-            .iter()
-            .flat_map(|&b| net.adjacency[b].iter().map(move |&j| (b, j)))
-            .filter(|&(b, j)| b < j && index[j] != usize::MAX)
-            .map(|(b, j)| (index[b], index[j]))
-            .collect();
-        let names = buses.iter().map(|&b| net.names[b].clone()).collect();
-        let zi = buses.iter().map(|&b| net.zero_injection[b]).collect();
-        (Network::from_links(names, &links, zi), index)
     }
 
     /// The verbs a sensor's ladder tries, in order.
@@ -116,20 +103,13 @@ impl Operator for Baseline1 {
     }
 
     fn act(&mut self, env: &PowerEnv) -> Result<usize> {
-        let (model, index) = Self::model(env);
-        let covers = |site: usize, full: bool| -> Vec<usize> {
-            let i = index[site];
-            let mut c = vec![i];
-            if full {
-                c.extend(&model.adjacency[i]);
-            }
-            c
-        };
+        let model = env.model_network();
+        let covers = |site: usize, full: bool| -> Vec<usize> { env.model_covers(site, full).collect() };
         let mut fixed = vec![false; model.len()];
         // (sensor, verb) of each option.
         let (mut options, mut what) = (Vec::new(), Vec::new());
         for (k, s) in env.sensors().iter().enumerate() {
-            if index[s.site] == usize::MAX {
+            if env.model_bus(s.site).is_none() {
                 continue;
             }
             if !env.silent(s) && !env.flagged(s) {
@@ -148,7 +128,7 @@ impl Operator for Baseline1 {
                 what.push((k, PowerEnv::replace_verb()));
             }
             for (t, bus) in env.targets(k).into_iter().enumerate() {
-                if index[bus] != usize::MAX {
+                if env.model_bus(bus).is_some() {
                     options.push(Repair { covers: covers(bus, true), cost: env.config().costs.relocate });
                     what.push((k, PowerEnv::relocate_verb(t)));
                 }
@@ -159,7 +139,7 @@ impl Operator for Baseline1 {
         options.retain(|_| *keep.next().unwrap_or(&false));
         let mut keep = affordable.iter();
         what.retain(|_| *keep.next().unwrap_or(&false));
-        let chosen = place::cheapest_repair(&model, env.config().zero_injection, &fixed, &options)?;
+        let chosen = place::cheapest_repair(model, env.config().zero_injection, &fixed, &options)?;
         for r in chosen {
             let (k, verb) = what[r];
             if let Some(slot) = env.work_list().iter().position(|&w| w == k) {
@@ -184,6 +164,19 @@ pub struct Evaluation {
     pub mean_recovered: f64,
     /// Attack draws discarded because they left the network observable.
     pub redraws: u64,
+    /// Episodes and successes per scenario (see [`scenario`]).
+    pub scenarios: std::collections::BTreeMap<&'static str, (usize, usize)>,
+}
+
+/// An episode's scenario as the evaluation breaks it down: whether its
+/// attack brought a jammed channel, a line out, both, or neither.
+pub fn scenario(attack: &super::Attack) -> &'static str {
+    match (attack.jammed.is_some(), attack.outage.is_some()) {
+        (false, false) => "faults",
+        (true, false) => "faults+jam",
+        (false, true) => "faults+outage",
+        (true, true) => "faults+jam+outage",
+    }
 }
 
 /// Runs `policy` for `episodes` episodes, the i-th seeded `seed + i`.
@@ -191,9 +184,11 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
     let mut env = PowerEnv::new(cfg.clone())?;
     let mut obs = vec![0.0; env.layout().len()];
     let (mut wins, mut ret, mut cost, mut rec) = (0, 0.0, 0.0, 0.0);
+    let mut scenarios = std::collections::BTreeMap::new();
     for i in 0..episodes {
         env.reset(Some(seed + i as u64), &mut obs);
         policy.reset(&env);
+        let kind = scenario(env.attack());
         loop {
             let s = env.step(policy.act(&env)?, &mut obs);
             ret += f64::from(s.reward);
@@ -202,6 +197,8 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
             }
         }
         wins += usize::from(env.success());
+        let e: &mut (usize, usize) = scenarios.entry(kind).or_default();
+        *e = (e.0 + 1, e.1 + usize::from(env.success()));
         cost += env.spent();
         rec += env.observed().iter().filter(|&&o| o).count() as f64 - env.base_count() as f64;
     }
@@ -213,5 +210,6 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
         mean_cost: cost / n,
         mean_recovered: rec / n,
         redraws: env.redraws(),
+        scenarios,
     })
 }

@@ -141,14 +141,31 @@ impl ObsLayout {
     pub fn targets(&self) -> usize {
         self.covered() + 1
     }
-    pub fn readings(&self) -> usize {
+    /// The buses this sensor would make observable in the operator's
+    /// model if its data were good and full, as a share of the model's dark buses.
+    pub fn gain(&self) -> usize {
         self.targets() + self.relocations
+    }
+    /// The share of the sensors on its channel in its section whose
+    /// telemetry is silent: a communications alarm (a jam silences them all).
+    pub fn peers_silent(&self) -> usize {
+        self.gain() + 1
+    }
+    /// Per verb, 1 where it was tried on this sensor this episode without effect.
+    pub fn tried(&self) -> usize {
+        self.peers_silent() + 1
+    }
+    pub fn readings(&self) -> usize {
+        self.tried() + self.verbs()
     }
     pub fn block(&self) -> usize {
         self.readings() + 2 * self.rows
     }
+    /// The tail after the slots: the budget left, the steps left and the
+    /// model's dark buses (as a share of its buses).
+    pub const TAIL: usize = 3;
     pub fn len(&self) -> usize {
-        self.slots * self.block() + 2
+        self.slots * self.block() + Self::TAIL
     }
     pub fn is_empty(&self) -> bool {
         false
@@ -200,6 +217,35 @@ fn sections(grid: &Grid, size: usize) -> Vec<usize> {
     out
 }
 
+/// The operator's model of the network where coverage leaves buses out:
+/// the covered buses, renumbered, and the lines among them (with any
+/// outage, which its topology processor sees), with their zero-injection
+/// flags. Baseline 1 plans on it, and the observation's gains and dark
+/// count come from its observability analysis.
+#[derive(Clone, Debug)]
+struct Model {
+    net: Network,
+    /// Each bus's index in `net`; `usize::MAX` outside the model.
+    index: Vec<usize>,
+}
+
+impl Model {
+    fn new(net: &Network, covered: &[bool]) -> Self {
+        let mut index = vec![usize::MAX; net.len()];
+        let buses: Vec<usize> = (0..net.len()).filter(|&b| covered[b]).collect();
+        buses.iter().enumerate().for_each(|(i, &b)| index[b] = i);
+        let links: Vec<(usize, usize)> = buses
+            .iter()
+            .flat_map(|&b| net.adjacency[b].iter().map(move |&j| (b, j)))
+            .filter(|&(b, j)| b < j && index[j] != usize::MAX)
+            .map(|(b, j)| (index[b], index[j]))
+            .collect();
+        let names = buses.iter().map(|&b| net.names[b].clone()).collect();
+        let zi = buses.iter().map(|&b| net.zero_injection[b]).collect();
+        Self { net: Network::from_links(names, &links, zi), index }
+    }
+}
+
 /// A bus index as an observation value in (0, 1]; 0 means none.
 fn site_code(bus: usize, n: usize) -> f32 {
     (bus + 1) as f32 / n as f32
@@ -233,6 +279,9 @@ struct State {
     /// where the last step's solve left them (`None`: at a reset, where
     /// they settle at the loads' level).
     controls: Option<ControlState>,
+    /// Per sensor, a bit per verb tried on it without effect since its
+    /// last action that had one (see [`PowerEnv::step`]).
+    tried: Vec<u32>,
 }
 
 pub struct PowerEnv {
@@ -258,6 +307,12 @@ pub struct PowerEnv {
     /// Drift steps whose flow did not converge (see `step`).
     drift_held: u64,
     observed: Vec<bool>,
+    /// The operator's model of the network after the outage, where
+    /// coverage leaves buses out (`None`: every bus, so `net` itself).
+    model: Option<Model>,
+    /// What its observability analysis finds, over the model's buses.
+    model_observed: Vec<bool>,
+    model_count: usize,
     /// Sensor indices in work-list order.
     list: Vec<usize>,
     physics: PowerPhysics,
@@ -307,6 +362,7 @@ impl PowerEnv {
             episode_redraws: 0,
             loads: grid.nominal_loads(),
             controls: None,
+            tried: vec![0; grid.deployment.len()],
         };
         let net = grid.net.clone();
         let n = grid.net.len();
@@ -329,6 +385,9 @@ impl PowerEnv {
             sections: section_of.iter().max().map_or(1, |m| m + 1),
             section_of,
             observed: vec![false; n],
+            model: None,
+            model_observed: Vec::new(),
+            model_count: 0,
             list: Vec::new(),
             physics,
         };
@@ -439,6 +498,80 @@ impl PowerEnv {
     fn observe(&mut self) {
         self.observed = numerical_from(&self.net, self.direct(), self.cfg.zero_injection).0;
         self.state.count = self.observed.iter().filter(|&&o| o).count();
+        self.model_observed = match &self.model {
+            None => self.observed.clone(),
+            Some(m) => numerical_from(&m.net, self.model_direct(), self.cfg.zero_injection).0,
+        };
+        self.model_count = self.model_observed.iter().filter(|&&o| o).count();
+    }
+
+    /// The operator's model network (see [`Model`]): the covered buses
+    /// and the lines among them, after the outage.
+    pub fn model_network(&self) -> &Network {
+        self.model.as_ref().map_or(&self.net, |m| &m.net)
+    }
+
+    /// `bus`'s index in [`PowerEnv::model_network`], if the model holds it.
+    pub fn model_bus(&self, bus: usize) -> Option<usize> {
+        match &self.model {
+            None => Some(bus),
+            Some(m) => Some(m.index[bus]).filter(|&i| i != usize::MAX),
+        }
+    }
+
+    /// The model's buses its observability analysis finds dark.
+    pub fn model_dark(&self) -> usize {
+        self.model_observed.len() - self.model_count
+    }
+
+    /// The model's buses a sensor at `site` measures directly: its own and,
+    /// reporting currents, its neighbours in the model.
+    fn model_covers(&self, site: usize, full: bool) -> impl Iterator<Item = usize> + '_ {
+        let net = self.model_network();
+        let i = self.model_bus(site);
+        i.into_iter().chain(i.filter(|_| full).into_iter().flat_map(|i| net.adjacency[i].iter().copied()))
+    }
+
+    /// [`PowerEnv::direct`] over the model: what the good data of the
+    /// covered sensors measures.
+    fn model_direct(&self) -> Vec<bool> {
+        let mut seen = vec![false; self.model_network().len()];
+        for s in self.state.sensors.iter().filter(|s| !self.silent(s) && !self.flagged(s)) {
+            self.model_covers(s.site, s.full).for_each(|b| seen[b] = true);
+        }
+        seen
+    }
+
+    /// How many of the model's dark buses sensor `k` would make observable
+    /// if its data were good and full, given the model's direct
+    /// measurements `base` (0 outside the model). What an operator's
+    /// observability analysis answers from the covered model alone.
+    pub fn gain(&self, k: usize, base: &[bool]) -> usize {
+        let s = &self.state.sensors[k];
+        // Unit rows of buses the analysis already finds observable lie in
+        // H's row space, so they add nothing.
+        if (!self.silent(s) && !self.flagged(s) && s.full)
+            || self.model_covers(s.site, true).all(|b| self.model_observed[b])
+        {
+            return 0;
+        }
+        let mut seen = base.to_vec();
+        self.model_covers(s.site, true).for_each(|b| seen[b] = true);
+        let after = numerical_from(self.model_network(), seen, self.cfg.zero_injection).0;
+        after.iter().filter(|&&o| o).count().saturating_sub(self.model_count)
+    }
+
+    /// Whether `verb` was tried on sensor `k` without effect since its last
+    /// action that had one.
+    pub fn tried(&self, k: usize, verb: usize) -> bool {
+        self.state.tried[k] >> verb & 1 == 1
+    }
+
+    /// What the operator sees change when an action takes effect: the
+    /// sensor's telemetry and the model's observable count.
+    fn seen_effect(&self, k: usize) -> (bool, bool, usize) {
+        let s = &self.state.sensors[k];
+        (self.silent(s), self.flagged(s), self.model_count)
     }
 
     /// Recomputes what follows from the state: topology, voltages, observability, work list.
@@ -452,6 +585,7 @@ impl PowerEnv {
                 net.adjacency[p].retain(|&j| j != q);
                 net.adjacency[q].retain(|&j| j != p);
             }
+            self.model = self.grid.covered.contains(&false).then(|| Model::new(&net, &self.grid.covered));
             self.net = net;
             self.net_outage = Some(a.outage);
         }
@@ -630,6 +764,7 @@ impl PowerEnv {
         self.state.attack = attack;
         self.state.spent = 0.0;
         self.state.steps = 0;
+        self.state.tried = vec![0; self.state.sensors.len()];
         self.state.done = false;
         self.state.noise_seed = self.state.rng.random();
         self.rebuild()?;
@@ -684,18 +819,22 @@ impl PowerEnv {
 
     /// Whether `verb` on sensor `k` is affordable and can change something,
     /// judged on what the operator sees (the alarms, the mode, the free
-    /// buses nearby), never on the hidden fault: re-enabling needs an alarm,
-    /// a replacement an alarm or a voltage-only sensor, a channel change a
-    /// second channel, a relocation its target. `targets` are `k`'s.
+    /// buses nearby, what it already tried), never on the hidden fault:
+    /// re-enabling needs an alarm, a replacement an alarm or a
+    /// voltage-only sensor, a channel change a second channel, a relocation
+    /// its target. A re-enable or a replacement tried without effect is
+    /// masked until an action on the sensor has one: each leaves the sensor
+    /// as it left it the first time, so it would fail the same way.
+    /// `targets` are `k`'s.
     fn can(&self, k: usize, verb: usize, targets: &[usize]) -> bool {
         let s = &self.state.sensors[k];
         let alarm = self.silent(s) || self.flagged(s);
         self.cost(verb) <= self.budget_left() + 1e-9
             && match verb {
-                REENABLE => alarm,
+                REENABLE => alarm && !self.tried(k, REENABLE),
                 CHANNEL => self.cfg.channels > 1,
                 MODE => true,
-                REPLACE => alarm || !s.full,
+                REPLACE => (alarm || !s.full) && !self.tried(k, REPLACE),
                 v => v - RELOCATE < targets.len(),
             }
     }
@@ -790,6 +929,13 @@ impl PowerEnv {
         let mut rng = NoiseRng(ChaCha8Rng::seed_from_u64(self.state.noise_seed));
         let taken = if l.relocations > 0 { self.occupied() } else { Vec::new() };
         let mut seen = vec![false; self.grid.net.len()];
+        let (base, dark) = (self.model_direct(), self.model_dark());
+        // (sensors, silent ones) per (section, channel).
+        let mut peers = vec![(0u32, 0u32); self.sections * self.cfg.channels];
+        for s in &self.state.sensors {
+            let p = &mut peers[s.section * self.cfg.channels + s.channel];
+            *p = (p.0 + 1, p.1 + u32::from(self.silent(s)));
+        }
         for (j, &k) in self.list.iter().enumerate() {
             let b = &mut obs[j * l.block()..(j + 1) * l.block()];
             let s = &self.state.sensors[k];
@@ -803,6 +949,14 @@ impl PowerEnv {
             b[l.covered()] = f32::from(u8::from(covered));
             for (t, bus) in self.targets_given(k, &taken, &mut seen).into_iter().enumerate() {
                 b[l.targets() + t] = site_code(bus, n);
+            }
+            if dark > 0 {
+                b[l.gain()] = self.gain(k, &base) as f32 / dark as f32;
+            }
+            let (all, quiet) = peers[s.section * self.cfg.channels + s.channel];
+            b[l.peers_silent()] = quiet as f32 / all as f32;
+            for verb in 0..l.verbs() {
+                b[l.tried() + verb] = f32::from(u8::from(self.tried(k, verb)));
             }
             if silent || !covered {
                 continue;
@@ -828,6 +982,7 @@ impl PowerEnv {
         let tail = l.slots * l.block();
         obs[tail] = (self.budget_left() / self.cfg.budget.max(1e-9)) as f32;
         obs[tail + 1] = 1.0 - self.state.steps as f32 / self.cfg.max_steps as f32;
+        obs[tail + 2] = dark as f32 / self.model_observed.len().max(1) as f32;
     }
 }
 
@@ -894,10 +1049,12 @@ impl Env for PowerEnv {
         // only uses a step); `VecEnv::step` rejects one before it gets here.
         let finish = action == self.finish_action();
         let spent = self.state.spent;
+        let mut acted = None;
         if action < self.finish_action()
             && let Some(&k) = self.list.get(action / verbs)
         {
-            self.act(k, action % verbs);
+            let seen = self.seen_effect(k);
+            acted = self.act(k, action % verbs).then_some((k, action % verbs, seen));
         }
         let cost = self.state.spent - spent;
         if self.cfg.drift {
@@ -917,6 +1074,17 @@ impl Env for PowerEnv {
         } else {
             self.observe();
             self.rank();
+        }
+        // The operator's memory of what failed: a verb whose action changed
+        // neither the sensor's telemetry nor the model's observable count is
+        // marked tried; any action on it that does clears its marks, since
+        // what it tried may work from where it stands now.
+        if let Some((k, verb, seen)) = acted {
+            if self.seen_effect(k) == seen {
+                self.state.tried[k] |= 1 << verb;
+            } else {
+                self.state.tried[k] = 0;
+            }
         }
         self.state.noise_seed = self.state.rng.random();
         let terminated = finish || self.state.count == self.net.len();
@@ -960,6 +1128,11 @@ impl Env for PowerEnv {
         Some(&self.physics)
     }
 
+    fn slot_shape(&self) -> Option<crate::nn::SlotShape> {
+        let l = self.layout;
+        Some(crate::nn::SlotShape { slots: l.slots, block: l.block(), tail: ObsLayout::TAIL, verbs: l.verbs() })
+    }
+
     fn episode_redraws(&self) -> u32 {
         self.state.episode_redraws
     }
@@ -974,6 +1147,7 @@ impl Env for PowerEnv {
             || state.sensors.iter().zip(&self.section_of).any(|(s, &section)| {
                 s.site >= self.grid.net.len() || s.channel >= self.cfg.channels || s.section != section
             })
+            || state.tried.len() != state.sensors.len()
         {
             return Err(Error::State("the saved sensors do not fit this network".into()));
         }

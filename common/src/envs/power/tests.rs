@@ -653,7 +653,8 @@ fn a_false_ct_at_a_hub_is_mended_by_replacing_it() {
 /// The mask is what the observation says can help: over IEEE 123 episodes
 /// of random valid play it allows `finish`, and on a present slot, if
 /// affordable, a re-enable where the slot shows an alarm, a replacement
-/// where it shows an alarm or voltage-only mode, a mode toggle, a channel
+/// where it shows an alarm or voltage-only mode (either unless the slot
+/// shows it tried without effect), a mode toggle, a channel
 /// change, and each relocation whose target the slot lists; nothing else.
 /// And stepping any masked action (each from the same saved state) leaves
 /// every sensor as it was.
@@ -680,9 +681,10 @@ fn a_masked_action_changes_no_sensor() {
                 let alarm = b[ObsLayout::SILENT] == 1.0 || b[ObsLayout::FLAGGED] == 1.0;
                 let affordable = env.cost(verb) <= env.budget_left() + 1e-9;
                 unaffordable += usize::from(!affordable);
+                let fresh = b[l.tried() + verb] == 0.0;
                 let helps = match verb {
-                    REENABLE => alarm,
-                    REPLACE => alarm || b[l.full()] == 0.0,
+                    REENABLE => alarm && fresh,
+                    REPLACE => (alarm || b[l.full()] == 0.0) && fresh,
                     MODE | CHANNEL => true,
                     v => b[l.targets() + v - RELOCATE] != 0.0,
                 };
@@ -710,4 +712,108 @@ fn a_masked_action_changes_no_sensor() {
     }
     println!("{masked} masked ({unaffordable} unaffordable), {valid} allowed");
     assert!(masked > 0 && valid > 0 && unaffordable > 0);
+}
+
+/// The repair that makes a slot's sensor good and full (a replacement, or
+/// a channel change off a jam for a sound one), chosen from the hidden
+/// state as a checker may; `None` where no single action does.
+fn mending(env: &PowerEnv, k: usize) -> Option<usize> {
+    let s = &env.sensors()[k];
+    if env.attack().jammed == Some((s.section, s.channel)) {
+        (s.fault == Fault::None && s.full).then_some(CHANNEL)
+    } else {
+        (env.silent(s) || env.flagged(s) || !s.full).then_some(REPLACE)
+    }
+}
+
+/// A slot's gain is what mending its sensor recovers, checked by taking
+/// that action: over IEEE 123 resets at coverage 1.0 and 0.6, the model's
+/// dark count (the observation's tail) falls by the slot's gain, and at
+/// coverage 1.0, where the model is the network, so do the true dark buses.
+/// Slots with nothing to mend show no gain.
+#[test]
+fn a_slots_gain_is_what_mending_its_sensor_recovers() {
+    for coverage in [1.0, 0.6] {
+        let cfg = PowerConfig { coverage, ..PowerConfig::with_case("ieee123") };
+        let mut env = PowerEnv::new(cfg).unwrap();
+        let l = env.layout();
+        let (mut obs, mut after) = (vec![0.0; l.len()], vec![0.0; l.len()]);
+        let (mut gained, mut idle) = (0, 0);
+        for seed in 0..30 {
+            env.reset(Some(seed), &mut obs);
+            let dark = env.model_dark();
+            let buses = env.model_network().len() as f32;
+            assert_eq!((obs[l.slots * l.block() + 2] * buses).round() as usize, dark);
+            for (j, &k) in env.work_list().to_vec().iter().enumerate() {
+                let gain = (obs[j * l.block() + l.gain()] * dark as f32).round() as usize;
+                let Some(verb) = mending(&env, k) else { continue };
+                let (saved, count) = (env.save_state(), env.state.count);
+                env.step(env.action(j, verb), &mut after);
+                let s = &env.sensors()[k];
+                assert!(
+                    !env.silent(s) && !env.flagged(s) && s.full,
+                    "seed {seed}: verb {verb} left sensor {k} unmended"
+                );
+                assert_eq!(dark - env.model_dark(), gain, "coverage {coverage}, seed {seed}, slot {j}");
+                if coverage == 1.0 {
+                    assert_eq!(env.state.count - count, gain, "seed {seed}, slot {j}: the true count");
+                }
+                if gain > 0 {
+                    gained += 1
+                } else {
+                    idle += 1
+                }
+                env.load_state(&saved).unwrap();
+            }
+            for j in env.work_list().len()..l.slots {
+                assert_eq!(obs[j * l.block() + l.gain()], 0.0);
+            }
+        }
+        println!("coverage {coverage}: {gained} mendings gained, {idle} gained nothing");
+        assert!(gained > 30 && idle > 30, "coverage {coverage}: {gained} gained, {idle} idle");
+    }
+}
+
+/// The operator's memory and its communications alarm: a jammed sensor's
+/// slot shows every sensor on its channel silent, one silenced alone its
+/// share. A re-enable on a jammed sensor changes nothing
+/// it can see, so the slot shows it tried and the mask drops it; a channel
+/// change off the jam brings the telemetry back and clears the marks. A
+/// re-enable that revives a silenced sensor leaves no mark.
+#[test]
+fn a_repair_tried_without_effect_is_remembered_and_masked_until_one_works() {
+    let mut env = PowerEnv::new(PowerConfig::with_case("ieee123")).unwrap();
+    let l = env.layout();
+    let (mut obs, mut mask) = (vec![0.0; l.len()], vec![false; l.actions()]);
+    env.reset(Some(3), &mut obs);
+    let loads = env.loads().clone();
+    let s = env.sensors()[5].clone();
+    let jam = Attack { outage: None, jammed: Some((s.section, s.channel)), faults: Vec::new() };
+    env.reset_to(jam, loads.clone(), &mut obs).unwrap();
+    let slot = |env: &PowerEnv| env.work_list().iter().position(|&w| w == 5).unwrap();
+    let tried = |obs: &[f32], j: usize, verb: usize| obs[j * l.block() + l.tried() + verb];
+    let j = slot(&env);
+    assert!(env.silent(&env.sensors()[5]));
+    assert_eq!(obs[j * l.block() + l.peers_silent()], 1.0, "a jam silences every sensor on its channel");
+    assert_eq!(tried(&obs, j, REENABLE), 0.0);
+    env.action_mask(&mut mask);
+    assert!(mask[env.action(j, REENABLE)]);
+    env.step(env.action(j, REENABLE), &mut obs);
+    let j = slot(&env);
+    assert_eq!(tried(&obs, j, REENABLE), 1.0, "a re-enable under a jam did nothing the operator sees");
+    env.action_mask(&mut mask);
+    assert!(!mask[env.action(j, REENABLE)] && mask[env.action(j, CHANNEL)]);
+    env.step(env.action(j, CHANNEL), &mut obs);
+    assert!(!env.silent(&env.sensors()[5]), "off the jammed channel");
+    let j = env.work_list().iter().position(|&w| w == 5).unwrap();
+    assert!((0..l.verbs()).all(|v| tried(&obs, j, v) == 0.0), "the channel change worked, so the marks clear");
+
+    let silenced = Attack { outage: None, jammed: None, faults: vec![(5, Fault::Silenced, (1.0, 0.0))] };
+    env.reset_to(silenced, loads, &mut obs).unwrap();
+    let peers = env.sensors().iter().filter(|o| (o.section, o.channel) == (s.section, s.channel)).count();
+    assert_eq!(obs[slot(&env) * l.block() + l.peers_silent()], 1.0 / peers as f32);
+    env.step(env.action(slot(&env), REENABLE), &mut obs);
+    let j = slot(&env);
+    assert!(!env.silent(&env.sensors()[5]));
+    assert!((0..l.verbs()).all(|v| tried(&obs, j, v) == 0.0));
 }
