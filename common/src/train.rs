@@ -431,14 +431,14 @@ impl Learner {
         r: &Rollout,
         rewards: &[f32],
         discounts: &[f32],
-        truncated: &[(usize, &[f32])],
+        truncated: &(Vec<usize>, Vec<f32>),
     ) -> (LossStats, AdamStats, Vec<f32>) {
         let (n, m, a, gamma) = (r.steps(), r.num_envs, self.agent.n_actions, self.gamma);
         let mut rewards = rewards.to_vec();
-        if !truncated.is_empty() {
-            let obs: Vec<f32> = truncated.iter().flat_map(|(_, o)| o.iter().copied()).collect();
-            let v = self.agent.values(&obs, truncated.len(), &mut self.aux);
-            for ((k, _), v) in truncated.iter().zip(v) {
+        let (steps, obs) = truncated;
+        if !steps.is_empty() {
+            let v = self.agent.values(obs, steps.len(), &mut self.aux);
+            for (k, v) in steps.iter().zip(v) {
                 rewards[*k] += gamma * v;
             }
         }
@@ -514,8 +514,9 @@ impl Learner {
         let discounts: Vec<f32> =
             r.terminated.iter().zip(&r.truncated).map(|(&d, &t)| if d || t { 0.0 } else { gamma }).collect();
         // A time-limit cut bootstraps from its final observation; a terminal one does not.
-        let truncated: Vec<(usize, &[f32])> =
-            r.final_obs.iter().filter(|(k, _)| r.truncated[*k]).map(|(k, o)| (*k, &o[..])).collect();
+        let cut = || r.final_obs.iter().filter(|(k, _)| r.truncated[*k]);
+        let truncated: (Vec<usize>, Vec<f32>) =
+            (cut().map(|(k, _)| *k).collect(), cut().flat_map(|(_, o)| o.iter().copied()).collect());
         let mut stats = Vec::with_capacity(self.epochs);
         for _ in 0..self.epochs {
             stats.push(self.policy_step(r, &rewards, &discounts, &truncated));
