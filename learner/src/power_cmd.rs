@@ -5,8 +5,11 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context, Result, anyhow, bail};
+use imsm_common::checkpoint;
 use imsm_common::env::Env;
+use imsm_common::envs::power::surprise::SurpriseTally;
 use imsm_common::envs::power::{self, Baseline1, Operator, PowerConfig, PowerEnv, RandomOperator, Sensor};
+use imsm_common::intrinsic::{self, Method};
 use imsm_common::train::TrainConfig;
 use plotters::prelude::*;
 
@@ -109,6 +112,18 @@ pub fn dump_readings(cfg: &TrainConfig, p: &PowerConfig, dir: &Path) -> Result<(
     Ok(())
 }
 
+/// The trained run's intrinsic module, where it had one, to score the
+/// evaluation's transitions.
+fn surprise(dir: &Path, trained: &TrainConfig, obs_dim: usize, n_actions: usize) -> Result<Option<SurpriseTally>> {
+    if trained.intrinsic.method == Method::None {
+        return Ok(None);
+    }
+    let ck = checkpoint::load(dir)?;
+    let mut module = intrinsic::build(&trained.intrinsic, &trained.env, obs_dim, n_actions, trained.seed)?;
+    module.load_blobs(&ck.blobs).with_context(|| format!("the intrinsic module in checkpoint {}", dir.display()))?;
+    Ok(Some(SurpriseTally::new(module, obs_dim)))
+}
+
 pub fn eval(
     cfg: &TrainConfig,
     p: &PowerConfig,
@@ -116,11 +131,19 @@ pub fn eval(
     ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
     episodes: usize,
 ) -> Result<()> {
-    let mut op = operator(cfg, policy, ck)?;
     let env = PowerEnv::new(p.clone())?;
     let (l, sensors, buses) = (env.layout(), env.sensors().len(), env.grid().net.len());
+    let mut surprise = match (&ck, policy.checkpoint.as_deref()) {
+        (Some((trained, _)), Some(dir)) => surprise(dir, trained, l.len(), l.actions())?,
+        _ => None,
+    };
+    let mut op = operator(cfg, policy, ck)?;
     // `env` stays alive so that `evaluate` shares its grid rather than rebuilding it.
-    let e = power::evaluate(p, op.as_mut(), episodes, cfg.seed)?;
+    let e = power::evaluate_watched(p, op.as_mut(), episodes, cfg.seed, &mut |w| {
+        if let Some(s) = surprise.as_mut() {
+            s.watch(w);
+        }
+    })?;
     drop(env);
     let wins = (e.success_rate * episodes as f64).round() as usize;
     let (lo, hi) = wilson(wins, episodes);
@@ -144,7 +167,15 @@ pub fn eval(
             "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
             "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
             "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered, "redraws": e.redraws,
-            "scenarios": scenarios,
+            "scenarios": scenarios, "surprise": surprise.as_ref().map(|s| serde_json::json!({
+                "method": s.module().name(),
+                "restoring": { "steps": s.restoring.steps, "mean": s.restoring.mean() },
+                "unchanged": { "steps": s.unchanged.steps, "mean": s.unchanged.mean() },
+                "by_verb": s.by_verb.iter().map(|(v, [r, u])| ((*v).to_string(), serde_json::json!({
+                    "restoring": { "steps": r.steps, "mean": r.mean() },
+                    "unchanged": { "steps": u.steps, "mean": u.mean() },
+                }))).collect::<serde_json::Map<_, _>>(),
+            })),
             "buses": buses, "sensors": sensors, "obs_dim": l.len(), "actions": l.actions(),
         })
     );

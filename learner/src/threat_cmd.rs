@@ -28,7 +28,7 @@ pub struct PolicyArgs {
     /// A trained policy: the checkpoint directory of a `learner run`. Its
     /// stored config is the base that `--config` and the flags override.
     #[arg(long)]
-    checkpoint: Option<PathBuf>,
+    pub(crate) checkpoint: Option<PathBuf>,
     /// With `--checkpoint`: take the policy's most likely action instead of
     /// sampling it, as a deterministic planner does.
     #[arg(long, requires = "checkpoint")]

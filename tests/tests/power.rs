@@ -69,13 +69,34 @@ fn the_power_environment_trains_through_the_learner_and_an_actor_with_every_intr
         );
         let ups = imsm_tests::updates(&m);
         assert_eq!(ups.len(), 6, "{method}");
-        let ck = imsm_common::checkpoint::load(&ck).unwrap();
+        let ck_dir = ck;
+        let ck = imsm_common::checkpoint::load(&ck_dir).unwrap();
         assert_eq!(ck.version, 6, "{method}");
         if method != "none" {
             // The actor scored with the module and the learner trained it.
             let ji: Vec<f64> = ups.iter().filter_map(|u| u["intrinsic_mean"].as_f64()).collect();
             assert!(!ji.is_empty() && ji.iter().all(|v| v.is_finite()), "{method}: {ji:?}");
             assert!(ck.optimisers.contains_key("intrinsic"), "{method}: the learner has no optimiser for the module");
+        }
+        // `learner eval` on the checkpoint scores its transitions with the
+        // run's own module, split by what they did to the observable buses.
+        let out = std::process::Command::new(imsm_tests::bin("learner"))
+            .args(["eval", "--checkpoint", ck_dir.to_str().unwrap(), "--episodes", "5", "--seed", "1000001"])
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{method}: {}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let j = &v["surprise"];
+        if method == "none" {
+            assert!(j.is_null(), "{v}");
+            continue;
+        }
+        assert_eq!(j["method"], method, "{v}");
+        let steps = |k: &str| j[k]["steps"].as_u64().unwrap();
+        assert!(steps("restoring") > 0 && steps("restoring") + steps("unchanged") <= 5 * 16, "{method}: {j}");
+        for k in ["restoring", "unchanged"] {
+            assert!(j[k]["mean"].as_f64().is_some_and(f64::is_finite), "{method}: {j}");
         }
     }
 }

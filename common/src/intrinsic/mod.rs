@@ -182,8 +182,9 @@ pub trait IntrinsicModule: Send {
     /// The name used in configs and as the prefix of the module's blobs.
     fn name(&self) -> &'static str;
     /// Actor side: one raw intrinsic reward per transition of `rollout`
-    /// (time-major) into `out`, with no gradients. Transitions that end an
-    /// episode get 0: their o' was replaced by the reset observation.
+    /// (time-major) into `out`, with no gradients. A transition that ends an
+    /// episode is scored against the episode's final observation
+    /// ([`Rollout::final_obs`]), not the reset one that follows it.
     fn rewards(&mut self, rollout: &Rollout, out: &mut [f32]);
     /// Learner side: one gradient step on a rollout; returns named losses.
     fn update(&mut self, _rollout: &Rollout) -> Vec<(&'static str, f64)> {

@@ -181,8 +181,37 @@ pub fn scenario(attack: &super::Attack) -> &'static str {
 
 /// Runs `policy` for `episodes` episodes, the i-th seeded `seed + i`.
 pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, seed: u64) -> Result<Evaluation> {
+    evaluate_watched(cfg, policy, episodes, seed, &mut |_| {})
+}
+
+/// One step of an evaluation, for a caller that studies its transitions.
+#[derive(Debug)]
+pub struct Watched<'a> {
+    /// The observation the action was taken in, and the one it led to (the
+    /// episode's final one where it ended).
+    pub obs: &'a [f32],
+    pub action: usize,
+    /// The action's verb ([`PowerEnv::verb_name`]).
+    pub verb: &'static str,
+    pub next: &'a [f32],
+    /// Which buses were observable before the step, and after it.
+    pub observed_before: &'a [bool],
+    pub observed_after: &'a [bool],
+    /// Whether the step ended the episode.
+    pub ended: bool,
+}
+
+/// [`evaluate`], showing `watch` every step.
+pub fn evaluate_watched(
+    cfg: &PowerConfig,
+    policy: &mut dyn Operator,
+    episodes: usize,
+    seed: u64,
+    watch: &mut dyn FnMut(Watched<'_>),
+) -> Result<Evaluation> {
     let mut env = PowerEnv::new(cfg.clone())?;
     let mut obs = vec![0.0; env.layout().len()];
+    let (mut prev, mut seen) = (obs.clone(), Vec::new());
     let (mut wins, mut ret, mut cost, mut rec) = (0, 0.0, 0.0, 0.0);
     let mut scenarios = std::collections::BTreeMap::new();
     for i in 0..episodes {
@@ -190,9 +219,23 @@ pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, s
         policy.reset(&env);
         let kind = scenario(env.attack());
         loop {
-            let s = env.step(policy.act(&env)?, &mut obs);
+            prev.copy_from_slice(&obs);
+            seen.clear();
+            seen.extend_from_slice(env.observed());
+            let action = policy.act(&env)?;
+            let s = env.step(action, &mut obs);
             ret += f64::from(s.reward);
-            if s.terminated || s.truncated {
+            let ended = s.terminated || s.truncated;
+            watch(Watched {
+                obs: &prev,
+                action,
+                verb: env.verb_name(action),
+                next: &obs,
+                observed_before: &seen,
+                observed_after: env.observed(),
+                ended,
+            });
+            if ended {
                 break;
             }
         }

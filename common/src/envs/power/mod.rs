@@ -44,6 +44,7 @@
 pub mod baseline;
 pub mod config;
 pub mod grid;
+pub mod surprise;
 #[cfg(test)]
 mod tests;
 pub mod virtual_nodes;
@@ -62,7 +63,7 @@ use crate::grid::Network;
 use crate::grid::control::ControlState;
 use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
-pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, evaluate};
+pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, Watched, evaluate, evaluate_watched};
 pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
 use grid::{BusRows, Grid, Loads, Solver};
 use virtual_nodes::VirtualNodes;
@@ -799,6 +800,20 @@ impl PowerEnv {
     }
     pub fn finish_action(&self) -> usize {
         self.layout.actions() - 1
+    }
+    /// What `action` does, by name: `finish`, `reenable`, `channel`, `mode`,
+    /// `replace` or `relocate`.
+    pub fn verb_name(&self, action: usize) -> &'static str {
+        if action >= self.finish_action() {
+            return "finish";
+        }
+        match action % self.layout.verbs() {
+            REENABLE => "reenable",
+            CHANNEL => "channel",
+            MODE => "mode",
+            REPLACE => "replace",
+            _ => "relocate",
+        }
     }
     pub const fn reenable_verb() -> usize {
         REENABLE
