@@ -325,14 +325,35 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
 
     let stop = imsm_common::cli::stop_on_signals();
 
-    let mut local = match a.spawn_actors {
+    let local = match a.spawn_actors {
         0 => None,
         n => {
             let prog = ActorProgram::resolve(a.actor_bin.as_deref())?;
             let endpoint = loopback_endpoint(&zcfg)?;
-            Some(LocalActors::spawn(n, &prog, &endpoint, &cfg.distributed.run, endpoints.config_file.as_deref())?)
+            let actors =
+                LocalActors::spawn(n, &prog, &endpoint, &cfg.distributed.run, endpoints.config_file.as_deref())?;
+            Some(Arc::new(Mutex::new(actors)))
         }
     };
+    // Nobody restarts the actors this process spawned: once all of them have
+    // exited there is nothing to train on, so stop (saving the checkpoint as
+    // on a signal) and say why, rather than wait for ever.
+    let orphaned: Arc<Mutex<Option<String>>> = Arc::default();
+    if let Some(l) = &local {
+        let (l, stop, orphaned) = (l.clone(), stop.clone(), orphaned.clone());
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                let ends = l.lock().map(|mut l| l.all_exited()).unwrap_or(None);
+                if let Some(ends) = ends {
+                    tracing::error!(actors = ends, "every spawned actor has exited: stopping");
+                    *orphaned.lock().unwrap_or_else(|e| e.into_inner()) = Some(ends);
+                    stop.store(true, Ordering::SeqCst);
+                    break;
+                }
+            }
+        });
+    }
 
     let out = a.metrics.as_deref().map(JsonlWriter::create).transpose()?;
     let ctx = TrainLoop {
@@ -352,14 +373,24 @@ async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     };
     let trainer = std::thread::Builder::new().name("train".into()).spawn(move || ctx.run(core))?;
     let result = tokio::task::spawn_blocking(move || trainer.join()).await?;
-    if let Some(l) = local.as_mut() {
+    if let Some(l) = &local
+        && let Ok(mut l) = l.lock()
+    {
         l.stop(Duration::from_secs(5));
     }
     let _ = session.close().await;
-    match result {
+    let result = match result {
         Ok(r) => r,
         Err(_) => bail!("training thread panicked"),
+    };
+    if let Some(ends) = orphaned.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        result?;
+        bail!(
+            "every actor --spawn-actors started has exited ({ends}), so the learner stopped at its last \
+             checkpoint; see the actors' errors above"
+        );
     }
+    result
 }
 
 /// Publishes the newest bytes in `rx` on `key` each time they change. A

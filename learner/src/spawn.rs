@@ -77,6 +77,18 @@ impl LocalActors {
         Ok(Self { children })
     }
 
+    /// Once every actor has exited (and only then), how each one ended.
+    pub fn all_exited(&mut self) -> Option<String> {
+        let mut ends = Vec::with_capacity(self.children.len());
+        for (id, c) in &mut self.children {
+            match c.try_wait() {
+                Ok(Some(status)) => ends.push(format!("{id}: {status}")),
+                Ok(None) | Err(_) => return None,
+            }
+        }
+        (!ends.is_empty()).then(|| ends.join(", "))
+    }
+
     /// SIGTERM to all, then SIGKILL to any still running after `grace`.
     pub fn stop(&mut self, grace: Duration) {
         for (_, c) in &self.children {

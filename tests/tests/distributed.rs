@@ -246,3 +246,21 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
     wait_update(&m, Duration::from_secs(10), "training to go on", |u| version(u) > v + 20);
     session.close().wait().unwrap();
 }
+
+/// Nobody restarts the actors `--spawn-actors` starts: once all of them
+/// have exited the learner stops and says so, rather than wait for ever
+/// (an IEEE-size trajectory Zenoh would not carry once left it so).
+#[test]
+fn a_learner_whose_spawned_actors_have_all_exited_stops_with_an_error_naming_them() {
+    let _g = serial();
+    let dir = scratch("orphaned");
+    let mut l =
+        learner(&dir, "learner", "orphaned", free_port(), &["--spawn-actors", "2", "--actor-bin", "/bin/false"]);
+    let status = l.wait_timeout(Duration::from_secs(60)).expect("the learner kept waiting without its actors");
+    assert!(!status.success());
+    let log = l.log();
+    assert!(
+        log.contains("every actor --spawn-actors started has exited") && log.contains("actor-1: exit status: 1"),
+        "{log}"
+    );
+}
