@@ -7,7 +7,7 @@ use std::path::Path;
 use anyhow::{Context, Result, anyhow, bail};
 use imsm_common::checkpoint;
 use imsm_common::env::Env;
-use imsm_common::envs::power::surprise::SurpriseTally;
+use imsm_common::envs::power::surprise::{SurpriseTally, Tally};
 use imsm_common::envs::power::{self, Baseline1, Operator, PowerConfig, PowerEnv, RandomOperator, Sensor};
 use imsm_common::intrinsic::{self, Method};
 use imsm_common::train::TrainConfig;
@@ -167,15 +167,16 @@ pub fn eval(
             "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
             "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
             "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered, "redraws": e.redraws,
-            "scenarios": scenarios, "surprise": surprise.as_ref().map(|s| serde_json::json!({
-                "method": s.module().name(),
-                "restoring": { "steps": s.restoring.steps, "mean": s.restoring.mean() },
-                "unchanged": { "steps": s.unchanged.steps, "mean": s.unchanged.mean() },
-                "by_verb": s.by_verb.iter().map(|(v, [r, u])| ((*v).to_string(), serde_json::json!({
+            "scenarios": scenarios, "surprise": surprise.as_ref().map(|s| {
+                let split = |r: &Tally, u: &Tally| serde_json::json!({
                     "restoring": { "steps": r.steps, "mean": r.mean() },
                     "unchanged": { "steps": u.steps, "mean": u.mean() },
-                }))).collect::<serde_json::Map<_, _>>(),
-            })),
+                });
+                let mut out = split(&s.restoring, &s.unchanged);
+                out["method"] = s.module().name().into();
+                out["by_verb"] = s.by_verb.iter().map(|(v, [r, u])| ((*v).to_string(), split(r, u))).collect();
+                out
+            }),
             "buses": buses, "sensors": sensors, "obs_dim": l.len(), "actions": l.actions(),
         })
     );
