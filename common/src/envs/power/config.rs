@@ -112,6 +112,15 @@ pub struct PowerConfig {
     /// At most this many sensors are shown and acted on, alarms first, then
     /// by how many buses only they observe.
     pub candidates: usize,
+    /// The most readings (complex rows) a slot of the observation shows: a
+    /// PMU's voltages, then its branch currents in the file's order. A PMU
+    /// that reads more (a service transformer's secondary with 168 drops
+    /// on EPRI's ckt7 reads 510) shows its first `slot_rows`, with a
+    /// warning naming it; the power flow and the observability analysis use
+    /// every row. 0 shows them all. The default, 24, is above every bus of
+    /// the bundled IEEE cases (at most 15 rows), so it cuts only utility
+    /// feeders' secondaries.
+    pub slot_rows: usize,
     pub reward: RewardMode,
     /// Relative σ of a reading's Gaussian error.
     pub noise_std: f64,
@@ -160,6 +169,7 @@ impl Default for PowerConfig {
             max_steps: 16,
             relocations: 2,
             candidates: 64,
+            slot_rows: 24,
             reward: RewardMode::Sparse,
             noise_std: 0.02,
             outlier_prob: 0.02,
@@ -210,6 +220,9 @@ impl PowerConfig {
         }
         if self.candidates == 0 || self.candidates > 4096 {
             return f("candidates", format!("must be in 1..=4096, got {}", self.candidates));
+        }
+        if self.slot_rows != 0 && !(3..=4096).contains(&self.slot_rows) {
+            return f("slot_rows", format!("must be 0 (every row) or in 3..=4096, got {}", self.slot_rows));
         }
         if self.relocations > 16 {
             return f("relocations", format!("must be at most 16, got {}", self.relocations));

@@ -54,6 +54,14 @@ pub struct BusRows {
     pub voltages: usize,
 }
 
+impl BusRows {
+    /// How many rows a slot `width` rows wide shows from these: the
+    /// voltages, and with `full` the currents after them, in order.
+    pub fn shown(&self, full: bool, width: usize) -> usize {
+        (if full { self.rows.len() } else { self.voltages }).min(width)
+    }
+}
+
 /// IMSM's latent: the per-unit voltages of the states a Kron reduction
 /// keeps (every bus of a MATPOWER case), and each bus's rows over them.
 /// A feeder's eliminated nodes carry no injection, so their voltages are
@@ -234,7 +242,8 @@ pub struct Grid {
     pub rows: Vec<BusRows>,
     /// IMSM's latent and the same rows over it.
     pub latent: Latent,
-    /// The most readings any bus's PMU has: the observation's slot width.
+    /// The most readings any bus's PMU has (the observation shows at most
+    /// [`PowerConfig::slot_rows`] of them).
     pub max_rows: usize,
     /// Node voltages (the file's units) at nominal load: every solve starts here.
     pub nominal: Vec<c64>,

@@ -181,6 +181,36 @@ impl ObsLayout {
 
 /// The deployment, sound, in full mode, spread over the channels in turn,
 /// each in its section.
+/// A slot's width in rows: the most any bus's PMU reads, at most
+/// `slot_rows` (0: no limit). Where that cuts a PMU's rows, it says which,
+/// once per grid and width: the physics and the observability analysis
+/// still use them all, the observation shows the first ones.
+fn slot_width(grid: &Grid, slot_rows: usize) -> usize {
+    static WARNED: std::sync::Mutex<Vec<(String, usize)>> = std::sync::Mutex::new(Vec::new());
+    if slot_rows == 0 || grid.max_rows <= slot_rows {
+        return grid.max_rows;
+    }
+    let mut warned = WARNED.lock().unwrap_or_else(|p| p.into_inner());
+    if !warned.contains(&(grid.name.clone(), slot_rows)) {
+        warned.push((grid.name.clone(), slot_rows));
+        let mut cut: Vec<usize> = (0..grid.rows.len()).filter(|&b| grid.rows[b].rows.len() > slot_rows).collect();
+        cut.sort_by_key(|&b| std::cmp::Reverse(grid.rows[b].rows.len()));
+        let shown: Vec<String> =
+            cut.iter().take(4).map(|&b| format!("{} ({})", grid.net.names[b], grid.rows[b].rows.len())).collect();
+        tracing::warn!(
+            case = %grid.name,
+            "{} of {} buses' PMUs read more than env.slot_rows = {slot_rows} rows ({}{}): a slot shows each \
+             one's voltages and its first currents up to {slot_rows} rows, while the power flow and the \
+             observability analysis use every row",
+            cut.len(),
+            grid.rows.len(),
+            shown.join(", "),
+            if cut.len() > 4 { ", …" } else { "" }
+        );
+    }
+    slot_rows
+}
+
 fn deployed(grid: &Grid, channels: usize, sections: &[usize]) -> Vec<Sensor> {
     let sound = |(i, &site): (usize, &usize)| Sensor {
         site,
@@ -345,7 +375,7 @@ impl PowerEnv {
             slots: cfg.candidates.min(grid.deployment.len()),
             channels: cfg.channels,
             relocations: cfg.relocations,
-            rows: grid.max_rows,
+            rows: slot_width(&grid, cfg.slot_rows),
         };
         let section_of = sections(&grid, cfg.attack.section);
         let sensors = deployed(&grid, cfg.channels, &section_of);
@@ -926,8 +956,7 @@ impl PowerEnv {
                 continue;
             }
             let rows = self.rows_at(s.site);
-            let count = if s.full { rows.rows.len() } else { rows.voltages };
-            for (r, row) in rows.rows.iter().take(count).enumerate() {
+            for (r, row) in rows.rows.iter().take(rows.shown(s.full, l.rows)).enumerate() {
                 let at = j * l.block() + l.readings() + 2 * r;
                 let v = c64::new(f64::from(obs[at]), f64::from(obs[at + 1]));
                 out.push((s.site, row, v * row.base));
@@ -977,9 +1006,8 @@ impl PowerEnv {
                 continue;
             }
             let rows = self.rows_at(s.site);
-            let count = if s.full { rows.rows.len() } else { rows.voltages };
             let out = self.state.attack.outage.map(|o| self.grid.outages[o]);
-            for (r, row) in rows.rows.iter().take(count).enumerate() {
+            for (r, row) in rows.rows.iter().take(rows.shown(s.full, l.rows)).enumerate() {
                 let mut t: c64 = match (row.towards, out) {
                     (Some(q), Some((a, c))) if (a, c) == (s.site.min(q), s.site.max(q)) => c64::new(0.0, 0.0),
                     _ => row.coeffs.iter().map(|&(i, c)| c * self.z[i as usize]).sum(),
@@ -1240,8 +1268,7 @@ impl PowerPhysics {
         let site = site_of(b[ObsLayout::SITE], self.grid.net.len())?;
         // Over virtual nodes, the rows over the states (sparse) meet B.
         let rows = if self.virtual_nodes.is_some() { &self.grid.rows[site] } else { &self.grid.latent.rows[site] };
-        let count = if b[l.full()] > 0.5 { rows.rows.len() } else { rows.voltages };
-        Some(&rows.rows[..count])
+        Some(&rows.rows[..rows.shown(b[l.full()] > 0.5, l.rows)])
     }
 
     /// Calls `each(a, b, c)` for every term of a row over z, which adds

@@ -221,11 +221,16 @@ fn noise_free(case: &str) -> PowerConfig {
 
 #[test]
 fn physics_decodes_the_noise_free_readings_and_its_jacobian_and_vjp_match_finite_differences() {
-    for case in ["case14", "ieee123"] {
-        let cfg = noise_free(case);
+    // A slot 6 rows wide cuts IEEE 123's PMUs of more rows (up to 15):
+    // φ and g show the same first rows.
+    for (case, slot_rows) in [("case14", 24), ("ieee123", 24), ("ieee123", 6)] {
+        let cfg = PowerConfig { slot_rows, ..noise_free(case) };
         let mut env = PowerEnv::new(cfg).unwrap();
         let mut obs = vec![0.0; env.layout().len()];
         env.reset(Some(3), &mut obs);
+        assert_eq!(env.layout().rows, env.grid.max_rows.min(slot_rows));
+        let cut = env.list.iter().filter(|&&k| env.grid.rows[env.state.sensors[k].site].rows.len() > slot_rows).count();
+        assert_eq!(cut > 0, slot_rows == 6, "{case}: {cut} slots hold a PMU of more than {slot_rows} rows");
         let ph = env.physics().unwrap();
         let (f, d) = (ph.feature_dim(), ph.latent_dim());
         let mut phi = vec![0.0f32; f];
@@ -515,6 +520,7 @@ fn malformed_configs_name_the_field() {
         ("case = \"case14\"\npv_share = 0.5", "env.pv_share"),
         ("case = \"case14\"\npv_share = 1.5", "env.pv_share"),
         ("case = \"case14\"\npv_size = -1.0", "env.pv_size"),
+        ("case = \"case14\"\nslot_rows = 2", "env.slot_rows"),
         // A PMU on every bus: one silenced sensor never darkens a bus, so
         // every episode would be a free success.
         (
