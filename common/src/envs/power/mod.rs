@@ -43,6 +43,8 @@
 
 pub mod baseline;
 pub mod config;
+#[cfg(test)]
+mod exact_surprise;
 pub mod grid;
 pub mod surprise;
 #[cfg(test)]
