@@ -181,8 +181,6 @@ impl ObsLayout {
     }
 }
 
-/// The deployment, sound, in full mode, spread over the channels in turn,
-/// each in its section.
 /// A slot's width in rows: the most any bus's PMU reads, at most
 /// `slot_rows` (0: no limit). Where that cuts a PMU's rows, it says which,
 /// once per grid and width: the physics and the observability analysis
@@ -213,6 +211,8 @@ fn slot_width(grid: &Grid, slot_rows: usize) -> usize {
     slot_rows
 }
 
+/// The deployment, sound, in full mode, spread over the channels in turn,
+/// each in its section.
 fn deployed(grid: &Grid, channels: usize, sections: &[usize]) -> Vec<Sensor> {
     let sound = |(i, &site): (usize, &usize)| Sensor {
         site,
