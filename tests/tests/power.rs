@@ -143,3 +143,40 @@ fn configs_power_toml_is_the_default_environment() {
     cfg.validate().unwrap();
     assert_eq!(cfg.env, EnvConfig::Power(PowerConfig::default()));
 }
+
+/// IMSM with the exact posterior (`[intrinsic] posterior = "exact"`) on
+/// IEEE 123 at coverage 0.6: seed 1, trained 50 k steps through `learner
+/// train`, restores most of Baseline 1's evaluation episodes, and its
+/// surprise on the steps that made buses observable is more than 1.5 times
+/// that on the steps that changed nothing observable (#27's short test; the
+/// learned posterior's ratio is about 1). Random play's steps give about 2
+/// under the same surprise: the ratio measures the signal, not the policy.
+#[test]
+fn the_exact_surprise_pays_restoring_steps_more_than_unchanged_ones_after_training() {
+    let dir = scratch("power-exact");
+    let cfg = dir.join("exact.toml");
+    std::fs::write(
+        &cfg,
+        "seed = 1\ntotal_steps = 50000\n[intrinsic]\nmethod = \"imsm\"\nposterior = \"exact\"\n\
+         [env]\nname = \"power\"\ncase = \"ieee123\"\ncoverage = 0.6\n\
+         [loss]\nent_coef = 0.01\n[adam]\nlr = 0.0003\n",
+    )
+    .unwrap();
+    let ck = dir.join("ck");
+    let run = |args: &[&str]| {
+        let out =
+            std::process::Command::new(imsm_tests::bin("learner")).args(args).env("RUST_LOG", "warn").output().unwrap();
+        assert!(out.status.success(), "learner {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        out.stdout
+    };
+    run(&["train", "--config", cfg.to_str().unwrap(), "--save", ck.to_str().unwrap()]);
+    let out = run(&["eval", "--checkpoint", ck.to_str().unwrap(), "--episodes", "200", "--seed", "1000001"]);
+    let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
+    // Random play restores 0.010 of these episodes, Baseline 1 0.285.
+    assert!(v["success_rate"].as_f64().unwrap() > 0.5, "{v}");
+    let j = &v["surprise"];
+    assert_eq!(j["method"], "imsm", "{v}");
+    let mean = |k: &str| j[k]["mean"].as_f64().unwrap();
+    let ratio = mean("restoring") / mean("unchanged");
+    assert!(ratio > 1.5, "restoring over unchanged {ratio}: {j}");
+}

@@ -41,6 +41,14 @@ pub struct Step {
     pub truncated: bool,
 }
 
+/// z ~ N(mean, cov): the prior of a physics whose g is linear.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GaussianPrior {
+    pub mean: Vec<f64>,
+    /// d × d, row-major, positive definite.
+    pub cov: Vec<f64>,
+}
+
 /// A physical model an environment may offer to the intrinsic module: the
 /// measurement map φ(o) and an operator g from a latent physical state z to
 /// measurements, with its Jacobian. IMSM's decoder embeds g; see DESIGN.md.
@@ -83,6 +91,19 @@ pub trait Physics: Send + Sync {
     /// tells a physical state from noise. By default, false.
     fn direct_gains(&self, _obs: &[f32], _gains: &mut [f64]) -> bool {
         false
+    }
+    /// Where g is linear in z and the readings carry Gaussian noise of a
+    /// std [`Self::reading_std`] gives: z's prior, with which p(z | o) is
+    /// Gaussian in closed form and IMSM needs no learned posterior
+    /// (`[intrinsic] posterior = "exact"`). By default, `Ok(None)`: no such
+    /// model. An `Err` says why this physics cannot give one.
+    fn gaussian_prior(&self) -> Result<Option<GaussianPrior>> {
+        Ok(None)
+    }
+    /// Each reading's noise std in `obs`, whose readings are `phi` (where
+    /// [`Self::gaussian_prior`] gives a model).
+    fn reading_std(&self, _obs: &[f32], _phi: &[f32], std: &mut [f64]) {
+        std.fill(1.0);
     }
     /// The vector–Jacobian product (∂g/∂z)ᵀ·r, which backprop needs. The
     /// default forms the Jacobian; sparse models override it.

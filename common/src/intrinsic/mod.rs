@@ -6,6 +6,7 @@
 //! with a learned decoder), [`icm`], [`rnd`]. They share [`Transitions`], the
 //! reward normaliser and the config.
 
+pub mod exact;
 pub mod icm;
 pub mod imsm;
 mod norm;
@@ -36,6 +37,18 @@ pub enum Method {
     Rnd,
     /// The intrinsic curiosity module: forward-model error in inverse-model features.
     Icm,
+}
+
+/// How IMSM has its posterior q(z'|o,a,o') and prior p(z'|o,a).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Posterior {
+    /// Amortised: networks trained on the ELBO with the physics as decoder.
+    #[default]
+    Learned,
+    /// In closed form, where the physics is linear-Gaussian (a power
+    /// network's): nothing to learn. See [`exact`].
+    Exact,
 }
 
 /// The `[intrinsic]` table of a run.
@@ -71,6 +84,8 @@ pub struct IntrinsicConfig {
     pub persistence: bool,
     /// IMSM/LBS: weight of the reconstruction term in the negative ELBO.
     pub recon_weight: f64,
+    /// IMSM: a learned posterior (the default) or the exact one.
+    pub posterior: Posterior,
     /// IMSM: add a small learned MLP residual to the physics decoder, g(z) + r(z).
     pub residual: bool,
     /// LBS: size of the latent state (IMSM takes the physics' own).
@@ -101,6 +116,7 @@ impl Default for IntrinsicConfig {
             sigma_min: 0.01,
             persistence: true,
             recon_weight: 1.0,
+            posterior: Posterior::Learned,
             residual: false,
             latent_dim: 16,
             physics: PhysicsConfig::default(),
@@ -163,6 +179,9 @@ impl IntrinsicConfig {
         }
         if self.physics.virtual_nodes > 0 && self.method != Method::Imsm {
             return f("physics.virtual_nodes", "sets IMSM's physical latent; with another method it would do nothing");
+        }
+        if self.posterior == Posterior::Exact && (self.method != Method::Imsm || self.residual) {
+            return f("posterior", "`exact` is IMSM's closed-form posterior over its physics, without a residual");
         }
         if !(0.0..=1.0).contains(&self.icm_beta) {
             return f("icm_beta", "must be in [0, 1]");
@@ -271,7 +290,12 @@ pub fn build(
                     format!("imsm needs an environment with physics; `{}` has none", env.id()),
                 )
             })?;
-            Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::Physics(physics), obs_dim, n_actions, seed))
+            match cfg.posterior {
+                Posterior::Learned => {
+                    Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::Physics(physics), obs_dim, n_actions, seed))
+                }
+                Posterior::Exact => Box::new(exact::ExactImsm::new(physics)?),
+            }
         }
     })
 }

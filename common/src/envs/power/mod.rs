@@ -400,7 +400,7 @@ impl PowerEnv {
         let net = grid.net.clone();
         let n = grid.net.len();
         let solver = grid.solver(cfg.controls);
-        let physics = PowerPhysics { grid: grid.clone(), layout, virtual_nodes: None, controls: cfg.controls };
+        let physics = PowerPhysics { grid: grid.clone(), layout, virtual_nodes: None, cfg: Arc::new(cfg.clone()) };
         let mut env = Self {
             cfg,
             grid,
@@ -1223,9 +1223,18 @@ pub struct PowerPhysics {
     /// weights and g = H·E·B (see [`virtual_nodes`]); otherwise z is the
     /// Kron latent.
     virtual_nodes: Option<Arc<VirtualNodes>>,
-    /// Whether the controls act, so that tapped rows are left out.
-    controls: bool,
+    /// The environment's config: whether the controls act (so that tapped
+    /// rows are left out), and the loads and noise the prior comes from.
+    cfg: Arc<PowerConfig>,
 }
+
+/// How many drawn episodes the exact posterior's prior is estimated from,
+/// and their seed: every process estimates the same prior.
+const PRIOR_DRAWS: usize = 1000;
+const PRIOR_SEED: u64 = 0x5EED_0F13;
+/// The largest latent an exact posterior is offered over: it costs two
+/// d × d Cholesky factorisations a step.
+pub const EXACT_MAX_LATENT: usize = 1024;
 
 impl PowerPhysics {
     /// The physics of `cfg`'s environment, over `virtual_nodes` virtual
@@ -1257,7 +1266,7 @@ impl PowerPhysics {
 
     /// Whether g leaves `row` out (see [`PowerPhysics`]).
     fn left_out(&self, row: &grid::Row) -> bool {
-        self.controls && row.tapped
+        self.cfg.controls && row.tapped
     }
 
     /// The rows slot `j` of `obs` reads, if any.
@@ -1344,6 +1353,55 @@ impl Physics for PowerPhysics {
                     }
                 });
             }
+        }
+    }
+
+    /// The spread of z over drawn episodes (loads and times as a reset
+    /// draws them), with a small ridge: the loads drive fewer directions
+    /// than z has, and the ridge keeps the prior proper, tighter in the
+    /// others than any reading.
+    fn gaussian_prior(&self) -> Result<Option<crate::env::GaussianPrior>> {
+        if self.cfg.noise_std <= 0.0 {
+            return Err(Error::config(
+                "intrinsic.posterior",
+                "an exact posterior needs reading noise, env.noise_std > 0",
+            ));
+        }
+        let d = self.latent_dim();
+        if d > EXACT_MAX_LATENT {
+            return Err(Error::config(
+                "intrinsic.posterior",
+                format!(
+                    "an exact posterior over {}'s {d} latents would cost two {d}×{d} factorisations a step; \
+                     set [intrinsic.physics] virtual_nodes to at most {EXACT_MAX_LATENT}",
+                    self.grid.name
+                ),
+            ));
+        }
+        let (states, _) = virtual_nodes::states(&self.grid, &self.cfg, PRIOR_DRAWS, PRIOR_SEED)?;
+        let zs: Vec<Vec<f64>> = states.iter().map(|x| self.latent_of(x)).collect();
+        let n = zs.len() as f64;
+        let mean: Vec<f64> = (0..d).map(|i| zs.iter().map(|z| z[i]).sum::<f64>() / n).collect();
+        let mut cov = vec![0.0; d * d];
+        for z in &zs {
+            let c: Vec<f64> = z.iter().zip(&mean).map(|(a, m)| a - m).collect();
+            for (i, &ci) in c.iter().enumerate() {
+                cov[i * d..(i + 1) * d].iter_mut().zip(&c).for_each(|(v, &cj)| *v += ci * cj / (n - 1.0));
+            }
+        }
+        let ridge = 1e-4 * (0..d).map(|i| cov[i * d + i]).sum::<f64>() / d as f64 + 1e-12;
+        (0..d).for_each(|i| cov[i * d + i] += ridge);
+        Ok(Some(crate::env::GaussianPrior { mean, cov }))
+    }
+
+    /// The environment's reading error: circular Gaussian, σ·|t| in all,
+    /// σ·|t|/√2 per component ([`NoiseRng`]), |t| estimated by the reading's
+    /// own magnitude. Outliers are left out of the model, as an operator's
+    /// least-squares estimator leaves them.
+    fn reading_std(&self, _obs: &[f32], phi: &[f32], std: &mut [f64]) {
+        for (s, p) in std.chunks_exact_mut(2).zip(phi.chunks_exact(2)) {
+            let magnitude = f64::from(p[0]).hypot(f64::from(p[1])).max(1e-3);
+            s.fill(self.cfg.noise_std * magnitude / std::f64::consts::SQRT_2);
         }
     }
 
