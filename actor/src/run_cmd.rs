@@ -221,8 +221,7 @@ impl Rollouts {
         let mut rollout = Rollout::default();
         // Scores transitions locally with this actor's copy of the module,
         // whose weights arrive with the policy's.
-        let mut module: Box<dyn IntrinsicModule> =
-            intrinsic::build(&cfg.intrinsic, &cfg.env, obs_dim, n_actions, cfg.seed)?;
+        let mut module: Box<dyn IntrinsicModule> = cfg.intrinsic_module(obs_dim, n_actions)?;
         let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
         let mut refused: Option<(u64, u64)> = None; // the last weights that failed to load
         let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent

@@ -1,7 +1,7 @@
 //! One training step (forward, actor–critic loss, backward, Adam) of an MLP
 //! 64→256→256→(4 logits + 1 value), single thread, at batch 32, 256, 1024.
-//! `scripts/bench-nn-torch.py` does exactly the same in PyTorch and
-//! `scripts/bench-nn` runs both and prints the ratio.
+//! `scripts/bench/nn-torch.py` does exactly the same in PyTorch and
+//! `scripts/bench/nn` runs both and prints the ratio.
 //!
 //! Output: one line per batch, `batch=B us_per_step=X`.
 

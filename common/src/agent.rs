@@ -6,10 +6,10 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::dist::Categorical;
+use crate::distributions::Categorical;
+use crate::nn::Blob;
 use crate::nn::{Activation, Mlp, MlpCache, Params, SlotCache, SlotNet, SlotShape};
 use crate::num::Real;
-use crate::wire::Blob;
 use crate::{Error, Result};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::Adam;
-use crate::wire::Blob;
+use crate::nn::Blob;
 use crate::{Error, Result};
 
 pub const FILE_NAME: &str = "checkpoint.bin";

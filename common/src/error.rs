@@ -17,9 +17,6 @@ pub enum Error {
     /// An unknown name was given (environment, activation, ...).
     #[error("unknown {kind} `{name}` (known: {known})")]
     Unknown { kind: &'static str, name: String, known: String },
-    /// A message from the network was rejected.
-    #[error("rejected message: {0}")]
-    Wire(#[from] crate::wire::WireError),
     /// Zenoh could not be configured or a session operation failed.
     #[error("zenoh: {0}")]
     Transport(String),
@@ -44,6 +41,21 @@ pub enum Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The power-systems crate's errors, as this crate has always reported them: an invalid input
+/// names its field as a config error does, so the binaries' messages stay what they were.
+impl From<imsm_grid::Error> for Error {
+    fn from(e: imsm_grid::Error) -> Self {
+        match e {
+            imsm_grid::Error::Invalid { what, reason } => Error::Config { field: what, reason },
+            imsm_grid::Error::Parse { file, line, reason } => Error::Parse { file, line, reason },
+            imsm_grid::Error::NoConvergence { method, iterations, mismatch } => {
+                Error::NoConvergence { method, iterations, mismatch }
+            }
+            imsm_grid::Error::Io { path, source } => Error::Io { path, source },
+        }
+    }
+}
 
 impl Error {
     pub fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {

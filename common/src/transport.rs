@@ -209,7 +209,9 @@ mod tests {
     #[test]
     fn example_zenoh_configs_parse() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh");
-        for name in ["learner-usrpwd.json5", "actor-usrpwd.json5", "router.json5"] {
+        for name in
+            ["learner-usrpwd.json5", "actor-usrpwd.json5", "learner-tls.json5", "actor-tls.json5", "router.json5"]
+        {
             let ep = Endpoints { config_file: Some(dir.join(name)), ..Default::default() };
             zenoh_config(&ep).unwrap_or_else(|e| panic!("{name}: {e}"));
         }

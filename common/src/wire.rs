@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use thiserror::Error;
 
 use crate::env::EpisodeStats;
-use crate::nn::Layout;
+use crate::nn::Blob;
 use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
@@ -203,25 +203,6 @@ impl Message for TrajectoryMsg {
             return Err("sequence number at its maximum".into());
         }
         self.rollout.validate()
-    }
-}
-
-/// One model's parameters.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Blob {
-    pub layout: Layout,
-    pub values: Vec<f32>,
-}
-
-impl Blob {
-    pub fn validate(&self, name: &str) -> Result<(), String> {
-        if self.values.len() != self.layout.len() {
-            return Err(format!("blob {name}: {} values for a layout of {}", self.values.len(), self.layout.len()));
-        }
-        match self.values.iter().position(|v| !v.is_finite()) {
-            Some(i) => Err(format!("blob {name}: value {i} is not finite")),
-            None => Ok(()),
-        }
     }
 }
 

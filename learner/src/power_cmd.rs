@@ -9,7 +9,7 @@ use imsm_common::checkpoint;
 use imsm_common::env::Env;
 use imsm_common::envs::power::surprise::{SurpriseTally, Tally};
 use imsm_common::envs::power::{self, Baseline1, Operator, PowerConfig, PowerEnv, RandomOperator, Sensor};
-use imsm_common::intrinsic::{self, Method};
+use imsm_common::intrinsic::Method;
 use imsm_common::train::TrainConfig;
 use plotters::prelude::*;
 
@@ -39,7 +39,7 @@ impl Operator for Trained {
 fn operator(
     cfg: &TrainConfig,
     a: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
 ) -> Result<Box<dyn Operator>> {
     Ok(match (ck, a.policy.as_str()) {
         (Some((ck_cfg, blob)), _) => {
@@ -119,7 +119,7 @@ fn surprise(dir: &Path, trained: &TrainConfig, obs_dim: usize, n_actions: usize)
         return Ok(None);
     }
     let ck = checkpoint::load(dir)?;
-    let mut module = intrinsic::build(&trained.intrinsic, &trained.env, obs_dim, n_actions, trained.seed)?;
+    let mut module = trained.intrinsic_module(obs_dim, n_actions)?;
     module.load_blobs(&ck.blobs).with_context(|| format!("the intrinsic module in checkpoint {}", dir.display()))?;
     Ok(Some(SurpriseTally::new(module, obs_dim)))
 }
@@ -128,7 +128,7 @@ pub fn eval(
     cfg: &TrainConfig,
     p: &PowerConfig,
     policy: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
     episodes: usize,
 ) -> Result<()> {
     let env = PowerEnv::new(p.clone())?;
@@ -198,7 +198,7 @@ pub fn render(
     cfg: &TrainConfig,
     p: &PowerConfig,
     policy: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::wire::Blob)>,
+    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
     out: &Path,
 ) -> Result<()> {
     let mut op = operator(cfg, policy, ck)?;

@@ -52,8 +52,10 @@ impl LocalActors {
             let id = format!("actor-{i}");
             let mut cmd = Command::new(&prog.program);
             cmd.args(&prog.prefix);
-            // An explicit loopback listen, so a shared config file's listen port is not reused.
-            cmd.args(["run", "--run", run, "--id", &id, "--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]);
+            // An explicit loopback listen, so a shared config file's listen port is not reused; on the
+            // endpoint's protocol (tcp or tls), which a TLS-only config requires.
+            let listen = format!("{}/127.0.0.1:0", endpoint.split('/').next().unwrap_or("tcp"));
+            cmd.args(["run", "--run", run, "--id", &id, "--connect", endpoint, "--listen", &listen]);
             if let Some(f) = zenoh_config {
                 cmd.arg("--zenoh-config").arg(f);
             }

@@ -108,7 +108,7 @@ impl PolicyPlanner {
     }
 
     /// The policy in `blob`, shaped by the config it was trained with, run on `cfg`'s env.
-    pub(crate) fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::wire::Blob) -> Result<Self> {
+    pub(crate) fn new(cfg: &TrainConfig, trained: &TrainConfig, blob: &imsm_common::nn::Blob) -> Result<Self> {
         let EnvDims { obs: obs_dim, actions: n_actions, slots, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut agent =
             ActorCritic::new(obs_dim, n_actions, slots, &trained.policy, &mut ChaCha8Rng::seed_from_u64(0))?;
@@ -126,7 +126,7 @@ impl PolicyPlanner {
 }
 
 /// The run config that `a` names, and the checkpoint's config and policy if it names one.
-type Checkpoint = (TrainConfig, imsm_common::wire::Blob);
+type Checkpoint = (TrainConfig, imsm_common::nn::Blob);
 
 fn resolve(a: &PolicyArgs) -> Result<(TrainConfig, Option<Checkpoint>)> {
     let ck = a.checkpoint.as_deref().map(load_checkpoint).transpose()?;
@@ -160,7 +160,7 @@ fn setup(cfg: TrainConfig, ck: Option<Checkpoint>, a: &PolicyArgs) -> Result<(Th
     Ok((threat.clone(), cfg.seed, policy))
 }
 
-fn load_checkpoint(dir: &Path) -> Result<(TrainConfig, imsm_common::wire::Blob)> {
+fn load_checkpoint(dir: &Path) -> Result<(TrainConfig, imsm_common::nn::Blob)> {
     let ck = checkpoint::load(dir)?;
     let cfg: TrainConfig = toml::from_str(&ck.config_toml)
         .with_context(|| format!("the config stored in checkpoint {}", dir.display()))?;

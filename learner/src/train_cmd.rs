@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use imsm_common::checkpoint;
-use imsm_common::metrics::{JsonlWriter, Record, trace_update};
+use imsm_common::metrics::{MetricsOut, trace_update};
 use imsm_common::train::train_learner;
 
 use crate::config_args::ConfigArgs;
@@ -15,6 +15,9 @@ pub struct TrainArgs {
     /// Write one JSON object per line: updates and finished episodes.
     #[arg(long)]
     metrics: Option<PathBuf>,
+    /// Write the same updates and episodes as TensorBoard scalars to an event file in DIR.
+    #[arg(long, value_name = "DIR")]
+    tensorboard: Option<PathBuf>,
     /// Log every Nth update to the console (JSONL gets all of them).
     #[arg(long, default_value_t = 50)]
     log_every: u64,
@@ -32,21 +35,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
         return Ok(());
     }
     tracing::info!(env = %cfg.env.id(), seed = cfg.seed, total_steps = cfg.total_steps, "training");
-    let mut out = a.metrics.as_deref().map(JsonlWriter::create).transpose()?;
+    let mut out = MetricsOut::create(a.metrics.as_deref(), a.tensorboard.as_deref())?;
     let mut write_err = None;
     let (summary, learner) = train_learner(&cfg, |rec, episodes| {
         if rec.version.is_multiple_of(a.log_every.max(1)) {
             trace_update(rec);
         }
-        if let Some(w) = out.as_mut() {
-            let res = episodes
-                .iter()
-                .try_for_each(|e| w.write(&Record::episode(rec.env_steps, e)))
-                .and_then(|_| w.write(&Record::Update(rec)))
-                .and_then(|_| w.flush());
-            if let Err(e) = res {
-                write_err.get_or_insert(e);
-            }
+        if let Err(e) = out.update(rec, episodes) {
+            write_err.get_or_insert(e);
         }
     })?;
     if let Some(e) = write_err {

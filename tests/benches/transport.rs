@@ -18,10 +18,11 @@ use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 
 use imsm_common::env::EpisodeStats;
+use imsm_common::nn::Blob;
 use imsm_common::nn::Params;
 use imsm_common::rl::Rollout;
 use imsm_common::transport::{Endpoints, zenoh_config};
-use imsm_common::wire::{Blob, TrajectoryMsg, WeightsMsg, decode, encode};
+use imsm_common::wire::{TrajectoryMsg, WeightsMsg, decode, encode};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 

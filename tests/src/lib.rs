@@ -13,14 +13,14 @@ use nix::unistd::Pid;
 use serde_json::Value;
 
 /// A binary of the workspace, from the same target directory as this test
-/// executable (scripts/test builds them before running the tests).
+/// executable (scripts/ci/test builds them before running the tests).
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe.parent().and_then(Path::parent).expect("target/<profile>");
     let path = dir.join(name);
     assert!(
         path.exists(),
-        "{} missing: build it first (`cargo build --release --workspace --bins`, as scripts/test does)",
+        "{} missing: build it first (`cargo build --release --workspace --bins`, as scripts/ci/test does)",
         path.display()
     );
     path

@@ -1,5 +1,5 @@
 //! CartPole-v1 against Gymnasium itself. The reference trajectory was
-//! produced by `scripts/cartpole-reference.py` with Gymnasium 1.4.0 (the
+//! produced by `scripts/reference/cartpole.py` with Gymnasium 1.4.0 (the
 //! same start state and actions); rerun it to regenerate these numbers.
 
 use imsm_common::env::Env;

@@ -12,7 +12,7 @@ use imsm_tests::{Proc, endpoint, free_port, scratch};
 /// bsuite's Deep Sea budget and score: over the first 10 000 episodes, the
 /// agent has solved size N when fewer than 90% of them were "bad" (left the
 /// optimal diagonal). Here a good episode is one that found the treasure.
-/// Every method takes 4 module steps per batch, as `scripts/sweep-deep-sea` does.
+/// Every method takes 4 module steps per batch, as `scripts/experiments/sweep-deep-sea` does.
 fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
     let cfg = TrainConfig {
         seed,
@@ -105,9 +105,10 @@ fn the_actor_and_learner_run_imsm_and_the_learner_trains_it() {
 }
 
 mod noisy_tv {
+    use imsm_common::env::RewardMode;
     use imsm_common::env::{Env, Physics};
     use imsm_common::envs::EnvConfig;
-    use imsm_common::envs::threat::{NoisyTv, RewardMode, ThreatConfig, ThreatEnv};
+    use imsm_common::envs::threat::{NoisyTv, ThreatConfig, ThreatEnv};
     use imsm_common::intrinsic::imsm::{Decoder, Imsm};
     use imsm_common::intrinsic::{self, IntrinsicConfig, Method, Transitions};
     use imsm_common::rl::Rollout;
@@ -262,7 +263,7 @@ mod noisy_tv {
         let phys = env_cfg.physics(&Default::default()).unwrap().unwrap();
 
         let mut icm =
-            intrinsic::build(&IntrinsicConfig { method: Method::Icm, ..d.clone() }, &env_cfg, obs_dim, 4, 1).unwrap();
+            intrinsic::build(&IntrinsicConfig { method: Method::Icm, ..d.clone() }, None, obs_dim, 4, 1).unwrap();
         let (icm_early, icm_late) = measure(icm.as_mut(), &mut env);
         assert!(icm_late < 0.6 * icm_early, "ICM: {icm_early} -> {icm_late}");
 

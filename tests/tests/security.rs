@@ -114,3 +114,120 @@ fn wrong_credentials_deliver_nothing() {
     assert!(u["version"].as_u64().unwrap() > version, "training stopped");
     evil.close().wait().unwrap();
 }
+
+/// The example mutual-TLS configs with their `certs/` paths under `dir`.
+fn tls_config(dir: &Path, example: &str, certs: &str, name: &str) -> std::path::PathBuf {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = std::fs::read_to_string(repo.join("configs/zenoh").join(example)).unwrap();
+    let text = text.replace("\"certs/", &format!("\"{}/", dir.join(certs).display()));
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Certificates from `scripts/tools/make-certs`: a CA in `dir/<sub>` and one per name.
+fn make_certs(dir: &Path, sub: &str, names: &[&str]) {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/tools/make-certs");
+    let out = std::process::Command::new(script).arg(dir.join(sub)).args(names).output().expect("make-certs runs");
+    assert!(out.status.success(), "make-certs: {}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// Mutual TLS with the shipped configs: an actor whose certificate the learner's CA signed trains;
+/// one with a certificate from another CA, and one with none, deliver nothing.
+#[test]
+fn only_actors_with_a_client_certificate_from_the_ca_deliver_over_tls() {
+    let dir = scratch("tls");
+    make_certs(&dir, "certs", &["learner", "actor"]);
+    // A rogue CA's certificate for the same name, and the real CA to check the learner with.
+    make_certs(&dir, "rogue", &["actor"]);
+    std::fs::copy(dir.join("certs/ca.pem"), dir.join("rogue/ca.pem")).unwrap();
+    let lcfg = tls_config(&dir, "learner-tls.json5", "certs", "learner.json5");
+    let good = tls_config(&dir, "actor-tls.json5", "certs", "good.json5");
+    let rogue = tls_config(&dir, "actor-tls.json5", "rogue", "rogue.json5");
+    // The same config with its client certificate taken out, and mTLS off so that it dials without one.
+    let text = std::fs::read_to_string(&good).unwrap();
+    let cert = ["connect_private_key", "connect_certificate", "enable_mtls"];
+    let bare: Vec<&str> = text.lines().filter(|l| !cert.iter().any(|c| l.contains(c))).collect();
+    assert_eq!(bare.len() + 3, text.lines().count(), "the client certificate's lines");
+    let bare = bare.join("\n");
+    let bare_cfg = dir.join("nocert.json5");
+    std::fs::write(&bare_cfg, bare).unwrap();
+
+    let port = free_port();
+    let ep = format!("tls/127.0.0.1:{port}");
+    let m = dir.join("learner.jsonl");
+    let (m_s, ck) = (m.to_str().unwrap().to_owned(), dir.join("ckpt").to_str().unwrap().to_owned());
+    let _l = Proc::spawn(
+        &dir,
+        "learner",
+        "learner",
+        &["run", "--run", "tls", "--zenoh-config", lcfg.to_str().unwrap(), "--listen", &ep]
+            .into_iter()
+            .chain(["--metrics", &m_s, "--checkpoint-dir", &ck, "--total-steps", "100000000"])
+            .collect::<Vec<_>>(),
+    );
+    let actor = |id: &str, cfg: &Path| {
+        Proc::spawn(
+            &dir,
+            id,
+            "actor",
+            &["run", "--run", "tls", "--id", id, "--zenoh-config", cfg.to_str().unwrap(), "--connect", &ep],
+        )
+    };
+    let _rogue = actor("rogue", &rogue);
+    let _nocert = actor("nocert", &bare_cfg);
+    let _good = actor("good", &good);
+    let first = wait_update(&m, Duration::from_secs(60), "the actor with a valid certificate trains", |u| {
+        accepted(u, "good") > 0
+    });
+    // Both intruders dialled and the learner refused their handshakes (rustls' words, logged by Zenoh).
+    let refused = wait_until(Duration::from_secs(60), || {
+        let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
+        log.contains("UnknownIssuer") && log.contains("sent no certificates")
+    });
+    assert!(refused, "the learner never refused the intruders' handshakes");
+    // Training goes on for a while with all three dialling.
+    let later = wait_update(&m, Duration::from_secs(60), "200 more updates", |u| version(u) >= version(&first) + 200);
+    for intruder in ["rogue", "nocert"] {
+        assert!(
+            later["received_by_actor"].get(intruder).is_none(),
+            "{intruder}'s trajectories reached the learner: {later}"
+        );
+    }
+    assert!(accepted(&later, "good") > accepted(&first, "good"));
+}
+
+/// `--spawn-actors` under the TLS config: the local actors dial `tls/127.0.0.1` with the
+/// learner's own certificate, and train.
+#[test]
+fn a_learner_trains_its_local_actors_over_tls() {
+    let dir = scratch("tls-local");
+    make_certs(&dir, "certs", &["learner"]);
+    let lcfg = tls_config(&dir, "learner-tls.json5", "certs", "learner.json5");
+    let ep = format!("tls/127.0.0.1:{}", free_port());
+    let m = dir.join("learner.jsonl");
+    let (m_s, ck) = (m.to_str().unwrap().to_owned(), dir.join("ckpt").to_str().unwrap().to_owned());
+    let mut l = Proc::spawn(
+        &dir,
+        "learner",
+        "learner",
+        &[
+            "run",
+            "--run",
+            "tls-local",
+            "--zenoh-config",
+            lcfg.to_str().unwrap(),
+            "--listen",
+            &ep,
+            "--spawn-actors",
+            "1",
+        ]
+        .into_iter()
+        .chain(["--max-updates", "30", "--metrics", &m_s, "--checkpoint-dir", &ck])
+        .collect::<Vec<_>>(),
+    );
+    let status = l.wait_timeout(Duration::from_secs(120)).expect("the learner finishes its 30 updates");
+    assert!(status.success(), "learner failed: {}", l.log());
+    let u = last_update(&m).expect("updates were written");
+    assert!(version(&u) >= 30 && accepted(&u, "actor-0") > 0, "{u}");
+}

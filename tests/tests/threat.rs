@@ -4,8 +4,9 @@
 use std::time::Duration;
 
 use imsm_common::checkpoint;
+use imsm_common::env::RewardMode;
 use imsm_common::envs::EnvConfig;
-use imsm_common::envs::threat::{RandomWalk, RewardMode, ThreatConfig, planner};
+use imsm_common::envs::threat::{RandomWalk, ThreatConfig, planner};
 use imsm_common::train::{TrainConfig, train};
 use imsm_tests::{Proc, scratch};
 

@@ -7,6 +7,20 @@ use crate::{Error, Result};
 
 pub use vec_env::{EpisodeStats, VecEnv, VecStep};
 
+/// When an environment pays its extrinsic reward.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RewardMode {
+    /// Only at the episode's end, only on success (the paper's setting): the threat field pays
+    /// the information gained over the episode, the power network the buses restored less the
+    /// cost.
+    #[default]
+    Sparse,
+    /// A part on every step, the ablation: each step's information gain, or its buses restored
+    /// less its cost.
+    Dense,
+}
+
 /// A space of observations or actions.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Space {

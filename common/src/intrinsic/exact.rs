@@ -243,7 +243,9 @@ mod tests {
         use crate::intrinsic::{IntrinsicConfig, Method, Posterior, build};
         let exact = IntrinsicConfig { method: Method::Imsm, posterior: Posterior::Exact, ..IntrinsicConfig::default() };
         let power = EnvConfig::Power(PowerConfig::with_case("ieee123"));
-        let err = |cfg: &IntrinsicConfig, env: &EnvConfig| build(cfg, env, 8, 2, 1).expect_err("refused").to_string();
+        let err = |cfg: &IntrinsicConfig, env: &EnvConfig| {
+            build(cfg, env.physics(&cfg.physics).unwrap(), 8, 2, 1).expect_err("refused").to_string()
+        };
         for bad in [
             IntrinsicConfig { method: Method::Rnd, ..exact.clone() },
             IntrinsicConfig { residual: true, ..exact.clone() },
@@ -258,6 +260,7 @@ mod tests {
         assert!(e.contains("noise_std"), "{e}");
         let env = PowerConfig::with_case("ieee123");
         let obs_dim = crate::envs::power::PowerEnv::new(env.clone()).unwrap().layout().len();
-        assert!(build(&exact, &EnvConfig::Power(env), obs_dim, 2, 1).is_ok());
+        let physics = EnvConfig::Power(env).physics(&exact.physics).unwrap();
+        assert!(build(&exact, physics, obs_dim, 2, 1).is_ok());
     }
 }

@@ -11,10 +11,10 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{IntrinsicConfig, IntrinsicModule, Transitions};
+use crate::nn::Blob;
 use crate::nn::{Activation, Adam, Mlp, MlpCache, Params};
 use crate::num::Real;
 use crate::rl::Rollout;
-use crate::wire::Blob;
 use crate::{Error, Result};
 
 #[derive(Clone, Debug)]

@@ -27,12 +27,12 @@ mod persistence;
 pub use persistence::Persistence;
 
 use super::{IntrinsicConfig, IntrinsicModule, Transitions};
-use crate::dist::DiagGaussian;
+use crate::distributions::DiagGaussian;
 use crate::env::Physics;
+use crate::nn::Blob;
 use crate::nn::{Activation, Adam, Mlp, MlpCache, Params};
 use crate::num::Real;
 use crate::rl::Rollout;
-use crate::wire::Blob;
 use crate::{Error, Result};
 
 /// Log-stds are clamped to this range: it keeps the KL finite early on.

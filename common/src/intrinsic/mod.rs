@@ -16,10 +16,10 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::envs::EnvConfig;
+use crate::env::Physics;
+use crate::nn::Blob;
 use crate::nn::{Adam, AdamConfig};
 use crate::rl::Rollout;
-use crate::wire::Blob;
 use crate::{Error, Result};
 pub use norm::{RewardNormaliser, RunningMeanStd};
 
@@ -143,6 +143,11 @@ fn adam_over_default<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Res
 }
 
 impl IntrinsicConfig {
+    /// Whether the module reads the environment's physics: IMSM does; LBS learns its decoder.
+    pub fn needs_physics(&self) -> bool {
+        self.method == Method::Imsm
+    }
+
     /// The intrinsic modules' optimiser by default: lr 5e-4, gradients
     /// clipped to norm 1; a key `[intrinsic.adam]` leaves out keeps these.
     pub fn default_adam() -> AdamConfig {
@@ -267,10 +272,11 @@ impl IntrinsicModule for NoIntrinsic {
     }
 }
 
-/// Builds the module a config names for an environment.
+/// Builds the module a config names. `physics` is the environment's, where it has one; only
+/// IMSM reads it ([`IntrinsicConfig::needs_physics`]).
 pub fn build(
     cfg: &IntrinsicConfig,
-    env: &EnvConfig,
+    physics: Option<Box<dyn Physics>>,
     obs_dim: usize,
     n_actions: usize,
     seed: u64,
@@ -284,11 +290,8 @@ pub fn build(
             Box::new(imsm::Imsm::<f32>::new(cfg, imsm::Decoder::learned(cfg, obs_dim), obs_dim, n_actions, seed))
         }
         Method::Imsm => {
-            let physics = env.physics(&cfg.physics)?.ok_or_else(|| {
-                Error::config(
-                    "intrinsic.method",
-                    format!("imsm needs an environment with physics; `{}` has none", env.id()),
-                )
+            let physics = physics.ok_or_else(|| {
+                Error::config("intrinsic.method", "imsm needs an environment with physics; this one has none")
             })?;
             match cfg.posterior {
                 Posterior::Learned => {
@@ -363,6 +366,7 @@ impl<T: crate::num::Real> Transitions<T> {
 mod tests {
     use super::*;
     use crate::agent::{ActorCritic, PolicyConfig};
+    use crate::envs::EnvConfig;
     use crate::train::Collector;
     use rand::SeedableRng;
 
@@ -391,7 +395,7 @@ mod tests {
         assert!(r.terminated[k] || r.truncated[k]);
         for method in [Method::Icm, Method::Rnd, Method::Lbs, Method::Imsm] {
             let cfg = IntrinsicConfig { method, ..IntrinsicConfig::default() };
-            let mut m = build(&cfg, &env, d, a, 3).unwrap();
+            let mut m = build(&cfg, env.physics(&cfg.physics).unwrap(), d, a, 3).unwrap();
             let mut before = vec![0.0; r.steps()];
             m.rewards(&r, &mut before);
             let mut moved = r.clone();

@@ -3,8 +3,8 @@
 
 use std::collections::BTreeMap;
 
+use crate::nn::Blob;
 use crate::nn::Params;
-use crate::wire::Blob;
 use crate::{Error, Result};
 
 /// Mean and variance of a stream of vectors (Chan et al.'s parallel update).

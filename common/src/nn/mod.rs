@@ -17,5 +17,5 @@ pub use adam::{Adam, AdamConfig, AdamStats};
 pub use init::orthogonal;
 pub use linear::Linear;
 pub use mlp::{Mlp, MlpCache};
-pub use params::{Layout, Params, TensorInfo};
+pub use params::{Blob, Layout, Params, TensorInfo};
 pub use slots::{SlotCache, SlotNet, SlotShape};

@@ -126,3 +126,23 @@ impl<T: Real> Params<T> {
         Ok(())
     }
 }
+
+/// One model's parameters with their layout: what a weights message, a checkpoint and an
+/// intrinsic module's state carry.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Blob {
+    pub layout: Layout,
+    pub values: Vec<f32>,
+}
+
+impl Blob {
+    pub fn validate(&self, name: &str) -> Result<(), String> {
+        if self.values.len() != self.layout.len() {
+            return Err(format!("blob {name}: {} values for a layout of {}", self.values.len(), self.layout.len()));
+        }
+        match self.values.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(format!("blob {name}: value {i} is not finite")),
+            None => Ok(()),
+        }
+    }
+}

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::dist::Categorical;
+use crate::distributions::Categorical;
 use crate::num::Real;
 use crate::{Error, Result};
 

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::envs::threat::RewardMode;
+use crate::env::RewardMode;
 use crate::{Error, Result};
 
 /// Relative weights of the ways a compromised sensor fails.

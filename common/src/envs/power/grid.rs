@@ -4,12 +4,10 @@
 //! the load profile, the covered region and the nominal sensor deployment;
 //! and how one instance solves the network under an episode's loads.
 
-use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::{Arc, Mutex, Weak};
 
 use faer::c64;
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -212,10 +210,10 @@ impl Starts {
         let start = match f.solve() {
             Ok(s) => Start { v: s.v, controls: f.control_state() },
             // Controls that never settle there: the nominal point stands.
-            Err(Error::NoConvergence { .. }) => {
+            Err(crate::grid::Error::NoConvergence { .. }) => {
                 Start { v: base.warm_start().map(<[c64]>::to_vec).unwrap_or_default(), controls: base.control_state() }
             }
-            Err(e) => return Err(e),
+            Err(e) => return Err(e.into()),
         };
         // Another instance may have made the same (bit-identical) start meanwhile.
         Ok(self.by_level.lock().unwrap_or_else(|p| p.into_inner()).entry(key).or_insert(Arc::new(start)).clone())
@@ -325,7 +323,7 @@ impl Grid {
                 ));
             }
         };
-        g.covered = cover(&g.net, g.source_bus, cfg.coverage, cfg.coverage_seed);
+        g.covered = g.net.region_from(g.source_bus, cfg.coverage, cfg.coverage_seed);
         g.deployment = if cfg.sensors.is_empty() {
             place::minimum(&g.net, false)?.pmus
         } else {
@@ -380,7 +378,7 @@ impl Grid {
         let load_names = load_buses.iter().map(|&b| case.buses[b].id.to_string()).collect();
         let nominal = solve_matpower(&case, &ybus, &load_buses, 1.0, None, None)?;
         let source_bus = case.buses.iter().position(|b| b.kind == crate::grid::matpower::BusKind::Ref).unwrap_or(0);
-        let outages = non_bridges(&net);
+        let outages = net.cycle_links();
         let branch_names =
             ybus.branches.iter().map(|b| format!("{}-{}", case.buses[b.from].id, case.buses[b.to].id)).collect();
         let mut g = Self {
@@ -703,14 +701,14 @@ impl Solver {
                 f.set_warm_start(Some(v0.clone()))?;
                 let solved = match f.solve() {
                     Ok(s) => s,
-                    Err(Error::NoConvergence { .. }) if self.controls => {
+                    Err(crate::grid::Error::NoConvergence { .. }) if self.controls => {
                         self.held += 1;
                         f.controls_off = true;
                         f.set_control_state(controls)?;
                         f.set_warm_start(Some(v0.clone()))?;
                         f.solve()?
                     }
-                    Err(e) => return Err(e),
+                    Err(e) => return Err(e.into()),
                 };
                 let settled = f.control_state();
                 let rows = match &self.rows_for {
@@ -807,78 +805,4 @@ fn solve_matpower(
         }
     };
     Ok(pf::newton_raphson(&c, y, pf::Options::default())?.phasors())
-}
-
-/// The covered region: the first ⌈c·n⌉ buses reached breadth-first from the
-/// source, each bus's neighbours visited in a seeded order, then any bus
-/// the search cannot reach.
-fn cover(net: &Network, source: usize, coverage: f64, seed: u64) -> Vec<bool> {
-    let n = net.len();
-    let want = ((coverage * n as f64).ceil() as usize).clamp(1, n);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut seen = vec![false; n];
-    let mut order = Vec::with_capacity(n);
-    let mut queue = VecDeque::from([source]);
-    seen[source] = true;
-    while let Some(b) = queue.pop_front() {
-        order.push(b);
-        let mut next: Vec<usize> = net.adjacency[b].iter().copied().filter(|&j| !seen[j]).collect();
-        next.shuffle(&mut rng);
-        for j in next {
-            seen[j] = true;
-            queue.push_back(j);
-        }
-    }
-    order.extend((0..n).filter(|&b| !seen[b]));
-    let mut covered = vec![false; n];
-    order.iter().take(want).for_each(|&b| covered[b] = true);
-    covered
-}
-
-/// Links on a cycle (Tarjan's bridges, iteratively), smaller index first.
-fn non_bridges(net: &Network) -> Vec<(usize, usize)> {
-    let n = net.len();
-    let (mut disc, mut low) = (vec![usize::MAX; n], vec![0; n]);
-    let mut bridges = std::collections::HashSet::new();
-    let mut time = 0;
-    for root in 0..n {
-        if disc[root] != usize::MAX {
-            continue;
-        }
-        // (bus, parent, next neighbour index)
-        let mut stack = vec![(root, usize::MAX, 0usize)];
-        disc[root] = time;
-        low[root] = time;
-        time += 1;
-        while let Some(&mut (b, parent, ref mut i)) = stack.last_mut() {
-            if let Some(&j) = net.adjacency[b].get(*i) {
-                *i += 1;
-                if j == parent {
-                    continue;
-                }
-                if disc[j] == usize::MAX {
-                    disc[j] = time;
-                    low[j] = time;
-                    time += 1;
-                    stack.push((j, b, 0));
-                } else {
-                    low[b] = low[b].min(disc[j]);
-                }
-            } else {
-                stack.pop();
-                if parent != usize::MAX {
-                    low[parent] = low[parent].min(low[b]);
-                    if low[b] > disc[parent] {
-                        bridges.insert((parent.min(b), parent.max(b)));
-                    }
-                }
-            }
-        }
-    }
-    let mut out: Vec<(usize, usize)> = (0..n)
-        .flat_map(|a| net.adjacency[a].iter().filter(move |&&b| a < b).map(move |&b| (a, b)))
-        .filter(|l| !bridges.contains(l))
-        .collect();
-    out.sort_unstable();
-    out
 }

@@ -60,13 +60,13 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::env::{Env, Physics, Space, Step};
+use crate::env::{Env, Physics, RewardMode, Space, Step};
 use crate::grid::Network;
 use crate::grid::control::ControlState;
 use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, Watched, evaluate, evaluate_watched};
-pub use config::{AttackConfig, AttackMix, Costs, PowerConfig, RewardMode};
+pub use config::{AttackConfig, AttackMix, Costs, PowerConfig};
 use grid::{BusRows, Grid, Loads, Solver};
 use virtual_nodes::VirtualNodes;
 

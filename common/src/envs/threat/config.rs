@@ -3,19 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::env::RewardMode;
 use crate::{Error, Result};
-
-/// When the extrinsic reward is paid.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RewardMode {
-    /// Only at the episode's end, only on success: the information gained
-    /// over the episode (the paper's setting).
-    #[default]
-    Sparse,
-    /// The information gained by each step's readings: the ablation.
-    Dense,
-}
 
 /// Relative frequencies of the three threat types.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

@@ -34,9 +34,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use crate::Result;
-use crate::env::{Env, Physics, Space, Step};
+use crate::env::{Env, Physics, RewardMode, Space, Step};
 pub use belief::Belief;
-pub use config::{NoisyTv, RewardMode, ThreatConfig, ThreatMix};
+pub use config::{NoisyTv, ThreatConfig, ThreatMix};
 pub use field::{Shape, Threat};
 pub use planner::{GreedyInfo, Lawnmower, Planner, RandomWalk};
 use sensor::Tap;

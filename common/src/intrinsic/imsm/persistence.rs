@@ -23,8 +23,8 @@
 //! signal-to-noise ratio, and measured on the threat field that starves the
 //! border, where threats are rarer, of surprise.
 
+use crate::nn::Blob;
 use crate::nn::{Layout, Params};
-use crate::wire::Blob;
 use crate::{Error, Result};
 
 /// Pairs a channel needs before its weight is trusted; until then it is 1

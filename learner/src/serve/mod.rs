@@ -1,0 +1,131 @@
+//! `learner run`: the distributed learner.
+//!
+//! Data path: Zenoh subscriber (bounded FIFO: the backpressure) → [`Ingest`]
+//! (decode, validate, lag) → batch → `Learner::update` (V-trace) → weights
+//! into a `watch` slot. An async task broadcasts whatever is newest in the
+//! slot and a queryable serves it on request, so a stuck subscriber can
+//! block the broadcast but never the training loop, and a late or lagging
+//! actor pulls the newest version itself.
+//!
+//! Training runs on a plain thread; the tokio workers only move bytes.
+//!
+//! - [`resume`]: the trained state a checkpoint holds, and what a resume may change;
+//! - [`net`]: the Zenoh side: subscribers, publishers, queryables, local actors;
+//! - [`train_loop`]: the training thread: batch, update and broadcast, telemetry.
+
+mod net;
+mod resume;
+mod train_loop;
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use imsm_common::checkpoint;
+use imsm_common::envs::EnvConfig;
+use imsm_common::train::TrainConfig;
+use imsm_common::transport::ZenohArgs;
+
+use self::net::serve;
+use self::resume::{Core, check_resumable};
+use crate::config_args::ConfigArgs;
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    cfg: ConfigArgs,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+    /// Run name (keys live under imsm/<run>/).
+    #[arg(long)]
+    run: Option<String>,
+    /// Start N local actor processes connected over loopback.
+    #[arg(long, default_value_t = 0)]
+    spawn_actors: usize,
+    /// Synchronous, bit-reproducible mode: each version takes one trajectory
+    /// from each of K actors (K = --spawn-actors unless set in the config).
+    #[arg(long)]
+    sync: bool,
+    /// Where checkpoints and the config as run go (default runs/<run>).
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+    /// Continue from the checkpoint in DIR (and keep checkpointing there).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Write one JSON object per line: updates and finished episodes.
+    #[arg(long)]
+    metrics: Option<PathBuf>,
+    /// Write the same updates and episodes as TensorBoard scalars to an event file in DIR.
+    #[arg(long, value_name = "DIR")]
+    tensorboard: Option<PathBuf>,
+    /// Log every Nth update to the console.
+    #[arg(long, default_value_t = 50)]
+    log_every: u64,
+    /// Stop after this many updates (versions).
+    #[arg(long)]
+    max_updates: Option<u64>,
+    /// The actor binary for --spawn-actors (default: this executable, in its actor mode).
+    #[arg(long)]
+    actor_bin: Option<PathBuf>,
+    /// Threat field: when training ends, evaluate the trained policy, Baseline 1 and the
+    /// random walk on these many episodes (the same seeds), print one summary line, and
+    /// draw the trained policy's first episode to <checkpoint dir>/episode.png.
+    #[arg(long, default_value_t = 0)]
+    eval_episodes: usize,
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let ck = a.resume.as_deref().map(checkpoint::load).transpose()?;
+    let stored = match &ck {
+        Some(ck) => Some(toml::from_str::<TrainConfig>(&ck.config_toml).context("config stored in the checkpoint")?),
+        None => None,
+    };
+    // Flags (and a --config) override the stored config on resume too.
+    let mut cfg = a.cfg.apply(stored.clone())?;
+    if let Some(run) = &a.run {
+        cfg.distributed.run = run.clone();
+    }
+    if a.sync && cfg.distributed.sync_actors.is_none() {
+        anyhow::ensure!(a.spawn_actors > 0, "--sync needs --spawn-actors N or distributed.sync_actors in the config");
+        cfg.distributed.sync_actors = Some(a.spawn_actors);
+    }
+    if cfg.distributed.sync_actors.is_some() {
+        // Actors wait for each version, so every version must go out.
+        cfg.distributed.broadcast_every = 1;
+    }
+    a.cfg.validate(&cfg)?;
+    if a.eval_episodes > 0 && !matches!(cfg.env, EnvConfig::Threat(_)) {
+        bail!("--eval-episodes evaluates on the threat field, and this run's env is `{}`", cfg.env.id());
+    }
+    if let (Some(stored), Some(ck)) = (&stored, &ck) {
+        check_resumable(stored, &cfg, ck.states.keys().any(|k| k.starts_with("actor/")))?;
+    }
+    if a.cfg.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    let core = match ck {
+        Some(ck) => {
+            let core = Core::restore(ck, cfg)?;
+            tracing::info!(version = core.version, env_steps = core.env_steps, "resuming");
+            core
+        }
+        None => Core::new(cfg)?,
+    };
+    // A resumed run keeps checkpointing where it came from unless told otherwise.
+    let dir = a
+        .checkpoint_dir
+        .clone()
+        .or_else(|| a.resume.clone())
+        .unwrap_or_else(|| PathBuf::from("runs").join(&core.cfg.distributed.run));
+    checkpoint::write_atomic(&dir, "config.toml", toml::to_string(&core.cfg)?.as_bytes())?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let episodes = a.eval_episodes;
+    rt.block_on(serve(core, a, dir.clone()))?;
+    drop(rt);
+    if episodes > 0 {
+        crate::threat_cmd::report(&dir, episodes)?;
+    }
+    Ok(())
+}
