@@ -6,6 +6,26 @@ use anyhow::{Context, Result};
 use clap::Args;
 use imsm_common::train::TrainConfig;
 
+/// Where `train` and `run` write their records.
+#[derive(Debug, Args)]
+pub struct MetricsArgs {
+    /// Write one JSON object per line: updates and finished episodes.
+    #[arg(long)]
+    pub metrics: Option<PathBuf>,
+    /// Write the same updates and episodes as TensorBoard scalars to an event file in DIR.
+    #[arg(long, value_name = "DIR")]
+    pub tensorboard: Option<PathBuf>,
+    /// Log every Nth update to the console (the files get all of them).
+    #[arg(long, default_value_t = 50)]
+    pub log_every: u64,
+}
+
+impl MetricsArgs {
+    pub fn out(&self) -> Result<imsm_common::metrics::MetricsOut> {
+        Ok(imsm_common::metrics::MetricsOut::create(self.metrics.as_deref(), self.tensorboard.as_deref())?)
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct ConfigArgs {
     /// Run configuration (TOML); flags below override its fields.

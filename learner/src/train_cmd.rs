@@ -3,24 +3,17 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use imsm_common::checkpoint;
-use imsm_common::metrics::{MetricsOut, trace_update};
+use imsm_common::metrics::trace_update;
 use imsm_common::train::train_learner;
 
-use crate::config_args::ConfigArgs;
+use crate::config_args::{ConfigArgs, MetricsArgs};
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     #[command(flatten)]
     cfg: ConfigArgs,
-    /// Write one JSON object per line: updates and finished episodes.
-    #[arg(long)]
-    metrics: Option<PathBuf>,
-    /// Write the same updates and episodes as TensorBoard scalars to an event file in DIR.
-    #[arg(long, value_name = "DIR")]
-    tensorboard: Option<PathBuf>,
-    /// Log every Nth update to the console (JSONL gets all of them).
-    #[arg(long, default_value_t = 50)]
-    log_every: u64,
+    #[command(flatten)]
+    out: MetricsArgs,
     /// Write the trained learner to this directory at the end, as a
     /// checkpoint that `learner eval --checkpoint` and `render` read.
     #[arg(long)]
@@ -35,10 +28,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
         return Ok(());
     }
     tracing::info!(env = %cfg.env.id(), seed = cfg.seed, total_steps = cfg.total_steps, "training");
-    let mut out = MetricsOut::create(a.metrics.as_deref(), a.tensorboard.as_deref())?;
+    let mut out = a.out.out()?;
     let mut write_err = None;
     let (summary, learner) = train_learner(&cfg, |rec, episodes| {
-        if rec.version.is_multiple_of(a.log_every.max(1)) {
+        if rec.version.is_multiple_of(a.out.log_every.max(1)) {
             trace_update(rec);
         }
         if let Err(e) = out.update(rec, episodes) {

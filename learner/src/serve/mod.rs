@@ -28,7 +28,7 @@ use imsm_common::transport::ZenohArgs;
 
 use self::net::serve;
 use self::resume::{Core, check_resumable};
-use crate::config_args::ConfigArgs;
+use crate::config_args::{ConfigArgs, MetricsArgs};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -52,15 +52,8 @@ pub struct RunArgs {
     /// Continue from the checkpoint in DIR (and keep checkpointing there).
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Write one JSON object per line: updates and finished episodes.
-    #[arg(long)]
-    metrics: Option<PathBuf>,
-    /// Write the same updates and episodes as TensorBoard scalars to an event file in DIR.
-    #[arg(long, value_name = "DIR")]
-    tensorboard: Option<PathBuf>,
-    /// Log every Nth update to the console.
-    #[arg(long, default_value_t = 50)]
-    log_every: u64,
+    #[command(flatten)]
+    out: MetricsArgs,
     /// Stop after this many updates (versions).
     #[arg(long)]
     max_updates: Option<u64>,

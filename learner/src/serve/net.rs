@@ -9,7 +9,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use imsm_common::metrics::MetricsOut;
 use imsm_common::transport::{self, DEFAULT_LEARNER_ENDPOINT, Keys};
 use imsm_common::wire::{RunConfigMsg, encode, peek_trajectory};
 use tokio::sync::watch;
@@ -134,7 +133,7 @@ pub(super) async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
         });
     }
 
-    let out = MetricsOut::create(a.metrics.as_deref(), a.tensorboard.as_deref())?;
+    let out = a.out.out()?;
     let ctx = TrainLoop {
         trajectories: traj_rx,
         queue,
@@ -147,7 +146,7 @@ pub(super) async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
         out,
         dir,
         bar: imsm_common::cli::progress_bar(cfg.total_steps, core.env_steps),
-        log_every: a.log_every.max(1),
+        log_every: a.out.log_every.max(1),
         max_updates: a.max_updates,
     };
     let trainer = std::thread::Builder::new().name("train".into()).spawn(move || ctx.run(core))?;
