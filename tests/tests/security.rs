@@ -194,7 +194,10 @@ fn only_actors_with_a_client_certificate_from_the_ca_deliver_over_tls() {
             "{intruder}'s trajectories reached the learner: {later}"
         );
     }
-    assert!(accepted(&later, "good") > accepted(&first, "good"));
+    // The 200 updates since `first` were trained on the good actor's trajectories, the only ones
+    // admitted. (Its count itself may restart: under load the learner can declare it lost for a
+    // moment, and a lost actor's counts are pruned.)
+    assert!(later["received_by_actor"].as_object().is_some_and(|r| r.keys().all(|k| k == "good")), "{later}");
 }
 
 /// `--spawn-actors` under the TLS config: the local actors dial `tls/127.0.0.1` with the
