@@ -9,8 +9,9 @@ use clap::{Args, Subcommand};
 use imsm_common::grid::dss::{Prop, Script, Span};
 use imsm_common::grid::feeder::Feeder;
 use imsm_common::grid::matpower::Case;
-use imsm_common::grid::ybus::Ybus;
-use imsm_common::grid::{Network, observe, pf, place};
+use imsm_common::grid::matpower::pf;
+use imsm_common::grid::matpower::ybus::Ybus;
+use imsm_common::grid::{Network, observe, place};
 
 #[derive(Debug, Subcommand)]
 pub enum GridCommand {

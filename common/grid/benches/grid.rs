@@ -25,8 +25,8 @@ use std::time::Instant;
 
 use imsm_grid::feeder::Feeder;
 use imsm_grid::matpower::Case;
-use imsm_grid::ybus::Ybus;
-use imsm_grid::{Network, observe, pf, place};
+use imsm_grid::matpower::{pf, ybus::Ybus};
+use imsm_grid::{Network, observe, place};
 use rand::SeedableRng;
 use rand::seq::index::sample;
 use rand_chacha::ChaCha8Rng;

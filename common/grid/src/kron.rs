@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use faer::c64;
 use faer::linalg::solvers::Solve;
 
-use super::feeder::Feeder;
+use crate::feeder::Feeder;
 use crate::{Error, Result};
 
 #[derive(Clone, Debug)]

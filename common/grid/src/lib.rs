@@ -1,128 +1,41 @@
 //! `imsm-grid`: power networks, read from the files power engineers use, and their physics.
 //! It knows nothing of reinforcement learning; `imsm-common`'s power environment is built on it.
 //!
-//! Input:
-//! - [`matpower`]: MATPOWER case format v2.
-//! - [`dss`]: the OpenDSS language: the script, redirects, the property tables.
-//! - [`feeder`]: the three-phase feeder model an OpenDSS script builds, and its power flow.
+//! MATPOWER input and transmission physics:
+//! - [`matpower`]: MATPOWER case format v2; [`matpower::ybus`], its bus admittance
+//!   matrix; [`matpower::pf`], its Newton–Raphson power flow.
+//!
+//! OpenDSS input and the distribution feeder:
+//! - [`dss`]: the OpenDSS language: the script and its redirects, property values, and the
+//!   property order of each class.
+//! - [`feeder`]: the three-phase feeder model a script builds, and its power flow. Inside it:
+//!   the build, the loads, the solve and its controls ([`feeder::control`]), transformers
+//!   ([`feeder::transformer`]), line impedances from conductor positions
+//!   ([`feeder::geometry`]), and the flow's real Jacobian and 2×2-block sparse LU (private).
 //! - [`profile`]: load and PV profiles, a multiplier per time step (OpenDSS `LoadShape`s).
 //!
-//! Physics:
-//! - [`ybus`]: the bus admittance matrix of a MATPOWER case.
-//! - [`pf`]: Newton–Raphson power flow on a MATPOWER case.
-//! - [`transformer`]: transformers of any number of windings, as OpenDSS models them.
-//! - [`geometry`]: overhead-line impedances from conductor data and positions, as OpenDSS's `LineConstants`.
-//! - [`control`]: regulator and capacitor control, and its saved state.
-//! - [`kron`]: Kron reduction of a feeder to the nodes it keeps.
-//! - `chord` and `blocklu` (private): the feeder flow on the real Jacobian, and its 2×2-block sparse LU.
-//!
 //! Topology and sensing:
-//! - [`Network`]: buses by index, in-service branches as adjacency, zero-injection buses; its
-//!   graph algorithms (`graph`: a region grown breadth-first, the links on cycles).
+//! - [`network`]: buses by index, in-service links as adjacency, zero-injection buses
+//!   ([`Network`]), and graph algorithms on them (a region grown breadth-first, the links on cycles).
 //! - [`measure`]: the one measurement model: PMU and SCADA readings with seeded noise and outliers.
 //! - [`observe`]: topological and numerical observability under PMU and zero-injection rules.
 //! - [`place`]: the minimum PMU placement, exact, by integer programming.
-//! - [`Error`]: the crate's one error type.
+//! - [`kron`]: Kron reduction of a feeder to the nodes it keeps.
+//!
+//! [`Error`] is the crate's one error type. Small dense complex helpers are in `linalg` (private).
 
 mod error;
 pub use error::{Error, Result};
 
-mod blocklu;
-mod chord;
-pub mod control;
 pub mod dss;
 pub mod feeder;
-pub mod geometry;
-mod graph;
 pub mod kron;
+mod linalg;
 pub mod matpower;
 pub mod measure;
+pub mod network;
 pub mod observe;
-pub mod pf;
 pub mod place;
 pub mod profile;
-pub mod transformer;
-pub mod ybus;
 
-use std::collections::BTreeMap;
-
-/// A network's topology, buses numbered 0..n in file order.
-#[derive(Clone, Debug)]
-pub struct Network {
-    /// Bus names by index: a MATPOWER bus number, or an OpenDSS bus name.
-    pub names: Vec<String>,
-    /// Neighbours of each bus over in-service branches, sorted, without repeats.
-    pub adjacency: Vec<Vec<usize>>,
-    /// Buses with neither load, shunt nor in-service generation: by
-    /// Kirchhoff's current law their injections are known to be zero.
-    pub zero_injection: Vec<bool>,
-}
-
-impl Network {
-    pub fn from_matpower(case: &matpower::Case) -> Self {
-        let index: BTreeMap<u32, usize> = case.buses.iter().enumerate().map(|(i, b)| (b.id, i)).collect();
-        let n = case.buses.len();
-        let links: Vec<(usize, usize)> =
-            case.branches.iter().filter(|b| b.in_service).map(|br| (index[&br.from], index[&br.to])).collect();
-        let generating: Vec<bool> = {
-            let mut g = vec![false; n];
-            case.gens.iter().filter(|g| g.in_service).for_each(|unit| g[index[&unit.bus]] = true);
-            g
-        };
-        let zero_injection = case
-            .buses
-            .iter()
-            .zip(&generating)
-            .map(|(b, &generates)| !generates && b.pd == 0.0 && b.qd == 0.0 && b.gs == 0.0 && b.bs == 0.0)
-            .collect();
-        Self::from_links(case.buses.iter().map(|b| b.id.to_string()).collect(), &links, zero_injection)
-    }
-
-    /// A network from its links `(bus, bus)`, by bus index; parallel links
-    /// are merged.
-    pub fn from_links(names: Vec<String>, links: &[(usize, usize)], zero_injection: Vec<bool>) -> Self {
-        let mut adjacency: Vec<Vec<usize>> = vec![Vec::new(); names.len()];
-        for &(f, t) in links {
-            adjacency[f].push(t);
-            adjacency[t].push(f);
-        }
-        for a in &mut adjacency {
-            a.sort_unstable();
-            a.dedup();
-        }
-        Self { names, adjacency, zero_injection }
-    }
-
-    pub fn len(&self) -> usize {
-        self.names.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.names.is_empty()
-    }
-
-    /// Index of the bus named `name` (case-insensitive, as OpenDSS names are).
-    pub fn index_of(&self, name: &str) -> Option<usize> {
-        self.names.iter().position(|b| b.eq_ignore_ascii_case(name))
-    }
-
-    /// A feeder's buses and links (lines, switches, transformers). A bus is
-    /// zero-injection when nothing but lines and transformers touch it (no
-    /// load, capacitor or source). A PMU at a bus reads all its phases.
-    pub fn from_feeder(f: &feeder::Feeder) -> Self {
-        let links = f.links();
-        let mut injects = vec![false; f.buses.len()];
-        for l in &f.loads {
-            for n in [l.from, l.to].into_iter().flatten() {
-                injects[f.nodes[n].0] = true;
-            }
-        }
-        for e in f.elements.iter().filter(|e| e.buses.len() == 1) {
-            injects[e.buses[0]] = true;
-        }
-        for n in f.source.nodes.iter().flatten() {
-            injects[f.nodes[*n].0] = true;
-        }
-        Self::from_links(f.buses.clone(), &links, injects.iter().map(|&i| !i).collect())
-    }
-}
+pub use network::Network;

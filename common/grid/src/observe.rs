@@ -16,7 +16,7 @@
 //! measurements, i.e. when its unit vector lies in H's row space (no null
 //! vector of H moves it).
 
-use super::Network;
+use crate::Network;
 
 /// Which buses are observed with PMUs at `pmus` (bus indices).
 /// `zero_injection` chooses whether rule 2 applies.

@@ -19,8 +19,8 @@
 
 use good_lp::{Expression, ProblemVariables, Solution, SolverModel, Variable, microlp, variable};
 
-use super::Network;
-use super::observe::{is_observable, observed};
+use crate::Network;
+use crate::observe::{is_observable, observed};
 use crate::{Error, Result};
 
 pub const MAX_EXHAUSTIVE_BUSES: usize = 40;
@@ -166,7 +166,7 @@ pub fn cheapest_repair(net: &Network, zero_injection: bool, fixed: &[bool], opti
     loop {
         let mut seen = fixed.to_vec();
         chosen.iter().flat_map(|&r| &options[r].covers).for_each(|&b| seen[b] = true);
-        let dark: Vec<bool> = super::observe::observed_from(net, seen, zero_injection).iter().map(|s| !s).collect();
+        let dark: Vec<bool> = crate::observe::observed_from(net, seen, zero_injection).iter().map(|s| !s).collect();
         let before = cuts.len();
         cuts.extend(
             (0..n).filter(|&v| dark[v]).filter_map(|v| dark_set(net, v, &dark, zero_injection)).filter_map(option_cut),
@@ -308,7 +308,7 @@ mod tests {
                 let observes = |pick: &[usize]| {
                     let mut seen = fixed.clone();
                     pick.iter().flat_map(|&r| &options[r].covers).for_each(|&b| seen[b] = true);
-                    super::super::observe::observed_from(&net, seen, zi).iter().all(|&s| s)
+                    crate::observe::observed_from(&net, seen, zi).iter().all(|&s| s)
                 };
                 let all: Vec<usize> = (0..options.len()).collect();
                 if !observes(&all) {

@@ -28,7 +28,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use super::dss::{self, Object};
+use crate::dss::{self, Object};
 use crate::{Error, Result};
 
 /// 15-minute steps in a (non-leap) year.

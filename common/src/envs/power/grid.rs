@@ -14,14 +14,15 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::config::PowerConfig;
-use crate::grid::control::ControlState;
 use crate::grid::feeder::Feeder;
+use crate::grid::feeder::control::ControlState;
 use crate::grid::kron::Reduction;
 use crate::grid::matpower::Case;
+use crate::grid::matpower::pf;
+use crate::grid::matpower::ybus::Ybus;
 use crate::grid::measure::{self, PmuRow, Quantity};
 use crate::grid::profile::Profile;
-use crate::grid::ybus::Ybus;
-use crate::grid::{Network, pf, place};
+use crate::grid::{Network, place};
 use crate::{Error, Result};
 
 /// One complex PMU reading as a linear function of the per-unit node

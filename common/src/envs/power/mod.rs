@@ -62,7 +62,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, Physics, RewardMode, Space, Step};
 use crate::grid::Network;
-use crate::grid::control::ControlState;
+use crate::grid::feeder::control::ControlState;
 use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
 pub use baseline::{Baseline1, Evaluation, Operator, RandomOperator, Watched, evaluate, evaluate_watched};

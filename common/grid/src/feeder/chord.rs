@@ -29,7 +29,8 @@ use std::sync::{Arc, Mutex};
 use faer::c64;
 
 use super::blocklu::{Block, Factors, Pattern, complex_block};
-use super::feeder::{ANTI_FLOAT, Feeder, czero};
+use super::{ANTI_FLOAT, Feeder};
+use crate::linalg::czero;
 use crate::{Error, Result};
 
 /// Where every entry of Y and of the loads' blocks lands in the factors,

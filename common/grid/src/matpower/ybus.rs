@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 
 use faer::c64;
 
-use super::matpower::Case;
+use super::Case;
 
 /// One in-service branch's two-port admittances, per unit:
 /// `I_from = yff·V_from + yft·V_to`, `I_to = ytf·V_from + ytt·V_to`.

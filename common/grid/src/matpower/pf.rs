@@ -15,8 +15,8 @@ use faer::prelude::Reborrow;
 use faer::sparse::linalg::solvers::{Lu, SymbolicLu};
 use faer::sparse::{Argsort, Pair, SparseColMat, SymbolicSparseColMat};
 
-use super::matpower::{BusKind, Case};
 use super::ybus::Ybus;
+use super::{BusKind, Case};
 use crate::{Error, Result};
 
 #[derive(Clone, Copy, Debug)]

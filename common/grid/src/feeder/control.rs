@@ -14,13 +14,14 @@
 
 use faer::c64;
 
-use super::dss::Object;
-use super::feeder::{Element, Feeder, Node, czero, err};
 use super::transformer::Transformer;
+use super::{Element, Feeder, Node};
+use crate::dss::{self, Object, err};
+use crate::linalg::czero;
 use crate::{Error, Result};
 
 fn num(o: &Object, key: &str, default: f64) -> Result<f64> {
-    o.get(key).map_or(Ok(default), super::dss::number)
+    o.get(key).map_or(Ok(default), dss::number)
 }
 
 /// Where a feeder's controls stand: each regulator's tap (per unit, on

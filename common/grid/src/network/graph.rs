@@ -6,7 +6,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use crate::Network;
+use super::Network;
 
 impl Network {
     /// The region a fraction `coverage` of the buses forms around `source`: the first ⌈c·n⌉

@@ -14,11 +14,10 @@
 
 use faer::c64;
 
-use super::dss::{self, Object, Prop};
-use super::feeder::{Builder, Node, czero, err, invert};
+use super::nodes::{Builder, Node};
 use crate::Result;
-
-const SQRT3: f64 = 1.732_050_807_568_877_2;
+use crate::dss::{self, Object, Prop, err};
+use crate::linalg::{SQRT3, czero, invert};
 
 #[derive(Clone, Debug)]
 pub struct Transformer {
@@ -410,9 +409,9 @@ pub(super) fn build(
 
 #[cfg(test)]
 mod tests {
-    use super::super::dss::Script;
-    use super::super::feeder::Feeder;
     use super::*;
+    use crate::dss::Script;
+    use crate::feeder::Feeder;
     use std::path::Path;
 
     /// Entries of OpenDSS's own `Yprim` (dss-python 0.15.7) for two of the

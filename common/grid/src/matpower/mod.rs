@@ -4,6 +4,9 @@
 //! other field (`mpc.gencost`, `mpc.bus_name`, …) is skipped. Errors name the
 //! file and line.
 
+pub mod pf;
+pub mod ybus;
+
 use std::path::Path;
 
 use crate::{Error, Result};
