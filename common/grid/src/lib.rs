@@ -22,11 +22,15 @@
 //! - [`place`]: the minimum PMU placement, exact, by integer programming.
 //! - [`kron`]: Kron reduction of a feeder to the nodes it keeps.
 //!
+//! [`case`]: one facade over both: a [`case::PowerCase`] offers the network, its loads, the
+//! measurement model, the Kron reduction and the solves, without reaching into either model.
+//!
 //! [`Error`] is the crate's one error type. Small dense complex helpers are in `linalg` (private).
 
 mod error;
 pub use error::{Error, Result};
 
+pub mod case;
 pub mod dss;
 pub mod feeder;
 pub mod kron;

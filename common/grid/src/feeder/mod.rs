@@ -331,6 +331,18 @@ impl Feeder {
         format!("{}.{phase}", self.buses[bus])
     }
 
+    /// The buses of the branches whose admittance differs from `other`'s,
+    /// ascending: `other` is this feeder at other control settings.
+    pub fn buses_changed_from(&self, other: &Feeder) -> Vec<usize> {
+        let mut buses: Vec<usize> = (0..self.elements.len())
+            .filter(|&k| self.elements[k].y != other.elements[k].y && self.elements[k].buses.len() > 1)
+            .flat_map(|k| self.elements[k].buses.iter().copied())
+            .collect();
+        buses.sort_unstable();
+        buses.dedup();
+        buses
+    }
+
     /// The node admittance matrix Y as triplets (repeats add up): the
     /// network's closed elements, the source's Thévenin admittance, and
     /// [`ANTI_FLOAT`] from every node to ground.

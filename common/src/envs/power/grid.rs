@@ -14,12 +14,10 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::config::PowerConfig;
+use crate::grid::case::{LoadGroup, PowerCase};
 use crate::grid::feeder::Feeder;
 use crate::grid::feeder::control::ControlState;
 use crate::grid::kron::Reduction;
-use crate::grid::matpower::Case;
-use crate::grid::matpower::pf;
-use crate::grid::matpower::ybus::Ybus;
 use crate::grid::measure::{self, PmuRow, Quantity};
 use crate::grid::profile::Profile;
 use crate::grid::{Network, place};
@@ -122,24 +120,10 @@ impl Latent {
 /// Loads that follow their own yearly shapes.
 #[derive(Clone, Debug)]
 pub struct Shapes {
-    /// The feeder's `LoadShape`s ([`Feeder::shapes`]).
+    /// The feeder's `LoadShape`s ([`PowerCase::shapes`]).
     pub profiles: Arc<Vec<(String, Profile)>>,
     /// Each of [`Grid::load_names`]' shape, an index into `profiles`.
     pub of: Vec<Option<usize>>,
-}
-
-/// The network model the power flow runs on.
-enum Model {
-    Matpower {
-        case: Box<Case>,
-        ybus: Ybus,
-        load_buses: Vec<usize>,
-    },
-    /// At its nominal solution: controls at their settings there.
-    Feeder {
-        base: Box<Feeder>,
-        starts: Starts,
-    },
 }
 
 /// Where a feeder's solves start: per load level (the net load over the
@@ -173,17 +157,8 @@ pub const LEVEL_STEP: f64 = 0.05;
 const SETTLE_ITERATIONS: usize = 200;
 
 impl Starts {
-    fn new(f: &Feeder, pv_from: usize) -> Self {
-        let weights = f
-            .load_groups
-            .iter()
-            .map(|(_, r)| {
-                let branches = &f.loads[r.clone()];
-                let size: f64 = branches.iter().map(|l| l.s.norm()).sum();
-                let sign = if branches.iter().map(|l| l.s.re).sum::<f64>() < 0.0 { -1.0 } else { 1.0 };
-                (sign * size, branches.first().is_some_and(|l| l.scaled))
-            })
-            .collect();
+    fn new(loads: &[LoadGroup], pv_from: usize) -> Self {
+        let weights = loads.iter().map(|l| (l.size, l.scaled)).collect();
         Self { weights, pv_from, by_level: Mutex::default() }
     }
 
@@ -267,7 +242,11 @@ pub struct Grid {
     pub covered: Vec<bool>,
     /// The nominal deployment: a minimum PMU placement without zero injection.
     pub deployment: Vec<usize>,
-    model: Model,
+    /// The network model the power flow runs on; a feeder at its nominal
+    /// solution, its controls at their settings there.
+    case: PowerCase,
+    /// A feeder's solve starts by load level; `None` for a MATPOWER case.
+    starts: Option<Starts>,
 }
 
 impl std::fmt::Debug for Grid {
@@ -315,8 +294,7 @@ impl Grid {
             Some("m") if cfg.pv_share > 0.0 => {
                 return Err(Error::config("env.pv_share", "PV is modelled on OpenDSS feeders only".to_string()));
             }
-            Some("m") => Self::from_matpower(&path, profile)?,
-            Some("dss") => Self::from_feeder(&path, profile, cfg)?,
+            Some("m" | "dss") => Self::from_case(&path, profile, cfg)?,
             _ => {
                 return Err(Error::config(
                     "env.case",
@@ -364,62 +342,16 @@ impl Grid {
         Ok(g)
     }
 
-    fn from_matpower(path: &Path, profile: Profile) -> Result<Self> {
-        let case = Case::load(path)?;
-        let net = Network::from_matpower(&case);
-        let ybus = Ybus::from_case(&case);
-        let n = case.buses.len();
-        let pmu: Vec<Vec<PmuRow>> = (0..n).map(|b| measure::pmu_rows(&ybus, b)).collect();
-        let other = |b: usize, k: usize| {
-            let br = &ybus.branches[k];
-            if br.from == b { br.to } else { br.from }
-        };
-        let rows = bus_rows(&pmu, other);
-        let load_buses: Vec<usize> = (0..n).filter(|&b| case.buses[b].pd != 0.0 || case.buses[b].qd != 0.0).collect();
-        let load_names = load_buses.iter().map(|&b| case.buses[b].id.to_string()).collect();
-        let nominal = solve_matpower(&case, &ybus, &load_buses, 1.0, None, None)?;
-        let source_bus = case.buses.iter().position(|b| b.kind == crate::grid::matpower::BusKind::Ref).unwrap_or(0);
-        let outages = net.cycle_links();
-        let branch_names =
-            ybus.branches.iter().map(|b| format!("{}-{}", case.buses[b.from].id, case.buses[b.to].id)).collect();
-        let mut g = Self {
-            name: case.name.clone(),
-            net,
-            states: n,
-            bus_of_state: (0..n).collect(),
-            vbase: vec![1.0; n],
-            rows,
-            latent: Latent::default(),
-            max_rows: 0,
-            nominal: nominal.clone(),
-            profile,
-            shapes: None,
-            load_names,
-            node_names: case.buses.iter().map(|b| b.id.to_string()).collect(),
-            branch_names,
-            outages,
-            source_bus,
-            covered: Vec::new(),
-            deployment: Vec::new(),
-            pv: None,
-            model: Model::Matpower { case: Box::new(case), ybus, load_buses },
-        };
-        g.scale(&nominal);
-        // A transmission case's buses are its state already (IEEE 14: 14).
-        g.latent = Latent { kept: (0..n).collect(), rows: g.rows.clone() };
-        Ok(g)
-    }
-
-    /// With `own_shapes`, loads that all name a yearly shape follow them.
-    fn from_feeder(path: &Path, mut profile: Profile, cfg: &PowerConfig) -> Result<Self> {
+    /// With `cfg.profile` empty, a feeder's loads that all name a yearly shape follow them.
+    fn from_case(path: &Path, mut profile: Profile, cfg: &PowerConfig) -> Result<Self> {
         let own_shapes = cfg.profile.is_empty();
-        let mut f = Feeder::load(path)?;
-        let is_load = |k: usize| f.load_groups[k].0.starts_with("load.");
-        let shaped = (0..f.yearly.len()).filter(|&k| is_load(k) && f.yearly[k].is_some()).count();
-        let loads = (0..f.yearly.len()).filter(|&k| is_load(k)).count();
+        let mut case = PowerCase::load(path)?;
+        let groups = case.loads();
+        let shaped = groups.iter().filter(|l| l.is_load() && l.yearly.is_some()).count();
+        let loads = groups.iter().filter(|l| l.is_load()).count();
         let shapes = (own_shapes && shaped > 0 && shaped == loads).then(|| {
             profile = Profile { step_minutes: 15.0, values: vec![1.0; crate::grid::profile::YEAR_STEPS] };
-            Shapes { profiles: f.shapes.clone(), of: f.yearly.clone() }
+            Shapes { profiles: case.shapes(), of: groups.iter().map(|l| l.yearly).collect() }
         });
         if own_shapes && shaped > 0 && shaped < loads {
             tracing::warn!(
@@ -427,37 +359,34 @@ impl Grid {
                 "{shaped} of {loads} loads name a yearly shape: every load follows the synthetic profile instead"
             );
         }
-        let load_names: Vec<String> = f.load_groups.iter().map(|(n, _)| n.clone()).collect();
+        let load_names: Vec<String> = groups.iter().map(|l| l.name.clone()).collect();
         let real = load_names.len();
-        let pv = add_pv(&mut f, cfg)?;
+        let pv = add_pv(&mut case, &groups, cfg)?;
         if let Some(pv) = &pv {
             // The nominal state is the profile's first step, the PV's too.
             let mut factors = vec![1.0; real];
-            factors.resize(f.load_groups.len(), pv.irradiance.at(0));
-            f.set_load_factors(&factors)?;
+            factors.resize(real + pv.systems.len(), pv.irradiance.at(0));
+            case.set_load_factors(&factors)?;
         }
-        let net = Network::from_feeder(&f);
-        let nodes = f.nodes.len();
-        let bus_of_state: Vec<usize> = f.nodes.iter().map(|&(b, _)| b).collect();
-        // The nominal solve leaves the controls at their settings there,
-        // where every episode's solve starts, and the rows and the Kron
-        // reduction take the admittances at those settings.
-        let nominal = f.solve()?.v;
-        let other = |b: usize, k: usize| f.elements[k].buses.iter().copied().find(|&o| o != b).unwrap_or(b);
-        let mut rows = bus_rows(&measure::feeder_pmu_rows(&f), other);
-        let mut tapped = vec![false; f.elements.len()];
-        f.regulators.iter().for_each(|r| tapped[f.transformers[r.transformer].element] = true);
+        let net = case.network();
+        let states = case.states();
+        // A feeder's nominal solve leaves the controls at their settings
+        // there, where every episode's solve starts, and the rows and the
+        // Kron reduction take the admittances at those settings.
+        let nominal = case.solve_nominal()?;
+        let mut rows = bus_rows(&case.pmu_rows(), |b, k| case.far_bus(b, k));
+        let tapped = case.regulated_branches();
         for row in rows.iter_mut().flat_map(|b| &mut b.rows) {
             row.tapped = row.branch.is_some_and(|k| tapped[k]);
         }
-        let reduction = Reduction::new(&f)?;
-        let source_bus = f.source.nodes.iter().flatten().next().map_or(0, |&n| bus_of_state[n]);
+        let reduction = case.reduction()?;
+        let starts = case.as_feeder().map(|_| Starts::new(&case.loads(), real));
         let mut g = Self {
-            name: f.name.clone(),
+            name: case.name().to_string(),
             net,
-            states: nodes,
-            bus_of_state,
-            vbase: vec![1.0; nodes],
+            states,
+            bus_of_state: case.bus_of_state(),
+            vbase: vec![1.0; states],
             rows,
             latent: Latent::default(),
             max_rows: 0,
@@ -466,17 +395,21 @@ impl Grid {
             shapes,
             load_names,
             pv,
-            node_names: (0..nodes).map(|n| f.node_name(n)).collect(),
-            branch_names: f.elements.iter().map(|e| e.name.clone()).collect(),
-            // A line outage on a radial feeder islands what lies beyond it.
-            outages: Vec::new(),
-            source_bus,
+            node_names: case.state_names(),
+            branch_names: case.branch_names(),
+            outages: case.outage_candidates(),
+            source_bus: case.source_bus(),
             covered: Vec::new(),
             deployment: Vec::new(),
-            model: Model::Feeder { starts: Starts::new(&f, real), base: Box::new(f) },
+            case,
+            starts,
         };
         g.scale(&nominal);
-        g.latent = Latent::kron(&g.rows, &reduction, &g.vbase);
+        g.latent = match reduction {
+            Some(r) => Latent::kron(&g.rows, &r, &g.vbase),
+            // A transmission case's buses are its state already (IEEE 14: 14).
+            None => Latent { kept: (0..states).collect(), rows: g.rows.clone() },
+        };
         Ok(g)
     }
 
@@ -536,13 +469,8 @@ impl Grid {
     /// The uniform load multiplier a feeder's solve under `loads` starts
     /// its controls from ([`Starts`]); `None` for a MATPOWER case.
     pub fn start_level(&self, loads: &Loads) -> Option<f64> {
-        match &self.model {
-            Model::Feeder { starts, .. } => {
-                let key = starts.level(self.profile.at(loads.time), &self.load_factors(loads));
-                Some(f64::from(key) * LEVEL_STEP)
-            }
-            Model::Matpower { .. } => None,
-        }
+        let starts = self.starts.as_ref()?;
+        Some(f64::from(starts.level(self.profile.at(loads.time), &self.load_factors(loads))) * LEVEL_STEP)
     }
 
     /// The nominal loads: the profile's first step, every factor 1.
@@ -593,21 +521,21 @@ pub struct Pv {
 
 /// Adds [`PowerConfig::pv_share`] of the feeder's loads a PV system each,
 /// `pv_size` kW per kW of the load's rated P, chosen by `pv_seed`.
-fn add_pv(f: &mut Feeder, cfg: &PowerConfig) -> Result<Option<Pv>> {
+fn add_pv(case: &mut PowerCase, groups: &[LoadGroup], cfg: &PowerConfig) -> Result<Option<Pv>> {
     if cfg.pv_share <= 0.0 {
         return Ok(None);
     }
-    let loads: Vec<usize> = (0..f.load_groups.len()).filter(|&k| f.load_groups[k].0.starts_with("load.")).collect();
+    let loads: Vec<usize> = (0..groups.len()).filter(|&k| groups[k].is_load()).collect();
     let count = (cfg.pv_share * loads.len() as f64).round() as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.pv_seed);
     let mut chosen = rand::seq::index::sample(&mut rng, loads.len(), count).into_vec();
     chosen.sort_unstable();
     let mut systems = Vec::with_capacity(count);
     for k in chosen {
-        let (name, range) = f.load_groups[loads[k]].clone();
-        let kw = cfg.pv_size * f.loads[range].iter().map(|l| l.s.re).sum::<f64>() / 1e3;
+        let name = groups[loads[k]].name.clone();
+        let kw = cfg.pv_size * groups[loads[k]].p / 1e3;
         let load = name.trim_start_matches("load.");
-        f.add_pv(loads[k], &format!("pv_{load}"), kw)?;
+        case.add_pv(loads[k], &format!("pv_{load}"), kw)?;
         systems.push((name, kw));
     }
     Ok(Some(Pv { systems, irradiance: Profile::synthetic_pv(cfg.pv_seed) }))
@@ -674,13 +602,8 @@ impl Solver {
         from: Option<&ControlState>,
     ) -> Result<Solved> {
         let m = grid.profile.at(loads.time);
-        match &grid.model {
-            Model::Matpower { case, ybus, load_buses } => {
-                let out = outage.map(|k| grid.outages[k]);
-                let v = solve_matpower(case, ybus, load_buses, m, Some(&loads.factors), out)?;
-                Ok(Solved { v, ..Solved::default() })
-            }
-            Model::Feeder { base, starts } => {
+        match (grid.case.as_feeder(), &grid.starts) {
+            (Some(base), Some(starts)) => {
                 let factors = grid.load_factors(loads);
                 let start = starts.at(base, m, &factors)?;
                 // Held controls stay at their nominal settings, as `controls = false` says.
@@ -694,7 +617,7 @@ impl Solver {
                     None => &start.controls,
                 };
                 let v0 = &start.v;
-                let f = self.feeder.get_or_insert_with(|| (**base).clone());
+                let f = self.feeder.get_or_insert_with(|| base.clone());
                 f.controls_off = !self.controls;
                 f.set_control_state(controls)?;
                 f.set_load_multiplier(m)?;
@@ -717,12 +640,7 @@ impl Solver {
                     _ => {
                         // The PMU rows across a regulator whose taps differ from
                         // the nominal get its admittance as it stands.
-                        let mut buses: Vec<usize> = (0..f.elements.len())
-                            .filter(|&k| f.elements[k].y != base.elements[k].y && f.elements[k].buses.len() > 1)
-                            .flat_map(|k| f.elements[k].buses.iter().copied())
-                            .collect();
-                        buses.sort_unstable();
-                        buses.dedup();
+                        let buses = f.buses_changed_from(base);
                         let rows: Vec<_> =
                             buses.into_iter().map(|b| (b, grid.rescaled(b, &measure::pmu_rows_at(f, b)))).collect();
                         let rows = Arc::new(rows);
@@ -731,6 +649,11 @@ impl Solver {
                     }
                 };
                 Ok(Solved { v: solved.v, rows, controls: self.controls.then_some(settled) })
+            }
+            _ => {
+                let out = outage.map(|k| grid.outages[k]);
+                let v = grid.case.solve_scaled(m, Some(&loads.factors), out)?;
+                Ok(Solved { v, ..Solved::default() })
             }
         }
     }
@@ -774,36 +697,4 @@ fn bus_rows(pmu: &[Vec<PmuRow>], other: impl Fn(usize, usize) -> usize) -> Vec<B
 
 fn row_value(row: &Row, v: &[c64]) -> c64 {
     row.coeffs.iter().map(|&(s, c)| c * v[s as usize]).sum()
-}
-
-/// A MATPOWER case's bus voltages (pu) with its loads scaled by `m`, each
-/// load bus's also by its factor, and the branches of `outage` (a bus
-/// pair, by index) out of service.
-fn solve_matpower(
-    case: &Case,
-    ybus: &Ybus,
-    load_buses: &[usize],
-    m: f64,
-    factors: Option<&[f64]>,
-    outage: Option<(usize, usize)>,
-) -> Result<Vec<c64>> {
-    let mut c = case.clone();
-    for (i, &b) in load_buses.iter().enumerate() {
-        let f = m * factors.map_or(1.0, |f| f[i]);
-        c.buses[b].pd *= f;
-        c.buses[b].qd *= f;
-    }
-    let rebuilt;
-    let y = match outage {
-        None => ybus,
-        Some((a, b)) => {
-            let (ia, ib) = (c.buses[a].id, c.buses[b].id);
-            for br in c.branches.iter_mut().filter(|br| (br.from, br.to) == (ia, ib) || (br.from, br.to) == (ib, ia)) {
-                br.in_service = false;
-            }
-            rebuilt = Ybus::from_case(&c);
-            &rebuilt
-        }
-    };
-    Ok(pf::newton_raphson(&c, y, pf::Options::default())?.phasors())
 }
