@@ -4,10 +4,12 @@
 //! routes a cluster's traffic (`router`).
 
 mod config_args;
+mod eval_cmd;
 mod grid_cmd;
 mod ingest;
 mod ledger;
 mod membership;
+mod policy;
 mod power_cmd;
 mod render;
 mod router_cmd;
@@ -35,9 +37,9 @@ enum Command {
     /// Distributed learner: trajectories in over Zenoh, weights out.
     Run(Box<serve::RunArgs>),
     /// Threat field or power network: success rate of a planner or a trained policy over seeded episodes.
-    Eval(threat_cmd::EvalArgs),
+    Eval(eval_cmd::EvalArgs),
     /// Draw one episode as a PNG: the threat field (field, belief, path) or the power network (observability, sensors, attack).
-    Render(threat_cmd::RenderArgs),
+    Render(eval_cmd::RenderArgs),
     /// Power networks (MATPOWER cases): size, PMU placement, observability.
     #[command(subcommand)]
     Grid(grid_cmd::GridCommand),
@@ -58,8 +60,8 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train(args) => train_cmd::run(args),
         Command::Run(args) => serve::run(*args),
-        Command::Eval(args) => threat_cmd::eval(args),
-        Command::Render(args) => threat_cmd::render(args),
+        Command::Eval(args) => eval_cmd::eval(args),
+        Command::Render(args) => eval_cmd::render(args),
         Command::Grid(command) => grid_cmd::run(command),
         Command::Router(args) => router_cmd::run(args),
         Command::Actor(command) => actor::run(command),

@@ -6,47 +6,24 @@ use std::path::Path;
 
 use anyhow::{Context, Result, anyhow, bail};
 use imsm_common::checkpoint;
-use imsm_common::env::Env;
+use imsm_common::env::{Env, Event, Policy, RandomPolicy, play};
 use imsm_common::envs::power::surprise::{SurpriseTally, Tally};
-use imsm_common::envs::power::{self, Baseline1, Operator, PowerConfig, PowerEnv, RandomOperator, Sensor};
+use imsm_common::envs::power::{self, Baseline1, PowerConfig, PowerEnv, Sensor};
 use imsm_common::intrinsic::Method;
+use imsm_common::nn::Blob;
 use imsm_common::train::TrainConfig;
 use plotters::prelude::*;
 
+use crate::eval_cmd::{Row, summary, trained_name};
+use crate::policy::{Checkpoint, PolicyArgs, Trained, trained, wilson};
 use crate::render::font;
-use crate::threat_cmd::{PolicyArgs, PolicyPlanner, wilson};
 
-/// A trained policy acting on the power environment's observation, among
-/// the actions its mask allows.
-struct Trained(PolicyPlanner, Vec<f32>, Vec<bool>);
-
-impl Operator for Trained {
-    fn name(&self) -> &'static str {
-        "checkpoint"
-    }
-    fn act(&mut self, env: &PowerEnv) -> imsm_common::Result<usize> {
-        self.1.resize(env.layout().len(), 0.0);
-        env.write_obs(&mut self.1);
-        let mask = env.masks_actions().then(|| {
-            self.2.resize(env.layout().actions(), true);
-            env.action_mask(&mut self.2);
-            &self.2[..]
-        });
-        Ok(self.0.act_on(&self.1, mask))
-    }
-}
-
-fn operator(
-    cfg: &TrainConfig,
-    a: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
-) -> Result<Box<dyn Operator>> {
+/// The policy that `a` names: the checkpoint's, Baseline 1, or random reconfiguration.
+fn operator(cfg: &TrainConfig, a: &PolicyArgs, ck: Option<Checkpoint>) -> Result<Box<dyn Policy<PowerEnv>>> {
     Ok(match (ck, a.policy.as_str()) {
-        (Some((ck_cfg, blob)), _) => {
-            Box::new(Trained(PolicyPlanner::new(cfg, &ck_cfg, &blob)?.greedy(a.greedy), Vec::new(), Vec::new()))
-        }
+        (Some(ck), _) => Box::new(trained(cfg, a, &ck)?),
         (None, "baseline1") => Box::new(Baseline1::new()),
-        (None, "random") => Box::new(RandomOperator::new(cfg.seed)),
+        (None, "random") => Box::new(RandomPolicy::new(cfg.seed)),
         (None, other) => bail!("unknown policy `{other}` for the power environment (known: baseline1, random)"),
     })
 }
@@ -128,7 +105,7 @@ pub fn eval(
     cfg: &TrainConfig,
     p: &PowerConfig,
     policy: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
+    ck: Option<Checkpoint>,
     episodes: usize,
 ) -> Result<()> {
     let env = PowerEnv::new(p.clone())?;
@@ -198,27 +175,13 @@ pub fn render(
     cfg: &TrainConfig,
     p: &PowerConfig,
     policy: &PolicyArgs,
-    ck: Option<(TrainConfig, imsm_common::nn::Blob)>,
+    ck: Option<Checkpoint>,
     out: &Path,
 ) -> Result<()> {
     let mut op = operator(cfg, policy, ck)?;
     let mut env = PowerEnv::new(p.clone())?;
-    let mut obs = vec![0.0; env.layout().len()];
-    env.reset(Some(cfg.seed), &mut obs);
-    op.reset(&env);
-    let before = frame(&env);
-    let mut ret = 0.0;
-    loop {
-        let s = env.step(op.act(&env)?, &mut obs);
-        ret += f64::from(s.reward);
-        if s.terminated || s.truncated {
-            break;
-        }
-    }
-    let after = frame(&env);
     let title = format!("{} on {} (coverage {}), seed {}", op.name(), p.case, p.coverage, cfg.seed);
-    draw(&env, &p.case_path(), &title, [("After the attack", &before), ("After the policy", &after)], out)
-        .with_context(|| format!("writing {}", out.display()))?;
+    let ret = draw_episode(&mut env, op.as_mut(), p, cfg.seed, &title, out)?;
     let a = env.attack();
     println!(
         "{}",
@@ -231,6 +194,55 @@ pub fn render(
             }),
         })
     );
+    Ok(())
+}
+
+/// Plays episode `seed` and draws the network after the attack and at
+/// the end, side by side, to `out`; returns the episode's return.
+fn draw_episode(
+    env: &mut PowerEnv,
+    op: &mut dyn Policy<PowerEnv>,
+    p: &PowerConfig,
+    seed: u64,
+    title: &str,
+    out: &Path,
+) -> Result<f64> {
+    let (mut before, mut ret) = (None, 0.0);
+    play(env, op, 1, seed, |e| match e {
+        Event::Begin(env) => before = Some(frame(env)),
+        Event::Step { step, .. } => ret += f64::from(step.reward),
+        Event::End(_) => {}
+    })?;
+    let (before, after) = (before.context("the episode never began")?, frame(env));
+    draw(env, &p.case_path(), title, [("After the attack", &before), ("After the policy", &after)], out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(ret)
+}
+
+/// The trained policy, Baseline 1 and random reconfiguration on the same
+/// episodes, and the trained policy's first episode drawn to `<dir>/episode.png`.
+pub fn report(dir: &Path, cfg: &TrainConfig, blob: &Blob, p: &PowerConfig, episodes: usize) -> Result<()> {
+    let name = trained_name(cfg);
+    let mut policies: Vec<(String, Box<dyn Policy<PowerEnv>>)> = vec![
+        (name.clone(), Box::new(Trained::new(cfg, cfg, blob)?)),
+        ("Baseline 1".into(), Box::new(Baseline1::new())),
+        ("random".into(), Box::new(RandomPolicy::new(cfg.seed))),
+    ];
+    tracing::info!(episodes, "evaluating the trained policy, Baseline 1 and random reconfiguration");
+    let mut rows = Vec::new();
+    for (name, policy) in &mut policies {
+        let e = power::evaluate(p, policy.as_mut(), episodes, cfg.seed)?;
+        let wins = (e.success_rate * episodes as f64).round() as usize;
+        rows.push(Row { name: name.clone(), wins, mean_return: Some(e.mean_return) });
+    }
+    let what = format!("power {} (coverage {})", p.case, p.coverage);
+    println!("{}", summary(&what, cfg.seed, episodes, &rows));
+
+    let out = dir.join("episode.png");
+    let mut env = PowerEnv::new(p.clone())?;
+    let title = format!("{} on {} (coverage {}), seed {}", name, p.case, p.coverage, cfg.seed);
+    draw_episode(&mut env, &mut Trained::new(cfg, cfg, blob)?, p, cfg.seed, &title, &out)?;
+    tracing::info!(picture = %out.display(), "report written");
     Ok(())
 }
 

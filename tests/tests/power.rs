@@ -3,9 +3,10 @@
 
 use std::time::Duration;
 
+use imsm_common::env::RandomPolicy;
 use imsm_common::env::RewardMode;
 use imsm_common::envs::EnvConfig;
-use imsm_common::envs::power::{self, Baseline1, PowerConfig, RandomOperator};
+use imsm_common::envs::power::{self, Baseline1, PowerConfig};
 use imsm_common::train::{TrainConfig, train};
 use imsm_tests::{Proc, scratch};
 
@@ -30,7 +31,7 @@ fn ieee123_sparse() -> TrainConfig {
 fn a_trained_agent_restores_ieee123_under_the_sparse_reward_far_more_often_than_random_play() {
     let env = PowerConfig::with_case("ieee123");
     assert_eq!(env.reward, RewardMode::Sparse, "the default reward");
-    let random = power::evaluate(&env, &mut RandomOperator::new(9), 400, 5000).unwrap();
+    let random = power::evaluate(&env, &mut RandomPolicy::new(9), 400, 5000).unwrap();
     assert!(random.success_rate < 0.05, "random play among the allowed actions succeeds {}", random.success_rate);
     for seed in [1, 2] {
         let s = train(&TrainConfig { seed, ..ieee123_sparse() }, |_, _| {}).unwrap();
@@ -51,7 +52,7 @@ fn a_trained_agent_restores_ieee123_under_the_sparse_reward_far_more_often_than_
 fn baseline1_with_the_full_system_basis_beats_random_reconfiguration() {
     let env = PowerConfig::with_case("ieee123");
     let b1 = power::evaluate(&env, &mut Baseline1::new(), 200, 1).unwrap();
-    let random = power::evaluate(&env, &mut RandomOperator::new(1), 200, 1).unwrap();
+    let random = power::evaluate(&env, &mut RandomPolicy::new(1), 200, 1).unwrap();
     assert!(b1.success_rate > random.success_rate + 0.5, "Baseline 1 {b1:?} vs random {random:?}");
 }
 
@@ -180,4 +181,39 @@ fn the_exact_surprise_pays_restoring_steps_more_than_unchanged_ones_after_traini
     let mean = |k: &str| j[k]["mean"].as_f64().unwrap();
     let ratio = mean("restoring") / mean("unchanged");
     assert!(ratio > 1.5, "restoring over unchanged {ratio}: {j}");
+}
+
+/// `learner run --eval-episodes` on the power network: the trained policy
+/// beside Baseline 1 and random reconfiguration on the same episodes, with
+/// Baseline 1's figure the one `learner eval` gives, and its first episode drawn.
+#[test]
+fn a_power_run_with_eval_episodes_reports_the_policy_beside_baseline1_and_random() {
+    let dir = scratch("power-report");
+    let cfg = dir.join("run.toml");
+    std::fs::write(
+        &cfg,
+        "seed = 4\nnum_envs = 4\nrollout_len = 16\n[env]\nname = \"power\"\ncase = \"ieee123\"\ncoverage = 0.6\n",
+    )
+    .unwrap();
+    let ck = dir.join("ckpt");
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["run", "--run", "power-report", "--listen", &imsm_tests::endpoint(imsm_tests::free_port())])
+        .args(["--config", cfg.to_str().unwrap(), "--spawn-actors", "1", "--max-updates", "3"])
+        .args(["--eval-episodes", "6", "--checkpoint-dir", ck.to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8(out.stdout).unwrap();
+    let head = "power ieee123 (coverage 0.6), success rate on episodes seeded 4..=9 (95% CI): trained (none) ";
+    assert!(line.starts_with(head), "{line}");
+    let eval = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["eval", "--config", cfg.to_str().unwrap(), "--policy", "baseline1", "--episodes", "6"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let b1 = format!("Baseline 1 {:.2} [", v["success_rate"].as_f64().unwrap());
+    assert!(line.contains(&b1) && line.contains("  |  random "), "{line}");
+    assert_eq!(&std::fs::read(ck.join("episode.png")).unwrap()[1..4], b"PNG");
 }

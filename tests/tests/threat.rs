@@ -4,9 +4,10 @@
 use std::time::Duration;
 
 use imsm_common::checkpoint;
+use imsm_common::env::RandomPolicy;
 use imsm_common::env::RewardMode;
 use imsm_common::envs::EnvConfig;
-use imsm_common::envs::threat::{RandomWalk, ThreatConfig, planner};
+use imsm_common::envs::threat::{ThreatConfig, planner};
 use imsm_common::train::{TrainConfig, train};
 use imsm_tests::{Proc, scratch};
 
@@ -19,7 +20,7 @@ fn small_dense() -> ThreatConfig {
 #[test]
 fn a2c_learns_the_dense_threat_field_and_beats_the_random_walk() {
     let env = small_dense();
-    let random = planner::evaluate(&env, &mut RandomWalk::new(9), 400, 5000).unwrap();
+    let random = planner::evaluate(&env, &mut RandomPolicy::new(9), 400, 5000).unwrap();
     for seed in [1, 2] {
         let cfg =
             TrainConfig { seed, env: EnvConfig::Threat(env.clone()), total_steps: 300_000, ..TrainConfig::default() };
@@ -91,13 +92,18 @@ fn a_run_with_eval_episodes_reports_the_policy_beside_the_planners_on_the_same_s
     assert!(line.contains("trained (none) ") && line.contains(&b1) && line.contains("random walk "), "{line}");
     assert_eq!(&std::fs::read(ck.join("episode.png")).unwrap()[1..4], b"PNG");
 
-    // Only the threat field has planners to compare with.
+    // Any other environment is reported against random play, with its mean return.
     let out = std::process::Command::new(imsm_tests::bin("learner"))
-        .args(["run", "--env", "cartpole", "--eval-episodes", "5"])
+        .args(["run", "--env", "cartpole", "--run", "report-cartpole", "--seed", "9"])
+        .args(["--listen", &imsm_tests::endpoint(imsm_tests::free_port()), "--spawn-actors", "1"])
+        .args(["--max-updates", "3", "--eval-episodes", "5", "--checkpoint-dir", dir.join("cp").to_str().unwrap()])
+        .env("RUST_LOG", "warn")
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--eval-episodes evaluates on the threat field"));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8(out.stdout).unwrap();
+    assert!(line.starts_with("cartpole, success rate on episodes seeded 9..=13 (95% CI): trained (none) "), "{line}");
+    assert!(line.contains(", return ") && line.contains("  |  random "), "{line}");
 }
 
 /// `learner train --save` keeps the trained policy: `learner eval` of the

@@ -1,10 +1,12 @@
 //! The environment interface, in the spirit of Gymnasium, and a vectorised
 //! runner. Concrete environments live in [`crate::envs`].
 
+mod policy;
 mod vec_env;
 
 use crate::{Error, Result};
 
+pub use policy::{Event, Policy, RandomPolicy, play};
 pub use vec_env::{EpisodeStats, VecEnv, VecStep};
 
 /// When an environment pays its extrinsic reward.

@@ -19,10 +19,9 @@ mod train_loop;
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
 use imsm_common::checkpoint;
-use imsm_common::envs::EnvConfig;
 use imsm_common::train::TrainConfig;
 use imsm_common::transport::ZenohArgs;
 
@@ -60,9 +59,10 @@ pub struct RunArgs {
     /// The actor binary for --spawn-actors (default: this executable, in its actor mode).
     #[arg(long)]
     actor_bin: Option<PathBuf>,
-    /// Threat field: when training ends, evaluate the trained policy, Baseline 1 and the
-    /// random walk on these many episodes (the same seeds), print one summary line, and
-    /// draw the trained policy's first episode to <checkpoint dir>/episode.png.
+    /// When training ends, evaluate the trained policy beside the environment's baselines
+    /// (threat: Baseline 1 and the random walk; power: Baseline 1 and random; others: random)
+    /// on these many episodes (the same seeds) and print one summary line; on the threat
+    /// field and the power network also draw its first episode to <checkpoint dir>/episode.png.
     #[arg(long, default_value_t = 0)]
     eval_episodes: usize,
 }
@@ -87,9 +87,6 @@ pub fn run(a: RunArgs) -> Result<()> {
         cfg.distributed.broadcast_every = 1;
     }
     a.cfg.validate(&cfg)?;
-    if a.eval_episodes > 0 && !matches!(cfg.env, EnvConfig::Threat(_)) {
-        bail!("--eval-episodes evaluates on the threat field, and this run's env is `{}`", cfg.env.id());
-    }
     if let (Some(stored), Some(ck)) = (&stored, &ck) {
         check_resumable(stored, &cfg, ck.states.keys().any(|k| k.starts_with("actor/")))?;
     }
@@ -118,7 +115,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     rt.block_on(serve(core, a, dir.clone()))?;
     drop(rt);
     if episodes > 0 {
-        crate::threat_cmd::report(&dir, episodes)?;
+        crate::eval_cmd::report(&dir, episodes)?;
     }
     Ok(())
 }

@@ -1,6 +1,6 @@
 //! Policies that need no training: Baseline 1, reconfiguration by
-//! optimisation over the operator's system basis, and uniform random
-//! actions; and the evaluation both run under.
+//! optimisation over the operator's system basis; and the evaluation
+//! every power policy runs under.
 //!
 //! **Baseline 1**, after the linear-programming reconfiguration of PMU
 //! channels that the paper cites. Its model is the covered region only:
@@ -20,47 +20,10 @@
 //! its model is observable or nothing is left to try. It cannot know
 //! what lies outside its region, which is how coverage below 1 defeats it.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
 use super::{PowerConfig, PowerEnv};
 use crate::Result;
-use crate::env::Env;
+use crate::env::{Env, Event, Policy, play};
 use crate::grid::place::{self, Repair};
-
-/// A policy over the power environment.
-pub trait Operator {
-    fn name(&self) -> &'static str;
-    fn reset(&mut self, _env: &PowerEnv) {}
-    /// The next action; an error where the policy itself fails (Baseline 1's
-    /// integer program), never a silent `finish`.
-    fn act(&mut self, env: &PowerEnv) -> Result<usize>;
-}
-
-/// Uniform random actions among those the mask allows, `finish` included:
-/// the learned agents' starting point, not a strawman that spends its
-/// steps on empty slots and sound sensors.
-#[derive(Debug)]
-pub struct RandomOperator(ChaCha8Rng, Vec<bool>);
-
-impl RandomOperator {
-    pub fn new(seed: u64) -> Self {
-        Self(ChaCha8Rng::seed_from_u64(seed), Vec::new())
-    }
-}
-
-impl Operator for RandomOperator {
-    fn name(&self) -> &'static str {
-        "random"
-    }
-    fn act(&mut self, env: &PowerEnv) -> Result<usize> {
-        self.1.resize(env.layout().actions(), false);
-        env.action_mask(&mut self.1);
-        let allowed = self.1.iter().filter(|&&m| m).count();
-        let pick = self.0.random_range(0..allowed);
-        Ok(self.1.iter().enumerate().filter(|(_, m)| **m).nth(pick).map_or(env.finish_action(), |(a, _)| a))
-    }
-}
 
 #[derive(Debug, Default)]
 pub struct Baseline1 {
@@ -93,7 +56,7 @@ impl Baseline1 {
     }
 }
 
-impl Operator for Baseline1 {
+impl Policy<PowerEnv> for Baseline1 {
     fn name(&self) -> &'static str {
         "baseline1"
     }
@@ -102,7 +65,7 @@ impl Operator for Baseline1 {
         self.tried = vec![0; env.sensors().len()];
     }
 
-    fn act(&mut self, env: &PowerEnv) -> Result<usize> {
+    fn act(&mut self, env: &PowerEnv, _obs: &[f32]) -> Result<usize> {
         let model = env.model_network();
         let covers = |site: usize, full: bool| -> Vec<usize> { env.model_covers(site, full).collect() };
         let mut fixed = vec![false; model.len()];
@@ -180,7 +143,12 @@ pub fn scenario(attack: &super::Attack) -> &'static str {
 }
 
 /// Runs `policy` for `episodes` episodes, the i-th seeded `seed + i`.
-pub fn evaluate(cfg: &PowerConfig, policy: &mut dyn Operator, episodes: usize, seed: u64) -> Result<Evaluation> {
+pub fn evaluate(
+    cfg: &PowerConfig,
+    policy: &mut dyn Policy<PowerEnv>,
+    episodes: usize,
+    seed: u64,
+) -> Result<Evaluation> {
     evaluate_watched(cfg, policy, episodes, seed, &mut |_| {})
 }
 
@@ -204,47 +172,45 @@ pub struct Watched<'a> {
 /// [`evaluate`], showing `watch` every step.
 pub fn evaluate_watched(
     cfg: &PowerConfig,
-    policy: &mut dyn Operator,
+    policy: &mut dyn Policy<PowerEnv>,
     episodes: usize,
     seed: u64,
     watch: &mut dyn FnMut(Watched<'_>),
 ) -> Result<Evaluation> {
     let mut env = PowerEnv::new(cfg.clone())?;
-    let mut obs = vec![0.0; env.layout().len()];
-    let (mut prev, mut seen) = (obs.clone(), Vec::new());
+    // Which buses were observable before the step: after the reset, or the last step.
+    let mut seen = Vec::new();
     let (mut wins, mut ret, mut cost, mut rec) = (0, 0.0, 0.0, 0.0);
     let mut scenarios = std::collections::BTreeMap::new();
-    for i in 0..episodes {
-        env.reset(Some(seed + i as u64), &mut obs);
-        policy.reset(&env);
-        let kind = scenario(env.attack());
-        loop {
-            prev.copy_from_slice(&obs);
+    let mut kind = "";
+    play(&mut env, policy, episodes, seed, |e| match e {
+        Event::Begin(env) => {
+            kind = scenario(env.attack());
             seen.clear();
             seen.extend_from_slice(env.observed());
-            let action = policy.act(&env)?;
-            let s = env.step(action, &mut obs);
-            ret += f64::from(s.reward);
-            let ended = s.terminated || s.truncated;
+        }
+        Event::Step { env, action, step, obs, next } => {
+            ret += f64::from(step.reward);
             watch(Watched {
-                obs: &prev,
+                obs,
                 action,
                 verb: env.verb_name(action),
-                next: &obs,
+                next,
                 observed_before: &seen,
                 observed_after: env.observed(),
-                ended,
+                ended: step.terminated || step.truncated,
             });
-            if ended {
-                break;
-            }
+            seen.clear();
+            seen.extend_from_slice(env.observed());
         }
-        wins += usize::from(env.success());
-        let e: &mut (usize, usize) = scenarios.entry(kind).or_default();
-        *e = (e.0 + 1, e.1 + usize::from(env.success()));
-        cost += env.spent();
-        rec += env.observed().iter().filter(|&&o| o).count() as f64 - env.base_count() as f64;
-    }
+        Event::End(env) => {
+            wins += usize::from(env.success());
+            let e: &mut (usize, usize) = scenarios.entry(kind).or_default();
+            *e = (e.0 + 1, e.1 + usize::from(env.success()));
+            cost += env.spent();
+            rec += env.observed().iter().filter(|&&o| o).count() as f64 - env.base_count() as f64;
+        }
+    })?;
     let n = episodes.max(1) as f64;
     Ok(Evaluation {
         episodes,

@@ -18,6 +18,7 @@
 //! model, as an operator's least-squares estimator would have them.
 
 use super::*;
+use crate::env::{Policy, RandomPolicy};
 
 /// Cholesky factor L (row-major, lower) of a symmetric positive definite `a`.
 fn cholesky(a: &[f64], d: usize) -> Vec<f64> {
@@ -126,8 +127,8 @@ fn exact_surprise() {
         // [restoring, unchanged] × (steps, summed nats), in all and per verb.
         let mut all = [(0usize, 0.0f64); 2];
         let mut by_verb: std::collections::BTreeMap<&str, [(usize, f64); 2]> = Default::default();
-        let mut op: Box<dyn Operator> =
-            if operator == "random" { Box::new(RandomOperator::new(7)) } else { Box::new(Baseline1::new()) };
+        let mut op: Box<dyn Policy<PowerEnv>> =
+            if operator == "random" { Box::new(RandomPolicy::new(7)) } else { Box::new(Baseline1::new()) };
         evaluate_watched(&cfg, op.as_mut(), 200, 1_000_001, &mut |w| {
             let pairs = || w.observed_after.iter().zip(w.observed_before);
             let (gained, lost) = (pairs().any(|(&a, &b)| a && !b), pairs().any(|(&a, &b)| !a && b));

@@ -119,7 +119,8 @@ impl SurpriseTally {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::power::{Baseline1, PowerConfig, RandomOperator, evaluate_watched};
+    use crate::env::{Policy, RandomPolicy};
+    use crate::envs::power::{Baseline1, PowerConfig, PowerEnv, evaluate_watched};
 
     /// Scores each transition by what it is: its step within the episode
     /// times 1000 plus its action, plus 0.5 on the step that ends it (which
@@ -148,7 +149,7 @@ mod tests {
     fn the_tally_scores_each_step_in_the_class_its_observability_change_says() {
         let cfg = PowerConfig::with_case("case14");
         let obs_dim = crate::envs::power::PowerEnv::new(cfg.clone()).unwrap().layout().len();
-        for op in [&mut Baseline1::new() as &mut dyn crate::envs::power::Operator, &mut RandomOperator::new(3)] {
+        for op in [&mut Baseline1::new() as &mut dyn Policy<PowerEnv>, &mut RandomPolicy::new(3)] {
             let mut tally = SurpriseTally::new(Box::new(Stub), obs_dim);
             let (mut want, mut t, mut ends) = ([Tally::default(); 2], 0u64, 0);
             evaluate_watched(&cfg, op, 40, 7, &mut |w| {

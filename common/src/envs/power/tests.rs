@@ -1,5 +1,5 @@
 use super::*;
-use crate::env::{Env, Space};
+use crate::env::{Env, Policy, Space};
 
 fn case14() -> PowerConfig {
     PowerConfig {
@@ -45,7 +45,7 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     b1.reset(&env);
     let (mut ret, mut steps) = (0.0, 0);
     loop {
-        let s = env.step(b1.act(&env).unwrap(), &mut obs);
+        let s = env.step(b1.act(&env, &obs).unwrap(), &mut obs);
         ret += f64::from(s.reward);
         steps += 1;
         if s.terminated || s.truncated {
@@ -648,7 +648,7 @@ fn a_false_ct_at_a_hub_is_mended_by_replacing_it() {
     let mut b = Baseline1::default();
     b.reset(&env);
     loop {
-        let s = env.step(b.act(&env).unwrap(), &mut obs);
+        let s = env.step(b.act(&env, &obs).unwrap(), &mut obs);
         if s.terminated || s.truncated {
             break;
         }

@@ -38,7 +38,7 @@ use crate::env::{Env, Physics, RewardMode, Space, Step};
 pub use belief::Belief;
 pub use config::{NoisyTv, ThreatConfig, ThreatMix};
 pub use field::{Shape, Threat};
-pub use planner::{GreedyInfo, Lawnmower, Planner, RandomWalk};
+pub use planner::{GreedyInfo, Lawnmower};
 use sensor::Tap;
 
 /// Up, down, left, right, and (if configured) stay.

@@ -1,53 +1,22 @@
 //! Hand-written policies for the threat field: Baseline 1, the model-based
 //! planner, and two references, a lawnmower scan and a random walk.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-
 use super::belief::expected_gain;
 use super::{MOVES, ThreatEnv};
+use crate::env::{Env, Event, Policy, RandomPolicy, play};
 use crate::{Error, Result};
 
-/// A policy that reads the environment's state directly.
-pub trait Planner: Send {
-    fn name(&self) -> &'static str;
-    /// Called after every `reset` of the environment.
-    fn reset(&mut self, _env: &ThreatEnv) {}
-    fn act(&mut self, env: &ThreatEnv) -> usize;
-}
-
 /// Builds a planner by name: `baseline1` (alias `greedy`), `lawnmower`, `random_walk`.
-pub fn by_name(name: &str, seed: u64) -> Result<Box<dyn Planner>> {
+pub fn by_name(name: &str, seed: u64) -> Result<Box<dyn Policy<ThreatEnv>>> {
     match name {
         "baseline1" | "greedy" => Ok(Box::new(GreedyInfo::new(3))),
         "lawnmower" => Ok(Box::new(Lawnmower::default())),
-        "random_walk" | "random" => Ok(Box::new(RandomWalk::new(seed))),
+        "random_walk" | "random" => Ok(Box::new(RandomPolicy::named("random_walk", seed))),
         _ => Err(Error::Unknown {
             kind: "planner",
             name: name.into(),
             known: "baseline1, lawnmower, random_walk".into(),
         }),
-    }
-}
-
-/// A uniformly random action each step.
-#[derive(Clone, Debug)]
-pub struct RandomWalk {
-    rng: ChaCha8Rng,
-}
-
-impl RandomWalk {
-    pub fn new(seed: u64) -> Self {
-        Self { rng: ChaCha8Rng::seed_from_u64(seed) }
-    }
-}
-
-impl Planner for RandomWalk {
-    fn name(&self) -> &'static str {
-        "random_walk"
-    }
-    fn act(&mut self, env: &ThreatEnv) -> usize {
-        self.rng.random_range(0..env.n_actions())
     }
 }
 
@@ -103,14 +72,20 @@ fn toward((x, y): (usize, usize), (tx, ty): (usize, usize)) -> Option<usize> {
     }
 }
 
-impl Planner for Lawnmower {
+impl Policy<ThreatEnv> for Lawnmower {
     fn name(&self) -> &'static str {
         "lawnmower"
     }
     fn reset(&mut self, env: &ThreatEnv) {
         self.plan(env);
     }
-    fn act(&mut self, env: &ThreatEnv) -> usize {
+    fn act(&mut self, env: &ThreatEnv, _obs: &[f32]) -> Result<usize> {
+        Ok(self.next_action(env))
+    }
+}
+
+impl Lawnmower {
+    fn next_action(&mut self, env: &ThreatEnv) -> usize {
         loop {
             let Some(&wp) = self.waypoints.last() else {
                 self.plan(env);
@@ -250,11 +225,17 @@ impl GreedyInfo {
     }
 }
 
-impl Planner for GreedyInfo {
+impl Policy<ThreatEnv> for GreedyInfo {
     fn name(&self) -> &'static str {
         "baseline1"
     }
-    fn act(&mut self, env: &ThreatEnv) -> usize {
+    fn act(&mut self, env: &ThreatEnv, _obs: &[f32]) -> Result<usize> {
+        Ok(self.next_action(env))
+    }
+}
+
+impl GreedyInfo {
+    fn next_action(&mut self, env: &ThreatEnv) -> usize {
         let scores = self.scores(env);
         let (best_a, best) = scores
             .iter()
@@ -291,37 +272,31 @@ pub struct PlannerEval {
     pub tv_fraction: Option<f64>,
 }
 
-/// Runs `planner` for `episodes` episodes; episode i is seeded `seed + i`.
+/// Runs `policy` for `episodes` episodes; episode i is seeded `seed + i`.
 pub fn evaluate(
     cfg: &super::ThreatConfig,
-    planner: &mut dyn Planner,
+    policy: &mut dyn Policy<ThreatEnv>,
     episodes: usize,
     seed: u64,
 ) -> Result<PlannerEval> {
-    use crate::env::Env;
     let mut env = ThreatEnv::new(cfg.clone())?;
-    let mut obs = vec![0.0; env.layout().len()];
     let cells = (cfg.size * cfg.size) as f64;
     let (mut wins, mut ret, mut gain, mut found, mut total) = (0usize, 0.0, 0.0, 0usize, 0usize);
     let (mut steps, mut on_tv) = (0usize, 0usize);
-    for i in 0..episodes {
-        env.reset(Some(seed + i as u64), &mut obs);
-        planner.reset(&env);
-        loop {
-            let a = planner.act(&env);
-            let s = env.step(a, &mut obs);
-            ret += s.reward as f64;
+    play(&mut env, policy, episodes, seed, |e| match e {
+        Event::Begin(_) => {}
+        Event::Step { env, step, .. } => {
+            ret += step.reward as f64;
             steps += 1;
             on_tv += env.reads_tv() as usize;
-            if s.terminated || s.truncated {
-                break;
-            }
         }
-        wins += env.success() as usize;
-        gain += env.episode_gain() / cells;
-        found += env.localised().iter().filter(|&&l| l).count();
-        total += env.localised().len();
-    }
+        Event::End(env) => {
+            wins += env.success() as usize;
+            gain += env.episode_gain() / cells;
+            found += env.localised().iter().filter(|&&l| l).count();
+            total += env.localised().len();
+        }
+    })?;
     let k = episodes.max(1) as f64;
     Ok(PlannerEval {
         episodes,

@@ -1,14 +1,15 @@
 use super::*;
+use crate::env::{Policy, RandomPolicy};
 use crate::envs::EnvConfig;
 use crate::train::TrainConfig;
 
-fn episode(env: &mut ThreatEnv, planner: &mut dyn Planner, seed: u64) -> (Vec<f32>, Vec<f32>) {
+fn episode(env: &mut ThreatEnv, planner: &mut dyn Policy<ThreatEnv>, seed: u64) -> (Vec<f32>, Vec<f32>) {
     let mut obs = vec![0.0; env.layout().len()];
     env.reset(Some(seed), &mut obs);
     planner.reset(env);
     let (mut rewards, mut all_obs) = (Vec::new(), obs.clone());
     loop {
-        let a = planner.act(env);
+        let a = planner.act(env, &obs).unwrap();
         let s = env.step(a, &mut obs);
         rewards.push(s.reward);
         all_obs.extend_from_slice(&obs);
@@ -23,7 +24,7 @@ fn same_seed_same_field_readings_and_rewards() {
     let cfg = ThreatConfig { reward: RewardMode::Dense, outlier_prob: 0.05, ..ThreatConfig::default() };
     let run = |seed| {
         let mut env = ThreatEnv::new(cfg.clone()).unwrap();
-        let (r, o) = episode(&mut env, &mut RandomWalk::new(3), seed);
+        let (r, o) = episode(&mut env, &mut RandomPolicy::new(3), seed);
         (env.field().to_vec(), env.threats().to_vec(), r, o)
     };
     let (a, b, c) = (run(11), run(11), run(12));
@@ -43,7 +44,7 @@ fn same_seed_same_field_readings_and_rewards() {
 fn baseline1_beats_the_random_walk_by_a_clear_margin() {
     let cfg = ThreatConfig::with_size(30);
     let b1 = planner::evaluate(&cfg, &mut GreedyInfo::new(3), 30, 1000).unwrap();
-    let rw = planner::evaluate(&cfg, &mut RandomWalk::new(5), 30, 1000).unwrap();
+    let rw = planner::evaluate(&cfg, &mut RandomPolicy::new(5), 30, 1000).unwrap();
     assert!(b1.success_rate >= rw.success_rate + 0.3, "baseline 1 {b1:?} vs random walk {rw:?}");
     assert!(b1.mean_gain_per_cell > 2.0 * rw.mean_gain_per_cell, "{b1:?} vs {rw:?}");
 }
@@ -297,14 +298,14 @@ fn tv_fraction_counts_the_steps_whose_footprint_meets_the_tv() {
         })
     };
     // The episodes `evaluate` plays: one env and one walk, episode i seeded 7 + i.
-    let (mut env, mut walk) = (ThreatEnv::new(cfg.clone()).unwrap(), RandomWalk::new(40));
+    let (mut env, mut walk) = (ThreatEnv::new(cfg.clone()).unwrap(), RandomPolicy::new(40));
     let mut obs = vec![0.0; env.layout().len()];
     let (mut steps, mut hits) = (0, 0);
     for i in 0..20 {
         env.reset(Some(7 + i), &mut obs);
         walk.reset(&env);
         loop {
-            let s = env.step(walk.act(&env), &mut obs);
+            let s = env.step(walk.act(&env, &obs).unwrap(), &mut obs);
             steps += 1;
             hits += meets(env.position()) as usize;
             if s.terminated || s.truncated {
@@ -314,10 +315,10 @@ fn tv_fraction_counts_the_steps_whose_footprint_meets_the_tv() {
     }
     let want = hits as f64 / steps as f64;
     assert!(want > 0.05 && want < 0.95, "the walk should meet the TV on some steps only: {want}");
-    let e = planner::evaluate(&cfg, &mut RandomWalk::new(40), 20, 7).unwrap();
+    let e = planner::evaluate(&cfg, &mut RandomPolicy::new(40), 20, 7).unwrap();
     assert_eq!(e.tv_fraction, Some(want));
     let none = ThreatConfig { noisy_tv: None, ..cfg };
-    assert_eq!(planner::evaluate(&none, &mut RandomWalk::new(40), 1, 7).unwrap().tv_fraction, None);
+    assert_eq!(planner::evaluate(&none, &mut RandomPolicy::new(40), 1, 7).unwrap().tv_fraction, None);
 }
 
 #[test]
