@@ -16,13 +16,9 @@ use faer::c64;
 
 use super::transformer::Transformer;
 use super::{Element, Feeder, Node};
-use crate::dss::{self, Object, err};
+use crate::dss::{Object, err, num};
 use crate::linalg::czero;
 use crate::{Error, Result};
-
-fn num(o: &Object, key: &str, default: f64) -> Result<f64> {
-    o.get(key).map_or(Ok(default), dss::number)
-}
 
 /// Where a feeder's controls stand: each regulator's tap (per unit, on
 /// its tapped winding), each capacitor's closed steps, and which capacitor
@@ -169,8 +165,7 @@ pub(super) fn build_capcontrol(o: &Object, elements: &[Element], capacitors: &[C
             _ => Ok((num(o, key, 1.0)? as usize).saturating_sub(1)),
         }
     };
-    let yes =
-        |key: &str| o.get(key).is_some_and(|p| matches!(p.value.to_ascii_lowercase().chars().next(), Some('y' | 't')));
+    let yes = |key: &str| o.get(key).is_some_and(crate::dss::yes);
     Ok(CapControl {
         name: o.name.clone(),
         capacitor,

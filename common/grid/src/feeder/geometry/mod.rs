@@ -223,7 +223,7 @@ pub fn geometry(o: &Object, wires: &BTreeMap<String, Wire>, spacings: &BTreeMap<
                 last_unit = metres(p)?;
                 unit[active] = Some(last_unit);
             }
-            "reduce" => reduce = matches!(p.value.to_ascii_lowercase().chars().next(), Some('y' | 't')),
+            "reduce" => reduce = dss::yes(p),
             "wires" => {
                 let names = dss::words(p);
                 if names.len() != n {
