@@ -36,11 +36,11 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Distributed learner: trajectories in over Zenoh, weights out.
     Run(Box<serve::RunArgs>),
-    /// Threat field or power network: success rate of a planner or a trained policy over seeded episodes.
+    /// Success rate of a policy over seeded episodes: a planner or Baseline 1 (threat field, power network), random play, or a trained policy on any environment.
     Eval(eval_cmd::EvalArgs),
     /// Draw one episode as a PNG: the threat field (field, belief, path) or the power network (observability, sensors, attack).
     Render(eval_cmd::RenderArgs),
-    /// Power networks (MATPOWER cases): size, PMU placement, observability.
+    /// Power networks (MATPOWER cases and OpenDSS feeders): size, power flow, PMU placement, observability.
     #[command(subcommand)]
     Grid(grid_cmd::GridCommand),
     /// A Zenoh router for a cluster: learner and actors connect to it with `--mode client`.
