@@ -193,9 +193,7 @@ impl Grid {
         }
         out
     }
-}
 
-impl Grid {
     /// A solver of this network for one environment instance.
     pub fn solver(&self, controls: bool) -> Solver {
         Solver { controls, ..Solver::default() }
