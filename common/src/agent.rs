@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::distributions::Categorical;
 use crate::nn::Blob;
-use crate::nn::{Activation, Mlp, MlpCache, Params, SlotCache, SlotNet, SlotShape};
+use crate::nn::{Activation, Mlp, MlpCache, NetSpec, Params, SlotCache, SlotNet, SlotShape};
 use crate::num::Real;
 use crate::{Error, Result};
 
@@ -147,6 +147,15 @@ impl<T: Real> ActorCritic<T> {
         let logits = self.actor.forward(&self.params.values, obs, n, &mut cache.actor);
         let values = self.critic.forward(&self.params.values, obs, n, &mut cache.critic);
         (logits, values)
+    }
+
+    /// The actor's and the critic's structure by tensor name.
+    pub fn spec(&self) -> (NetSpec, NetSpec) {
+        let net = |n: &Net| match n {
+            Net::Mlp(m) => NetSpec::Mlp(m.spec(self.params.layout())),
+            Net::Slots(s) => s.spec(self.params.layout()),
+        };
+        (net(&self.actor), net(&self.critic))
     }
 
     /// The `policy` blob of the weights message.

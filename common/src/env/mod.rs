@@ -177,6 +177,12 @@ pub trait Env: Send {
     fn slot_shape(&self) -> Option<crate::nn::SlotShape> {
         None
     }
+    /// The observation's parts by name and length, in order, so that a policy
+    /// that leaves the project (`learner export`) says what it reads. With
+    /// slots: one slot's block, then the tail (the block repeats per slot).
+    fn observation_parts(&self) -> Vec<(&'static str, usize)> {
+        vec![("obs", self.observation_space().dim())]
+    }
     /// Everything the environment will do next depends on (its RNG included),
     /// so synchronous runs resume bit for bit. [`impl_state!`] writes both.
     fn save_state(&self) -> Vec<u8>;

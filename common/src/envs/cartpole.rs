@@ -54,6 +54,10 @@ impl CartPole {
 
 impl Env for CartPole {
     crate::env::impl_state!();
+    fn observation_parts(&self) -> Vec<(&'static str, usize)> {
+        vec![("x", 1), ("x_dot", 1), ("theta", 1), ("theta_dot", 1)]
+    }
+
     fn observation_space(&self) -> Space {
         let high = [X_THRESHOLD * 2.0, f64::INFINITY, THETA_THRESHOLD * 2.0, f64::INFINITY].map(|v| v as f32);
         Space::Box { low: high.iter().map(|h| -h).collect(), high: high.to_vec() }

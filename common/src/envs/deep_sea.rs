@@ -71,6 +71,10 @@ impl Env for DeepSea {
         Space::Discrete(2)
     }
 
+    fn observation_parts(&self) -> Vec<(&'static str, usize)> {
+        vec![("cell_one_hot", self.size * self.size)]
+    }
+
     fn reset(&mut self, _seed: Option<u64>, obs: &mut [f32]) {
         // Deterministic dynamics: the seed has nothing to randomise.
         self.row = 0;

@@ -11,8 +11,8 @@ use crate::num::Real;
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Mlp {
     layers: Vec<Linear>,
-    hidden: Activation,
-    output: Activation,
+    pub(super) hidden: Activation,
+    pub(super) output: Activation,
 }
 
 /// Scratch space for one forward/backward pass. Reused across calls so the

@@ -11,6 +11,7 @@ mod linear;
 mod mlp;
 mod params;
 mod slots;
+mod spec;
 
 pub use activation::Activation;
 pub use adam::{Adam, AdamConfig, AdamStats};
@@ -19,3 +20,4 @@ pub use linear::Linear;
 pub use mlp::{Mlp, MlpCache};
 pub use params::{Blob, Layout, Params, TensorInfo};
 pub use slots::{SlotCache, SlotNet, SlotShape};
+pub use spec::{MlpSpec, NetSpec};

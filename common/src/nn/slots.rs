@@ -39,13 +39,13 @@ impl SlotShape {
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SlotNet {
-    shape: SlotShape,
-    encoder: Mlp,
-    summary: Mlp,
+    pub(super) shape: SlotShape,
+    pub(super) encoder: Mlp,
+    pub(super) summary: Mlp,
     /// Scores a slot's verbs from its code and the summary (policy only).
-    head: Option<Mlp>,
+    pub(super) head: Option<Mlp>,
     /// Reads the summary: `finish`, or the value.
-    out: Mlp,
+    pub(super) out: Mlp,
     width: usize,
     act: Activation,
 }

@@ -133,6 +133,10 @@ impl Env for PowerEnv {
         Some(crate::nn::SlotShape { slots: l.slots, block: l.block(), tail: ObsLayout::TAIL, verbs: l.verbs() })
     }
 
+    fn observation_parts(&self) -> Vec<(&'static str, usize)> {
+        self.layout.parts()
+    }
+
     fn episode_redraws(&self) -> u32 {
         self.state.episode_redraws
     }

@@ -62,6 +62,27 @@ impl ObsLayout {
     pub fn actions(&self) -> usize {
         self.slots * self.verbs() + 1
     }
+
+    /// One slot's parts, then the tail's, as [`Env::observation_parts`] gives them.
+    pub fn parts(&self) -> Vec<(&'static str, usize)> {
+        let starts = [
+            ("present", Self::PRESENT),
+            ("site", Self::SITE),
+            ("silent", Self::SILENT),
+            ("flagged", Self::FLAGGED),
+            ("channel", Self::CHANNEL),
+            ("full", self.full()),
+            ("covered", self.covered()),
+            ("targets", self.targets()),
+            ("gain", self.gain()),
+            ("peers_silent", self.peers_silent()),
+            ("tried", self.tried()),
+            ("phasors", self.readings()),
+        ];
+        let ends = starts.iter().skip(1).map(|s| s.1).chain([self.block()]);
+        let slot = starts.iter().zip(ends).map(|(&(name, at), end)| (name, end - at));
+        slot.chain([("budget_left", 1), ("steps_left", 1), ("dark_share", 1)]).collect()
+    }
 }
 
 /// A slot's width in rows: the most any bus's PMU reads, at most

@@ -449,6 +449,13 @@ impl Env for ThreatEnv {
         Space::Box { low: vec![f32::NEG_INFINITY; l], high: vec![f32::INFINITY; l] }
     }
 
+    fn observation_parts(&self) -> Vec<(&'static str, usize)> {
+        let l = self.physics.layout;
+        let parts = [("mean", l.mean()), ("std", l.std()), ("readings", l.readings()), ("position", l.position())];
+        let parts = parts.into_iter().chain([("coarse_map", l.coarse_map())]).map(|(n, r)| (n, r.len()));
+        parts.chain([("time_left", 1)]).collect()
+    }
+
     fn action_space(&self) -> Space {
         Space::Discrete(self.n_actions())
     }
