@@ -5,6 +5,7 @@
 
 mod config_args;
 mod eval_cmd;
+mod experiment;
 mod export_cmd;
 mod grid_cmd;
 mod ingest;
@@ -41,6 +42,8 @@ enum Command {
     Eval(eval_cmd::EvalArgs),
     /// Draw one episode as a PNG: the threat field (field, belief, path) or the power network (observability, sensors, attack).
     Render(eval_cmd::RenderArgs),
+    /// Methods × cases × seeds from an experiment file (`configs/experiments/`), each trial through `run --spawn-actors`, evaluated beside Baseline 1 and random; resumable.
+    Experiment(experiment::ExperimentArgs),
     /// A trained policy as a `.npz` for numpy (`scripts/tools/run-policy.py`): its tensors by name, its structure, the observation's layout, and check rows.
     Export(export_cmd::ExportArgs),
     /// Power networks (MATPOWER cases and OpenDSS feeders): size, power flow, PMU placement, observability.
@@ -66,6 +69,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => eval_cmd::eval(args),
         Command::Render(args) => eval_cmd::render(args),
         Command::Export(args) => export_cmd::run(args),
+        Command::Experiment(args) => experiment::run(args),
         Command::Grid(command) => grid_cmd::run(command),
         Command::Router(args) => router_cmd::run(args),
         Command::Actor(command) => actor::run(command),

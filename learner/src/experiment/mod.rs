@@ -1,0 +1,139 @@
+//! `learner experiment FILE`: methods × cases × seeds from one TOML file,
+//! each trial through `learner run --spawn-actors` and evaluated on held-out
+//! episodes, beside Baseline 1 and random play. Results in
+//! `<results>/<name>/<case>/<method>/seed-<s>/`; `summary.csv` and
+//! `cases.csv` beside them, rewritten after every trial. Resumable: a
+//! finished trial is never rerun, a cut-off one resumes from its
+//! checkpoint, a failed one is tried again.
+
+mod spec;
+mod summary;
+mod trial;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+pub use spec::Spec;
+use trial::Trial;
+
+#[derive(Debug, Args)]
+pub struct ExperimentArgs {
+    /// The experiment file (`configs/experiments/smoke.toml`).
+    spec: PathBuf,
+    /// Where results go: `<results>/<name>/`.
+    #[arg(long, default_value = "results")]
+    results: PathBuf,
+    /// Only write the summaries from what is there; train nothing.
+    #[arg(long)]
+    report_only: bool,
+}
+
+pub fn run(a: ExperimentArgs) -> Result<()> {
+    let spec = Spec::load(&a.spec)?;
+    let root = a.results.join(&spec.name);
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    std::fs::copy(&a.spec, root.join("experiment.toml")).context("keeping the experiment file")?;
+    let learner = std::env::current_exe().context("finding this learner binary")?;
+    let mut trials = Vec::new();
+    for (case, c) in spec.cases.iter().enumerate() {
+        for method in &spec.methods {
+            for &seed in &spec.seeds {
+                let dir = root.join(&c.name).join(method).join(format!("seed-{seed}"));
+                trials.push(Trial { case, method: method.clone(), seed, dir });
+            }
+        }
+    }
+
+    let mut baselines = Vec::new();
+    if spec.eval.baselines && !a.report_only {
+        for case in &spec.cases {
+            for (name, policy) in trial::baselines(&case.env) {
+                let dir = root.join(&case.name).join(name);
+                match trial::baseline(&spec, case, policy, &learner, &dir) {
+                    Ok(v) => baselines.push((case.name.clone(), name.to_string(), v)),
+                    Err(e) => eprintln!("{} {name}: evaluation failed: {e:#}", case.name),
+                }
+            }
+        }
+    }
+    let (mut done, mut failed, mut spent, mut ran) = (0, 0, 0.0, 0);
+    let total = trials.len();
+    for (i, t) in trials.iter().enumerate() {
+        let case = &spec.cases[t.case].name;
+        let what = format!("{case} {} seed {}", t.method, t.seed);
+        if t.result().is_some() {
+            done += 1;
+            continue;
+        }
+        if a.report_only {
+            continue;
+        }
+        let left = total - i;
+        let eta = (ran > 0).then(|| spent / ran as f64 * left as f64 / 60.0);
+        let eta = eta.map_or(String::new(), |m| format!(", ETA {m:.0} min"));
+        eprintln!("[{}/{total}] {what}: running ({done} done, {failed} failed, {left} left{eta})", i + 1);
+        let start = Instant::now();
+        match t.run(&spec, &learner) {
+            Ok(r) => {
+                done += 1;
+                eprintln!(
+                    "[{}/{total}] {what}: success rate {:.2} in {:.0} s",
+                    i + 1,
+                    r.eval["success_rate"],
+                    r.wall_s
+                );
+            }
+            Err(e) => {
+                failed += 1;
+                eprintln!("[{}/{total}] {what}: FAILED: {e:#}", i + 1);
+            }
+        }
+        spent += start.elapsed().as_secs_f64();
+        ran += 1;
+        write_summaries(&spec, &trials, &baselines_or_kept(&spec, &root, baselines.clone()), &root)?;
+    }
+    let kept = baselines_or_kept(&spec, &root, baselines);
+    write_summaries(&spec, &trials, &kept, &root)?;
+    eprintln!("{done} of {total} trials done, {failed} failed this sitting; {}", root.join("cases.csv").display());
+    Ok(())
+}
+
+/// The baselines evaluated this sitting, or under `--report-only` those an
+/// earlier one kept.
+fn baselines_or_kept(
+    spec: &Spec,
+    root: &std::path::Path,
+    fresh: Vec<(String, String, serde_json::Value)>,
+) -> Vec<(String, String, serde_json::Value)> {
+    if !fresh.is_empty() {
+        return fresh;
+    }
+    let mut kept = Vec::new();
+    for case in &spec.cases {
+        for (name, _) in trial::baselines(&case.env) {
+            let path = root.join(&case.name).join(name).join("eval.json");
+            if let Some(v) = std::fs::read_to_string(path).ok().and_then(|t| serde_json::from_str(&t).ok()) {
+                kept.push((case.name.clone(), name.to_string(), v));
+            }
+        }
+    }
+    kept
+}
+
+fn write_summaries(
+    spec: &Spec,
+    trials: &[Trial],
+    baselines: &[(String, String, serde_json::Value)],
+    root: &std::path::Path,
+) -> Result<()> {
+    let rows = trials
+        .iter()
+        .map(|t| summary::Row::new(t, &spec.cases[t.case].name, spec.convergence))
+        .collect::<Result<Vec<_>>>()?;
+    imsm_common::checkpoint::write_atomic(root, "summary.csv", summary::summary_csv(&rows).as_bytes())?;
+    imsm_common::checkpoint::write_atomic(root, "cases.csv", summary::cases_csv(&rows, baselines).as_bytes())?;
+    Ok(())
+}

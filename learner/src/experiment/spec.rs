@@ -1,0 +1,119 @@
+//! An experiment file (`configs/experiments/*.toml`): cases × methods × seeds,
+//! the budget of each case, and how trials are evaluated and judged converged.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use serde::Deserialize;
+
+/// The intrinsic methods a case trains with; Baseline 1 is evaluated, not trained.
+pub const METHODS: [&str; 5] = ["none", "icm", "rnd", "lbs", "imsm"];
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Spec {
+    /// Results go to `<results>/<name>/`.
+    pub name: String,
+    pub seeds: Vec<u64>,
+    pub methods: Vec<String>,
+    #[serde(default)]
+    pub eval: EvalSpec,
+    #[serde(default)]
+    pub convergence: Convergence,
+    /// Local actors per trial (`learner run --spawn-actors`).
+    #[serde(default = "one")]
+    pub spawn_actors: usize,
+    /// Extra `learner run` flags for every trial, e.g. a cluster's
+    /// `["--zenoh-config", "configs/zenoh/learner-usrpwd.json5", "--mode", "client"]`.
+    #[serde(default)]
+    pub run_args: Vec<String>,
+    #[serde(rename = "case")]
+    pub cases: Vec<Case>,
+}
+
+fn one() -> usize {
+    1
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSpec {
+    pub episodes: usize,
+    /// The first evaluation episode's seed; training seeds stay far below it.
+    pub seed: u64,
+    /// Evaluate Baseline 1 and random play on the same episodes, once per case.
+    pub baselines: bool,
+}
+
+impl Default for EvalSpec {
+    fn default() -> Self {
+        Self { episodes: 100, seed: 1_000_001, baselines: true }
+    }
+}
+
+/// A trial has converged when the moving average of its episodes' extrinsic
+/// return (`mean_return_20`, over the last 20 episodes) stays within
+/// `epsilon · max(1, |final|)` of its final value for the last `window`
+/// updates of the budget, or longer.
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Convergence {
+    pub window: u64,
+    pub epsilon: f64,
+}
+
+impl Default for Convergence {
+    fn default() -> Self {
+        Self { window: 50, epsilon: 0.05 }
+    }
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Case {
+    /// The case's directory name under the experiment's results.
+    pub name: String,
+    /// As `--env` takes it: `threat:30`, `power:ieee123@0.6`, …
+    pub env: String,
+    pub total_steps: u64,
+    /// A run config the case starts from (relative to the working directory).
+    pub config: Option<PathBuf>,
+}
+
+impl Spec {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let spec: Spec = toml::from_str(&text).with_context(|| format!("invalid experiment {}", path.display()))?;
+        spec.validate().with_context(|| format!("invalid experiment {}", path.display()))?;
+        Ok(spec)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let ok_name = |s: &str| !s.is_empty() && s.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
+        if !ok_name(&self.name) {
+            bail!("name: {:?} must be letters, digits, `-`, `_` or `.`", self.name);
+        }
+        if self.seeds.is_empty() || self.methods.is_empty() || self.cases.is_empty() {
+            bail!("seeds, methods and [[case]] must each name at least one");
+        }
+        if let Some(m) = self.methods.iter().find(|m| !METHODS.contains(&m.as_str())) {
+            bail!("methods: unknown {m:?}; expected one of {METHODS:?} (Baseline 1 comes with eval.baselines)");
+        }
+        for (i, c) in self.cases.iter().enumerate() {
+            if !ok_name(&c.name) {
+                bail!("case[{i}].name: {:?} must be letters, digits, `-`, `_` or `.`", c.name);
+            }
+            if self.cases[..i].iter().any(|d| d.name == c.name) {
+                bail!("case[{i}].name: {:?} appears twice", c.name);
+            }
+        }
+        if self.eval.episodes == 0 {
+            bail!("eval.episodes must be > 0");
+        }
+        let eps = self.convergence.epsilon;
+        if eps.is_nan() || eps <= 0.0 || self.convergence.window == 0 {
+            bail!("convergence: epsilon and window must be > 0");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,149 @@
+//! `learner experiment`: the smoke experiment from `configs/experiments/`
+//! produces every artefact, reports a broken trial as failed and goes on,
+//! never reruns a finished trial, and resumes one cut off mid-run from its
+//! checkpoint.
+
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::Duration;
+
+use imsm_tests::*;
+use nix::sys::signal::{Signal, killpg};
+use nix::unistd::Pid;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// `learner experiment SPEC --results DIR`, from the repository root (case configs are relative to it).
+fn experiment(spec: &Path, results: &Path) -> Output {
+    let out = Command::new(bin("learner"))
+        .arg("experiment")
+        .arg(spec)
+        .arg("--results")
+        .arg(results)
+        .current_dir(repo())
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("learner experiment starts");
+    assert!(out.status.success(), "learner experiment failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn csv(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines().map(|l| l.split(',').map(str::to_owned).collect()).collect()
+}
+
+#[test]
+fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
+    let dir = scratch("experiment");
+    // The shipped smoke experiment, with a case whose config has a field no config has.
+    std::fs::write(dir.join("broken.toml"), "seed = 1\nnot_a_field = 3\n").unwrap();
+    let smoke = std::fs::read_to_string(repo().join("configs/experiments/smoke.toml")).unwrap();
+    let broken = format!(
+        "{smoke}\n[[case]]\nname = \"broken\"\nenv = \"cartpole\"\nconfig = \"{}\"\ntotal_steps = 1000\n",
+        dir.join("broken.toml").display()
+    );
+    let spec = dir.join("smoke.toml");
+    std::fs::write(&spec, broken).unwrap();
+    let results = dir.join("results");
+    let first = experiment(&spec, &results);
+    let root = results.join("smoke");
+
+    let rows = csv(&root.join("summary.csv"));
+    let (header, rows) = rows.split_first().unwrap();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    assert_eq!(rows.len(), 3 * 2 * 2, "a row per case, method and seed");
+    for r in rows {
+        let (case, method, seed, status) = (&r[col("case")], &r[col("method")], &r[col("seed")], &r[col("status")]);
+        let trial = root.join(case).join(method).join(format!("seed-{seed}"));
+        if case == "broken" {
+            assert_eq!(status, "failed", "{r:?}");
+            let why = std::fs::read_to_string(trial.join("failed.txt")).unwrap();
+            assert!(why.contains("not_a_field"), "the failure names the bad field: {why}");
+            continue;
+        }
+        assert_eq!(status, "done", "{r:?}");
+        for f in ["result.json", "metrics.1.jsonl", "checkpoint/checkpoint.bin", "eval.log"] {
+            assert!(trial.join(f).exists(), "{} missing", trial.join(f).display());
+        }
+        let p: f64 = r[col("success_rate")].parse().unwrap();
+        let (lo, hi): (f64, f64) = (r[col("success_lo")].parse().unwrap(), r[col("success_hi")].parse().unwrap());
+        assert!(lo <= p && p <= hi, "{r:?}");
+        assert_eq!(r[col("eval_episodes")], "20");
+        assert!(r[col("converged")] == "0" || r[col("converged")] == "1");
+        assert!(r[col("env_steps")].parse::<u64>().unwrap() >= 20_000, "{r:?}");
+    }
+    // Baseline 1 and random on the threat field and the power network, once per case.
+    for case in ["threat-12", "case14"] {
+        for b in ["baseline1", "random"] {
+            let e: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(root.join(case).join(b).join("eval.json")).unwrap())
+                    .unwrap();
+            assert_eq!(e["episodes"], 20, "{case} {b}: {e}");
+        }
+    }
+    let cases = csv(&root.join("cases.csv"));
+    let names: Vec<(String, String)> = cases[1..].iter().map(|r| (r[0].clone(), r[1].clone())).collect();
+    for case in ["threat-12", "case14"] {
+        for m in ["none", "imsm", "baseline1", "random"] {
+            assert!(names.contains(&(case.into(), m.into())), "cases.csv has no {case} {m}: {names:?}");
+        }
+    }
+    let broken_row = cases.iter().find(|r| r[0] == "broken" && r[1] == "none").unwrap();
+    assert_eq!((&broken_row[2][..], &broken_row[3][..]), ("0", "2"), "no trial done, two failed: {broken_row:?}");
+    assert!(String::from_utf8_lossy(&first.stderr).contains("FAILED"));
+
+    // A second sitting reruns only the failed trials.
+    let stamp = |p: &Path| std::fs::metadata(p).unwrap().modified().unwrap();
+    let done = root.join("case14/imsm/seed-2/result.json");
+    let before = stamp(&done);
+    let second = String::from_utf8_lossy(&experiment(&spec, &results).stderr).into_owned();
+    let running: Vec<&str> = second.lines().filter(|l| l.contains(": running")).collect();
+    assert_eq!(running.len(), 4, "only the broken case's 4 trials run again: {second}");
+    assert!(running.iter().all(|l| l.contains("broken")), "{second}");
+    assert_eq!(stamp(&done), before, "a finished trial was rerun");
+}
+
+#[test]
+fn a_trial_cut_off_mid_run_resumes_from_its_checkpoint() {
+    let dir = scratch("experiment-cut");
+    let spec = dir.join("cut.toml");
+    std::fs::write(
+        &spec,
+        "name = \"cut\"\nseeds = [1]\nmethods = [\"none\"]\n[eval]\nepisodes = 5\nbaselines = false\n\
+         [[case]]\nname = \"case14\"\nenv = \"power:case14\"\nconfig = \"configs/power.toml\"\ntotal_steps = 100000\n",
+    )
+    .unwrap();
+    let results = dir.join("results");
+    let trial = results.join("cut/case14/none/seed-1");
+    // Its own process group, so that one signal cuts the runner, its learner and the actors.
+    let mut child = Command::new(bin("learner"))
+        .arg("experiment")
+        .arg(&spec)
+        .arg("--results")
+        .arg(&results)
+        .current_dir(repo())
+        .env("RUST_LOG", "warn")
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let group = Pid::from_raw(child.id() as i32);
+    let saved = wait_until(Duration::from_secs(120), || trial.join("checkpoint/checkpoint.bin").exists());
+    killpg(group, Signal::SIGKILL).unwrap();
+    child.wait().unwrap();
+    assert!(saved, "no checkpoint within 120 s");
+    assert!(!trial.join("result.json").exists(), "the trial finished before the cut; cut earlier");
+
+    experiment(&spec, &results);
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(trial.join("result.json")).unwrap()).unwrap();
+    assert_eq!(r["segments"], 2, "{r}");
+    let second = updates(&trial.join("metrics.2.jsonl"));
+    let first_version = second.first().map(version).expect("the second sitting trained");
+    assert!(first_version > 1, "the second sitting started over instead of resuming: version {first_version}");
+    let last = second.last().unwrap();
+    assert!(last["env_steps"].as_u64().unwrap() >= 100_000, "{last}");
+}
