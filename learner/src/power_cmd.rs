@@ -181,13 +181,13 @@ pub fn render(
     let mut op = operator(cfg, policy, ck)?;
     let mut env = PowerEnv::new(p.clone())?;
     let title = format!("{} on {} (coverage {}), seed {}", op.name(), p.case, p.coverage, cfg.seed);
-    let ret = draw_episode(&mut env, op.as_mut(), p, cfg.seed, &title, out)?;
+    let (ret, acts) = draw_episode(&mut env, op.as_mut(), p, cfg.seed, &title, out)?;
     let a = env.attack();
     println!(
         "{}",
         serde_json::json!({
             "out": out, "policy": op.name(), "seed": cfg.seed, "success": env.success(), "return": ret,
-            "spent": env.spent(), "faults": a.faults.len(), "jammed": a.jammed,
+            "spent": env.spent(), "faults": a.faults.len(), "jammed": a.jammed, "actions": acts,
             "line_outage": a.outage.map(|k| {
                 let (x, y) = env.grid().outages[k];
                 format!("{}-{}", env.grid().net.names[x], env.grid().net.names[y])
@@ -197,8 +197,64 @@ pub fn render(
     Ok(())
 }
 
-/// Plays episode `seed` and draws the network after the attack and at
-/// the end, side by side, to `out`; returns the episode's return.
+/// One step of an episode as the picture lists it.
+#[derive(Clone, Debug, serde::Serialize)]
+struct Act {
+    verb: &'static str,
+    /// The acted-on sensor's bus before the step (none for `finish`).
+    bus: Option<String>,
+    /// Where a relocation moved it.
+    to: Option<String>,
+    cost: f64,
+    /// Whether it changed what the operator sees: the observed buses, or the
+    /// sensor's telemetry (silent, flagged), mode or site. A channel move that
+    /// leaves the sensor as silent as before changed nothing.
+    changed: bool,
+}
+
+/// What a step needs from the state before it.
+struct Before {
+    list: Vec<usize>,
+    sensors: Vec<Sensor>,
+    seen: Vec<Seen>,
+    observed: Vec<bool>,
+    spent: f64,
+}
+
+/// What the operator sees of a sensor: silent, flagged, full, site.
+type Seen = (bool, bool, bool, usize);
+
+fn seen(env: &PowerEnv) -> Vec<Seen> {
+    env.sensors().iter().map(|s| (env.silent(s), env.flagged(s), s.full, s.site)).collect()
+}
+
+fn before(env: &PowerEnv) -> Before {
+    Before {
+        list: env.work_list().to_vec(),
+        sensors: env.sensors().to_vec(),
+        seen: seen(env),
+        observed: env.observed().to_vec(),
+        spent: env.spent(),
+    }
+}
+
+fn act(env: &PowerEnv, was: &Before, action: usize) -> Act {
+    let names = &env.grid().net.names;
+    let verb = env.verb_name(action);
+    let k = (verb != "finish").then(|| was.list.get(action / env.layout().verbs()).copied()).flatten();
+    let moved = k.filter(|&k| env.sensors()[k].site != was.sensors[k].site);
+    Act {
+        verb,
+        bus: k.map(|k| names[was.sensors[k].site].clone()),
+        to: moved.map(|k| names[env.sensors()[k].site].clone()),
+        cost: env.spent() - was.spent,
+        changed: k.is_some_and(|k| seen(env)[k] != was.seen[k]) || env.observed() != &was.observed[..],
+    }
+}
+
+/// Plays episode `seed` and draws the network after the attack and at the
+/// end, side by side, with the actions taken, to `out`; returns the
+/// episode's return and its actions.
 fn draw_episode(
     env: &mut PowerEnv,
     op: &mut dyn Policy<PowerEnv>,
@@ -206,17 +262,26 @@ fn draw_episode(
     seed: u64,
     title: &str,
     out: &Path,
-) -> Result<f64> {
-    let (mut before, mut ret) = (None, 0.0);
+) -> Result<(f64, Vec<Act>)> {
+    let (mut first, mut ret, mut was, mut acts) = (None, 0.0, None, Vec::new());
     play(env, op, 1, seed, |e| match e {
-        Event::Begin(env) => before = Some(frame(env)),
-        Event::Step { step, .. } => ret += f64::from(step.reward),
+        Event::Begin(env) => {
+            first = Some(frame(env));
+            was = Some(before(env));
+        }
+        Event::Step { env, action, step, .. } => {
+            ret += f64::from(step.reward);
+            if let Some(w) = &was {
+                acts.push(act(env, w, action));
+            }
+            was = Some(before(env));
+        }
         Event::End(_) => {}
     })?;
-    let (before, after) = (before.context("the episode never began")?, frame(env));
-    draw(env, &p.case_path(), title, [("After the attack", &before), ("After the policy", &after)], out)
+    let (first, after) = (first.context("the episode never began")?, frame(env));
+    draw(env, &p.case_path(), title, [("After the attack", &first), ("After the policy", &after)], &acts, out)
         .with_context(|| format!("writing {}", out.display()))?;
-    Ok(ret)
+    Ok((ret, acts))
 }
 
 /// The trained policy, Baseline 1 and random reconfiguration on the same
@@ -307,11 +372,12 @@ fn layout(env: &PowerEnv, case: &Path) -> Vec<(f64, f64)> {
     (0..n).map(|b| (depth[b].min(per_depth.len()) as f64, -(rank[b] as f64))).collect()
 }
 
-fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], out: &Path) -> Result<()> {
+fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], acts: &[Act], out: &Path) -> Result<()> {
     let g = env.grid();
     let pos = layout(env, case);
-    let (w, h, pad, top) = (640_i32, 640_i32, 24_i32, 72_i32);
-    let root = BitMapBackend::new(out, ((2 * w + 3 * pad) as u32, (top + h + 96) as u32)).into_drawing_area();
+    let (w, h, pad, top, list) = (640_i32, 640_i32, 24_i32, 72_i32, 420_i32);
+    let size = ((2 * w + 4 * pad + list) as u32, (top + h + 96) as u32);
+    let root = BitMapBackend::new(out, size).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow!("{e}");
     root.fill(&WHITE).map_err(e)?;
     let (big, label, small) = (font(20)?, font(15)?, font(13)?);
@@ -355,6 +421,27 @@ fn draw(env: &PowerEnv, case: &Path, title: &str, panels: [(&str, &Frame); 2], o
             root.draw(&Rectangle::new([(x - r, y - r), (x + r, y + r)], c.stroke_width(2))).map_err(e)?;
         }
     }
+    // The actions, in order: what each did to which sensor, its cost, and whether it changed anything.
+    let x = 3 * pad + 2 * w;
+    root.draw_text("Actions", &label, (x, top - 24)).map_err(e)?;
+    let rows = (h / 18) as usize;
+    for (i, a) in acts.iter().enumerate().take(rows) {
+        let what = match (&a.bus, &a.to) {
+            (Some(b), Some(t)) => format!("{} {b} -> {t}", a.verb),
+            (Some(b), None) => format!("{} at {b}", a.verb),
+            _ => a.verb.to_string(),
+        };
+        let effect = if a.changed { "changed" } else { "no effect" };
+        let line = format!("{:>2}. {what}, cost {:.2}, {effect}", i + 1, a.cost);
+        let style = if a.changed { small.clone() } else { small.clone().color(&RGBColor(150, 150, 150)) };
+        root.draw_text(&line, &style, (x, top + 4 + 18 * i as i32)).map_err(e)?;
+    }
+    if acts.len() > rows {
+        root.draw_text(&format!("… {} more", acts.len() - rows), &small, (x, top + 4 + 18 * rows as i32)).map_err(e)?;
+    }
+    let spent: f64 = acts.iter().map(|a| a.cost).sum();
+    let total = format!("spent {spent:.2} of budget {:.2}", env.config().budget);
+    root.draw_text(&total, &label, (x, top + h - 10)).map_err(e)?;
     let legend = "buses: green observed, red unobserved, hollow outside the system basis  |  sensors (squares): blue good, orange flagged, black silent  |  red line: outage";
     root.draw_text(legend, &small, (pad, top + h + 16)).map_err(e)?;
     root.present().map_err(e)?;

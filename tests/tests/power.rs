@@ -1,14 +1,12 @@
 //! The power environment through the trainer, and through the real learner
 //! and actor processes with every intrinsic module.
 
-use std::time::Duration;
-
 use imsm_common::env::RandomPolicy;
 use imsm_common::env::RewardMode;
 use imsm_common::envs::EnvConfig;
 use imsm_common::envs::power::{self, Baseline1, PowerConfig};
 use imsm_common::train::{TrainConfig, train};
-use imsm_tests::{Proc, scratch};
+use imsm_tests::scratch;
 
 /// IEEE 123 at coverage 1.0 with the sparse reward (the default) and
 /// `configs/power.toml`'s training settings (the slot policy, an entropy
@@ -116,15 +114,45 @@ fn eval_prints_the_success_rate_and_render_draws_the_feeder() {
     let rate = v["success_rate"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&rate) && v["episodes"] == 5 && v["coverage"] == 0.6, "{v}");
 
+    // The picture lists the episode's actions; each costs what its verb costs, or nothing where
+    // it was refused, and a restored network took at least one action that changed something.
     let png = dir.join("feeder.png");
-    let mut r = Proc::spawn(
-        &dir,
-        "render",
-        "learner",
-        &["render", "--env", "power:ieee123", "--policy", "baseline1", "--seed", "3", "--out", png.to_str().unwrap()],
-    );
-    assert!(r.wait_timeout(Duration::from_secs(60)).expect("render finished").success(), "{}", r.log());
+    let out = std::process::Command::new(imsm_tests::bin("learner"))
+        .args(["render", "--env", "power:ieee123@0.6", "--policy", "baseline1", "--seed", "3"])
+        .arg("--out")
+        .arg(&png)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let acts = v["actions"].as_array().expect("the actions taken");
+    let c = PowerConfig::default().costs;
+    let price = |verb: &str| match verb {
+        "reenable" => c.reenable,
+        "channel" => c.channel,
+        "mode" => c.mode,
+        "replace" => c.replace,
+        "relocate" => c.relocate,
+        _ => 0.0,
+    };
+    for a in acts {
+        let cost = a["cost"].as_f64().unwrap();
+        let verb = a["verb"].as_str().unwrap();
+        assert!(cost == 0.0 || (cost - price(verb)).abs() < 1e-9, "{a}");
+        assert_eq!(a["bus"].is_null(), verb == "finish", "{a}");
+        assert_eq!(a["to"].is_null(), verb != "relocate" || !a["changed"].as_bool().unwrap(), "{a}");
+    }
+    let spent: f64 = acts.iter().map(|a| a["cost"].as_f64().unwrap()).sum();
+    assert!((spent - v["spent"].as_f64().unwrap()).abs() < 1e-9, "{v}");
+    if v["success"] == true {
+        assert!(acts.iter().any(|a| a["changed"] == true), "restored without a change: {v}");
+    }
+    assert!(
+        acts.iter().any(|a| a["changed"] == true),
+        "seed 3 (a jam): some of Baseline 1's channel moves change what the operator sees: {v}"
+    );
 
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, "[env]\nname = \"power\"\ncase = \"ieee123\"\ncoverage = 0\n").unwrap();

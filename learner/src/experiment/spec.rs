@@ -117,3 +117,34 @@ impl Spec {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every shipped experiment parses, and each case's config file exists.
+    #[test]
+    fn the_shipped_experiments_parse() {
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let dir = repo.join("configs/experiments");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let spec = Spec::load(&path).unwrap_or_else(|e| panic!("{e:#}"));
+            for c in &spec.cases {
+                let config = c.config.as_ref().map(|p| repo.join(p));
+                assert!(config.is_none_or(|p| p.exists()), "{}: case {}'s config is missing", path.display(), c.name);
+            }
+            n += 1;
+        }
+        assert!(n >= 3, "smoke, paper and extended");
+    }
+
+    #[test]
+    fn an_unknown_method_is_named() {
+        let text = "name = \"x\"\nseeds = [1]\nmethods = [\"imsn\"]\n[[case]]\nname = \"c\"\nenv = \"cartpole\"\ntotal_steps = 1\n";
+        let spec: Spec = toml::from_str(text).unwrap();
+        let e = spec.validate().unwrap_err().to_string();
+        assert!(e.contains("imsn") && e.contains("methods"), "{e}");
+    }
+}
