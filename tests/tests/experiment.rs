@@ -66,9 +66,15 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
             continue;
         }
         assert_eq!(status, "done", "{r:?}");
-        for f in ["result.json", "metrics.1.jsonl", "checkpoint/checkpoint.bin", "eval.log"] {
+        for f in ["result.json", "metrics.1.jsonl", "checkpoint/checkpoint.bin", "eval.log", "curve.csv"] {
             assert!(trial.join(f).exists(), "{} missing", trial.join(f).display());
         }
+        // The kept curve spans the training, one row per update at this size.
+        let curve = csv(&trial.join("curve.csv"));
+        assert_eq!(curve[0], ["version", "env_steps", "mean_return_20", "extrinsic_mean", "intrinsic_mean"]);
+        let last = curve.last().unwrap();
+        assert_eq!((&last[0], &last[1]), (&r[col("updates")], &r[col("env_steps")]), "{last:?}");
+        assert_eq!(curve.len() - 1, r[col("updates")].parse::<usize>().unwrap(), "every update kept");
         let p: f64 = r[col("success_rate")].parse().unwrap();
         let (lo, hi): (f64, f64) = (r[col("success_lo")].parse().unwrap(), r[col("success_hi")].parse().unwrap());
         assert!(lo <= p && p <= hi, "{r:?}");
@@ -92,6 +98,16 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
             assert!(names.contains(&(case.into(), m.into())), "cases.csv has no {case} {m}: {names:?}");
         }
     }
+    // The convergence rule's grid: 3 epsilons × 3 holds per case and method that finished.
+    let grid = csv(&root.join("convergence.csv"));
+    assert_eq!(grid.len() - 1, 2 * 2 * 9, "{grid:?}");
+    assert!(grid[1..].iter().all(|r| r[4] == "2"), "both seeds in every cell: {grid:?}");
+    // The figures: rates per case and method, and each case's curves.
+    for f in ["rates.png", "curves-threat-12.png", "curves-case14.png"] {
+        let png = std::fs::read(root.join("figures").join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{f}: {} bytes", png.len());
+    }
+    assert!(!root.join("figures/curves-broken.png").exists(), "no curves for a case with no finished trial");
     let broken_row = cases.iter().find(|r| r[0] == "broken" && r[1] == "none").unwrap();
     assert_eq!((&broken_row[2][..], &broken_row[3][..]), ("0", "2"), "no trial done, two failed: {broken_row:?}");
     assert!(String::from_utf8_lossy(&first.stderr).contains("FAILED"));

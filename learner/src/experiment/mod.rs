@@ -6,6 +6,7 @@
 //! finished trial is never rerun, a cut-off one resumes from its
 //! checkpoint, a failed one is tried again.
 
+mod figures;
 mod spec;
 mod summary;
 mod trial;
@@ -38,9 +39,11 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
     std::fs::copy(&a.spec, root.join("experiment.toml")).context("keeping the experiment file")?;
     let learner = std::env::current_exe().context("finding this learner binary")?;
     let mut trials = Vec::new();
+    // Case by case; within a case in rounds of seeds, so that a sweep cut
+    // short has whole cases and, in the last, as many seeds of every method.
     for (case, c) in spec.cases.iter().enumerate() {
-        for method in &spec.methods {
-            for &seed in &spec.seeds {
+        for &seed in &spec.seeds {
+            for method in &spec.methods {
                 let dir = root.join(&c.name).join(method).join(format!("seed-{seed}"));
                 trials.push(Trial { case, method: method.clone(), seed, dir });
             }
@@ -71,7 +74,7 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
         if a.report_only {
             continue;
         }
-        let left = total - i;
+        let left = trials[i..].iter().filter(|t| t.result().is_none()).count();
         let eta = (ran > 0).then(|| spent / ran as f64 * left as f64 / 60.0);
         let eta = eta.map_or(String::new(), |m| format!(", ETA {m:.0} min"));
         eprintln!("[{}/{total}] {what}: running ({done} done, {failed} failed, {left} left{eta})", i + 1);
@@ -131,9 +134,14 @@ fn write_summaries(
 ) -> Result<()> {
     let rows = trials
         .iter()
-        .map(|t| summary::Row::new(t, &spec.cases[t.case].name, spec.convergence))
+        .map(|t| summary::Row::new(t, &spec.cases[t.case], spec.convergence))
         .collect::<Result<Vec<_>>>()?;
     imsm_common::checkpoint::write_atomic(root, "summary.csv", summary::summary_csv(&rows).as_bytes())?;
     imsm_common::checkpoint::write_atomic(root, "cases.csv", summary::cases_csv(&rows, baselines).as_bytes())?;
+    imsm_common::checkpoint::write_atomic(root, "tables.md", summary::tables_md(&rows, baselines).as_bytes())?;
+    let grid = summary::convergence_csv(&rows, spec.convergence);
+    imsm_common::checkpoint::write_atomic(root, "convergence.csv", grid.as_bytes())?;
+    let cases: Vec<String> = spec.cases.iter().map(|c| c.name.clone()).collect();
+    figures::write(&cases, &spec.methods, &rows, baselines, &root.join("figures"))?;
     Ok(())
 }

@@ -51,20 +51,25 @@ impl Default for EvalSpec {
     }
 }
 
-/// A trial has converged when the moving average of its episodes' extrinsic
-/// return (`mean_return_20`, over the last 20 episodes) stays within
-/// `epsilon · max(1, |final|)` of its final value for the last `window`
-/// updates of the budget, or longer.
+/// A trial has converged when its smoothed extrinsic return stays within
+/// `epsilon · scale` of its final value over at least the last `hold` of the
+/// budget (the scale: the larger of the return's range over the training,
+/// its final magnitude, and 1). The smoothed return at a point is the mean of
+/// `mean_return_20` (the last 20 episodes' mean) over the `smooth` of the
+/// budget before it, so that one lucky batch of episodes neither makes nor
+/// breaks a plateau. `hold` and `smooth` are fractions of the case's
+/// `total_steps`, so one rule fits budgets from 300 k to 20 M steps.
 #[derive(Clone, Copy, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Convergence {
-    pub window: u64,
     pub epsilon: f64,
+    pub hold: f64,
+    pub smooth: f64,
 }
 
 impl Default for Convergence {
     fn default() -> Self {
-        Self { window: 50, epsilon: 0.05 }
+        Self { epsilon: 0.05, hold: 0.1, smooth: 0.05 }
     }
 }
 
@@ -110,9 +115,14 @@ impl Spec {
         if self.eval.episodes == 0 {
             bail!("eval.episodes must be > 0");
         }
-        let eps = self.convergence.epsilon;
-        if eps.is_nan() || eps <= 0.0 || self.convergence.window == 0 {
-            bail!("convergence: epsilon and window must be > 0");
+        let Convergence { epsilon, hold, smooth } = self.convergence;
+        if !(epsilon > 0.0 && epsilon.is_finite()) {
+            bail!("convergence.epsilon: {epsilon} must be > 0");
+        }
+        for (name, v) in [("hold", hold), ("smooth", smooth)] {
+            if !(v > 0.0 && v <= 1.0) {
+                bail!("convergence.{name}: {v} must be a fraction of the budget in (0, 1]");
+            }
         }
         Ok(())
     }

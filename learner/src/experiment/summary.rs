@@ -5,11 +5,11 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::spec::Convergence;
+use super::spec::{Case, Convergence};
 use super::trial::{Trial, TrialResult};
 use crate::policy::wilson;
 
@@ -56,21 +56,131 @@ pub fn curve(segments: &[impl AsRef<Path>]) -> Result<Vec<Point>> {
     Ok(all)
 }
 
-/// Where a curve converged by `c`'s rule: the first update from which the
-/// moving average stays within `epsilon · max(1, |final|)` of its final value
-/// to the end, if that span is at least `window` updates long.
-pub fn converged_at(curve: &[Point], c: Convergence) -> Option<Point> {
-    let ma: Vec<(usize, f64)> = curve.iter().enumerate().filter_map(|(i, p)| Some((i, p.mean_return?))).collect();
-    let &(last, fin) = ma.last()?;
-    let band = c.epsilon * fin.abs().max(1.0);
-    let from = ma.iter().rev().take_while(|(_, m)| (m - fin).abs() <= band).last()?.0;
-    let span = curve[last].version - curve[from].version;
-    (span >= c.window).then_some(curve[from])
+/// The most points `curve.csv` keeps; longer curves are averaged in blocks.
+pub const CURVE_POINTS: usize = 1000;
+
+/// `curve` in blocks of consecutive updates, each block's last version and
+/// env steps with the mean of its values, at most `CURVE_POINTS` blocks: what
+/// a finished trial keeps (`curve.csv`) once its raw metrics are gone.
+pub fn downsample(curve: &[Point]) -> Vec<Point> {
+    let stride = curve.len().div_ceil(CURVE_POINTS).max(1);
+    let mean = |xs: &mut dyn Iterator<Item = f64>| {
+        let (s, n) = xs.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+        (n > 0).then(|| s / n as f64)
+    };
+    curve
+        .chunks(stride)
+        .map(|b| {
+            let last = b[b.len() - 1];
+            Point {
+                version: last.version,
+                env_steps: last.env_steps,
+                mean_return: mean(&mut b.iter().filter_map(|p| p.mean_return)),
+                extrinsic: mean(&mut b.iter().map(|p| p.extrinsic)).unwrap_or(0.0),
+                intrinsic: mean(&mut b.iter().map(|p| p.intrinsic)).unwrap_or(0.0),
+            }
+        })
+        .collect()
 }
+
+pub const CURVE_HEADER: &str = "version,env_steps,mean_return_20,extrinsic_mean,intrinsic_mean";
+
+pub fn curve_csv(curve: &[Point]) -> String {
+    let mut s = format!("{CURVE_HEADER}\n");
+    for p in curve {
+        // Five significant digits: beyond the noise of any curve, and half the size.
+        let m = p.mean_return.map_or(String::new(), |m| format!("{m:.4e}"));
+        let _ = writeln!(s, "{},{},{m},{:.4e},{:.4e}", p.version, p.env_steps, p.extrinsic, p.intrinsic);
+    }
+    s
+}
+
+/// Reads what `curve_csv` wrote.
+pub fn read_curve_csv(path: &Path) -> Result<Vec<Point>> {
+    let text = std::fs::read_to_string(path)?;
+    let mut lines = text.lines();
+    if lines.next() != Some(CURVE_HEADER) {
+        bail!("{}: the first line is not `{CURVE_HEADER}`", path.display());
+    }
+    lines
+        .enumerate()
+        .map(|(i, line)| {
+            let at = || format!("{}:{}", path.display(), i + 2);
+            let f: Vec<&str> = line.split(',').collect();
+            if f.len() != 5 {
+                bail!("{}: expected 5 fields, found {}", at(), f.len());
+            }
+            let num = |s: &str| s.parse::<f64>().with_context(at);
+            Ok(Point {
+                version: f[0].parse().with_context(at)?,
+                env_steps: f[1].parse().with_context(at)?,
+                mean_return: if f[2].is_empty() { None } else { Some(num(f[2])?) },
+                extrinsic: num(f[3])?,
+                intrinsic: num(f[4])?,
+            })
+        })
+        .collect()
+}
+
+/// The smoothed return at each point that has one: the mean of
+/// `mean_return` over the points in the `smooth · budget` env steps up to it.
+pub fn smoothed(curve: &[Point], smooth_steps: f64) -> Vec<(usize, f64)> {
+    let pts: Vec<(usize, u64, f64)> =
+        curve.iter().enumerate().filter_map(|(i, p)| Some((i, p.env_steps, p.mean_return?))).collect();
+    let (mut lo, mut sum) = (0, 0.0);
+    let mut out = Vec::with_capacity(pts.len());
+    for (hi, &(i, steps, m)) in pts.iter().enumerate() {
+        sum += m;
+        while (steps - pts[lo].1) as f64 >= smooth_steps && lo < hi {
+            sum -= pts[lo].2;
+            lo += 1;
+        }
+        out.push((i, sum / (hi + 1 - lo) as f64));
+    }
+    out
+}
+
+/// Where a curve of a `budget`-step trial converged by `c`'s rule: the first
+/// point from which the smoothed return stays within `epsilon · scale` of its
+/// final value to the end, if that span is at least `hold · budget` env
+/// steps. The scale is the smoothed return's range over the training, or its
+/// final magnitude, or 1, whichever is largest: the power network's returns
+/// rise by about 7 from a start of −5 to a final 2, the threat field's by
+/// under 1.
+pub fn converged_at(curve: &[Point], c: Convergence, budget: u64) -> Option<Point> {
+    let ma = smoothed(curve, c.smooth * budget as f64);
+    let &(last, fin) = ma.last()?;
+    let (lo, hi) = ma.iter().fold((fin, fin), |(lo, hi), &(_, m)| (lo.min(m), hi.max(m)));
+    let band = c.epsilon * (hi - lo).max(fin.abs()).max(1.0);
+    let from = ma.iter().rev().take_while(|(_, m)| (m - fin).abs() <= band).last()?.0;
+    let span = curve[last].env_steps - curve[from].env_steps;
+    (span as f64 >= c.hold * budget as f64).then_some(curve[from])
+}
+
+/// A trial's curve: `curve.csv` once it is done (writing it from the raw
+/// metrics if a trial finished without one), the raw metrics before.
+pub fn kept_curve(trial: &Trial, done: bool) -> Result<Vec<Point>> {
+    let kept = trial.dir.join(CURVE);
+    if kept.exists() {
+        return read_curve_csv(&kept);
+    }
+    let raw = curve(&trial.segments())?;
+    if !done || raw.is_empty() {
+        return Ok(raw);
+    }
+    let short = downsample(&raw);
+    imsm_common::checkpoint::write_atomic(&trial.dir, CURVE, curve_csv(&short).as_bytes())?;
+    Ok(short)
+}
+
+pub const CURVE: &str = "curve.csv";
 
 /// One trial's row of `summary.csv`.
 pub struct Row {
     pub case: String,
+    pub budget: u64,
+    /// As `curve.csv` keeps it once the trial is done; the raw one before.
+    pub curve: Vec<Point>,
     pub method: String,
     pub seed: u64,
     pub status: &'static str,
@@ -81,9 +191,9 @@ pub struct Row {
 }
 
 impl Row {
-    pub fn new(trial: &Trial, case: &str, c: Convergence) -> Result<Self> {
-        let curve = curve(&trial.segments())?;
+    pub fn new(trial: &Trial, case: &Case, c: Convergence) -> Result<Self> {
         let result = trial.result();
+        let curve = kept_curve(trial, result.is_some())?;
         let failure = trial.failure();
         let status = match (&result, &failure) {
             (Some(_), _) => "done",
@@ -92,11 +202,13 @@ impl Row {
             (None, None) => "partial",
         };
         Ok(Self {
-            case: case.into(),
+            case: case.name.clone(),
+            budget: case.total_steps,
+            curve: curve.clone(),
             method: trial.method.clone(),
             seed: trial.seed,
             status,
-            converged: converged_at(&curve, c),
+            converged: converged_at(&curve, c, case.total_steps),
             last: curve.last().copied(),
             result,
             note: failure.unwrap_or_default().lines().next().unwrap_or("").replace(',', ";"),
@@ -210,6 +322,105 @@ pub fn cases_csv(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
     s
 }
 
+fn median(mut xs: Vec<f64>) -> Option<f64> {
+    xs.sort_by(f64::total_cmp);
+    let n = xs.len();
+    (n > 0).then(|| if n % 2 == 1 { xs[n / 2] } else { (xs[n / 2 - 1] + xs[n / 2]) / 2.0 })
+}
+
+/// `tables.md`: per case, a Markdown table of each method's success and
+/// convergence with their intervals, the median env steps to convergence and
+/// the median wall time of a trial, then the baselines; for the results pages.
+pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]) -> String {
+    let mut s = String::new();
+    let mut cases: Vec<&str> = Vec::new();
+    for r in rows {
+        if !cases.contains(&r.case.as_str()) {
+            cases.push(&r.case);
+        }
+    }
+    for case in cases {
+        let mine: Vec<&Row> = rows.iter().filter(|r| r.case == case).collect();
+        if mine.iter().all(|r| r.result.is_none()) {
+            continue;
+        }
+        let _ = writeln!(s, "### {case}\n");
+        let _ = writeln!(
+            s,
+            "| method | trials | success (95% CI) | converged (95% CI) | steps to converge, median | wall time, median |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        let mut methods: Vec<&str> = Vec::new();
+        for r in &mine {
+            if !methods.contains(&r.method.as_str()) {
+                methods.push(&r.method);
+            }
+        }
+        for m in methods {
+            let done: Vec<&&Row> = mine.iter().filter(|r| r.method == m && r.result.is_some()).collect();
+            let (n, total) = (done.len(), mine.iter().filter(|r| r.method == m).count());
+            if n == 0 {
+                let _ = writeln!(s, "| {m} | 0 of {total} | | | | |");
+                continue;
+            }
+            let xs: Vec<f64> = done.iter().filter_map(|r| r.success()).collect();
+            let mean = xs.iter().sum::<f64>() / xs.len().max(1) as f64;
+            let (lo, hi) = bootstrap_mean(&xs);
+            let k = done.iter().filter(|r| r.converged.is_some()).count();
+            let (clo, chi) = wilson(k, n);
+            let steps = median(done.iter().filter_map(|r| Some(r.converged?.env_steps as f64)).collect());
+            let wall = median(done.iter().filter_map(|r| Some(r.result.as_ref()?.wall_s)).collect());
+            let steps = steps.map_or("–".into(), |v| format!("{:.0} k", v / 1e3));
+            let wall = wall.map_or("–".into(), |v| format!("{:.1} min", v / 60.0));
+            let _ = writeln!(
+                s,
+                "| {m} | {n} of {total} | {mean:.3} [{lo:.3}, {hi:.3}] | {k} of {n} [{clo:.2}, {chi:.2}] | {steps} | {wall} |"
+            );
+        }
+        for (_, name, e) in baselines.iter().filter(|(c, _, _)| c == case) {
+            let episodes = e["episodes"].as_u64().unwrap_or(0) as usize;
+            let p = e["success_rate"].as_f64().unwrap_or(f64::NAN);
+            let (lo, hi) = wilson((p * episodes as f64).round() as usize, episodes.max(1));
+            let _ = writeln!(s, "| {name} | {episodes} episodes | {p:.3} [{lo:.3}, {hi:.3}] | | | |");
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The ε and hold fractions `convergence.csv` tries, around the defaults.
+pub const EPSILONS: [f64; 3] = [0.02, 0.05, 0.1];
+pub const HOLDS: [f64; 3] = [0.05, 0.1, 0.2];
+
+/// `convergence.csv`: per case and method, the convergence rate of its
+/// finished trials under each ε and hold in the grid (smoothing as `c`), to
+/// show how much the rule's choice moves the rate.
+pub fn convergence_csv(rows: &[Row], c: Convergence) -> String {
+    let mut s =
+        String::from("case,method,epsilon,hold,trials,converged,convergence_rate,convergence_lo,convergence_hi\n");
+    let mut keys: Vec<(&str, &str)> = Vec::new();
+    for r in rows.iter().filter(|r| r.result.is_some()) {
+        if !keys.contains(&(r.case.as_str(), r.method.as_str())) {
+            keys.push((&r.case, &r.method));
+        }
+    }
+    for (case, method) in keys {
+        let done: Vec<&Row> =
+            rows.iter().filter(|r| r.case == case && r.method == method && r.result.is_some()).collect();
+        for epsilon in EPSILONS {
+            for hold in HOLDS {
+                let rule = Convergence { epsilon, hold, ..c };
+                let k = done.iter().filter(|r| converged_at(&r.curve, rule, r.budget).is_some()).count();
+                let n = done.len();
+                let (lo, hi) = wilson(k, n);
+                let _ =
+                    writeln!(s, "{case},{method},{epsilon},{hold},{n},{k},{:.4},{lo:.4},{hi:.4}", k as f64 / n as f64);
+            }
+        }
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,19 +437,82 @@ mod tests {
     }
 
     /// A curve that rises and then holds converges where it starts to hold;
-    /// one that keeps rising, or holds for less than the window, does not.
+    /// one that keeps rising, or holds for less than `hold`, does not.
     #[test]
     fn convergence_is_the_start_of_the_final_plateau() {
-        let c = Convergence { window: 10, epsilon: 0.05 };
+        // 35 points of 100 steps; hold 10 % = 350 steps; smoothing over 1 step is none.
+        let c = Convergence { epsilon: 0.05, hold: 0.1, smooth: 1e-9 };
+        let budget = 3500;
         let mut ma: Vec<f64> = (0..20).map(|i| i as f64 * 0.5).collect();
         ma.extend(std::iter::repeat_n(10.0, 15));
-        let at = converged_at(&curve_of(&ma), c).expect("converged");
+        let at = converged_at(&curve_of(&ma), c, budget).expect("converged");
         // 9.5 at index 19 is within 0.5 = 0.05 · 10 of the final 10.
         assert_eq!(at.version, 20);
-        let rising: Vec<f64> = (0..40).map(|i| i as f64).collect();
-        assert!(converged_at(&curve_of(&rising), c).is_none());
-        let short: Vec<f64> = (0..30).map(|i| if i < 25 { i as f64 } else { 30.0 }).collect();
-        assert!(converged_at(&curve_of(&short), c).is_none());
+        let rising: Vec<f64> = (0..35).map(|i| i as f64).collect();
+        assert!(converged_at(&curve_of(&rising), c, budget).is_none());
+        let short: Vec<f64> = (0..35).map(|i| if i < 32 { i as f64 } else { 40.0 }).collect();
+        assert!(converged_at(&curve_of(&short), c, budget).is_none());
+    }
+
+    /// Noise of ±1 about a plateau of 10 breaks the band point by point, but
+    /// the smoothed return (over 10 points here) holds within it.
+    #[test]
+    fn smoothing_keeps_noise_from_breaking_a_plateau() {
+        let ma: Vec<f64> = (0..200).map(|i| 10.0 + if i % 2 == 0 { 1.0 } else { -1.0 }).collect();
+        let curve = curve_of(&ma);
+        let raw = Convergence { epsilon: 0.05, hold: 0.1, smooth: 1e-9 };
+        assert!(converged_at(&curve, raw, 20_000).is_none());
+        let smooth = Convergence { smooth: 0.05, ..raw };
+        let at = converged_at(&curve, smooth, 20_000).expect("converged when smoothed");
+        assert!(at.version <= 2, "{at:?}");
+        let s = smoothed(&curve_of(&(0..20).map(f64::from).collect::<Vec<_>>()), 1000.0);
+        assert_eq!(s[9].1, 4.5);
+        assert_eq!(s[10].1, 5.5, "the window is the 10 points up to it");
+    }
+
+    /// The band scales with the curve's rise: a return that climbs from −5
+    /// to 2 and then wobbles by ±0.15 has converged (0.3 < 5 % of 7.15), though
+    /// the wobble is beyond 5 % of the final value.
+    #[test]
+    fn the_band_is_a_fraction_of_the_rise() {
+        let mut ma: Vec<f64> = (0..20).map(|i| -5.0 + 7.0 * i as f64 / 19.0).collect();
+        ma.extend((0..180).map(|i| 2.0 + if i % 2 == 0 { 0.15 } else { -0.15 }));
+        let c = Convergence { epsilon: 0.05, hold: 0.1, smooth: 1e-9 };
+        let at = converged_at(&curve_of(&ma), c, 20_000).expect("converged");
+        // 1.63 at version 19 is within 0.36 of the final 1.85; 1.26 before it is not.
+        assert_eq!(at.version, 19);
+    }
+
+    /// A downsampled curve keeps at most CURVE_POINTS block means, and
+    /// survives its CSV.
+    #[test]
+    fn the_kept_curve_is_block_means_and_round_trips() {
+        let n = 2 * CURVE_POINTS + 1;
+        let ma: Vec<f64> = (0..n).map(|i| i as f64).collect();
+        let mut curve = curve_of(&ma);
+        curve[0].mean_return = None;
+        for p in &mut curve {
+            (p.extrinsic, p.intrinsic) = (-0.01 * p.version as f64, 1e-3 / p.version as f64);
+        }
+        let short = downsample(&curve);
+        assert_eq!(short.len(), n.div_ceil(3));
+        assert_eq!((short[0].version, short[0].mean_return), (3, Some(1.5)));
+        assert_eq!((short[1].version, short[1].mean_return), (6, Some(4.0)));
+        let path = std::env::temp_dir().join(format!("imsm-curve-csv-{}.csv", std::process::id()));
+        std::fs::write(&path, curve_csv(&short)).unwrap();
+        let back = read_curve_csv(&path).unwrap();
+        assert_eq!(back.len(), short.len());
+        for (a, b) in back.iter().zip(&short) {
+            assert_eq!((a.version, a.env_steps), (b.version, b.env_steps));
+            let close = |x: f64, y: f64| (x - y).abs() <= 1e-4 * y.abs().max(1e-9);
+            assert!(a.mean_return.zip(b.mean_return).is_none_or(|(x, y)| close(x, y)), "{a:?} {b:?}");
+            assert_eq!(a.mean_return.is_some(), b.mean_return.is_some());
+            assert!(close(a.extrinsic, b.extrinsic) && close(a.intrinsic, b.intrinsic), "{a:?} {b:?}");
+        }
+        std::fs::write(&path, curve_csv(&short).replacen("\n3,", "\n3,x", 1)).unwrap();
+        let e = format!("{:#}", read_curve_csv(&path).unwrap_err());
+        assert!(e.contains(":2"), "{e}");
+        std::fs::remove_file(path).unwrap();
     }
 
     /// A resumed sitting replaces the records its predecessor made after the checkpoint.

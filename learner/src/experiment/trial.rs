@@ -11,6 +11,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 
 use super::spec::{Case, Spec};
+use super::summary;
 
 #[derive(Clone, Debug)]
 pub struct Trial {
@@ -110,6 +111,9 @@ impl Trial {
             wall_s: prior + start.elapsed().as_secs_f64(),
             segments: segment,
         };
+        // The raw metrics are too big to keep; the curve is what the figures need.
+        let curve = summary::downsample(&summary::curve(&self.segments())?);
+        imsm_common::checkpoint::write_atomic(&self.dir, summary::CURVE, summary::curve_csv(&curve).as_bytes())?;
         imsm_common::checkpoint::write_atomic(&self.dir, RESULT, &serde_json::to_vec_pretty(&r)?)?;
         Ok(r)
     }
