@@ -103,7 +103,9 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     assert_eq!(grid.len() - 1, 2 * 2 * 9, "{grid:?}");
     assert!(grid[1..].iter().all(|r| r[4] == "2"), "both seeds in every cell: {grid:?}");
     // The figures: rates per case and method, and each case's curves.
-    for f in ["rates.png", "curves-threat-12.png", "curves-case14.png"] {
+    // And the episode pictures: trained IMSM (its first seed) on both, Baseline 1 on the feeder.
+    let pictures = ["episode-threat-12-imsm.png", "episode-case14-imsm.png", "episode-case14-baseline1.png"];
+    for f in ["rates.png", "curves-threat-12.png", "curves-case14.png"].into_iter().chain(pictures) {
         let png = std::fs::read(root.join("figures").join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{f}: {} bytes", png.len());
     }

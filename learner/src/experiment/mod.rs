@@ -97,11 +97,39 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
         spent += start.elapsed().as_secs_f64();
         ran += 1;
         write_summaries(&spec, &trials, &baselines_or_kept(&spec, &root, baselines.clone()), &root)?;
+        draw_pictures(&spec, &trials, &learner, &root);
     }
     let kept = baselines_or_kept(&spec, &root, baselines);
     write_summaries(&spec, &trials, &kept, &root)?;
+    draw_pictures(&spec, &trials, &learner, &root);
     eprintln!("{done} of {total} trials done, {failed} failed this sitting; {}", root.join("cases.csv").display());
     Ok(())
+}
+
+/// Each case's episode pictures (`trial::pictures`), once their trial is
+/// done, while its checkpoint is there; a picture drawn is kept. A failure
+/// is reported and the sweep goes on.
+fn draw_pictures(spec: &Spec, trials: &[Trial], learner: &std::path::Path, root: &std::path::Path) {
+    let first = spec.seeds[0];
+    for (i, case) in spec.cases.iter().enumerate() {
+        for (who, policy) in trial::pictures(&case.env) {
+            let out = root.join("figures").join(format!("episode-{}-{who}.png", case.name));
+            if out.exists() {
+                continue;
+            }
+            let t = trials.iter().find(|t| t.case == i && t.method == who && t.seed == first);
+            let ck = t.filter(|t| t.result().is_some()).map(|t| t.dir.join("checkpoint"));
+            let who = match (policy, &ck) {
+                (Some(p), _) if trials.iter().any(|t| t.case == i && t.result().is_some()) => Err(p),
+                (None, Some(ck)) if ck.join("checkpoint.bin").exists() => Ok(ck.as_path()),
+                _ => continue,
+            };
+            let _ = std::fs::create_dir_all(out.parent().unwrap_or(root));
+            if let Err(e) = trial::picture(spec, case, who, learner, &out) {
+                eprintln!("{}: {}: {e:#}", case.name, out.display());
+            }
+        }
+    }
 }
 
 /// The baselines evaluated this sitting, or under `--report-only` those an

@@ -154,6 +154,39 @@ pub fn baseline(spec: &Spec, case: &Case, policy: &str, learner: &Path, dir: &Pa
     Ok(v)
 }
 
+/// The episode pictures a case gets, beside the figures: on the threat field
+/// IMSM's and ICM's threat maps (the paper's Fig. 8), on a power network
+/// IMSM's repair and Baseline 1's. Each trained one is the first seed's, a
+/// choice made before any result, so that no picture is picked for its looks.
+pub fn pictures(env: &str) -> Vec<(&'static str, Option<&'static str>)> {
+    match env.split(':').next() {
+        Some("threat") => vec![("imsm", None), ("icm", None)],
+        Some("power") => vec![("imsm", None), ("baseline1", Some("baseline1"))],
+        _ => Vec::new(),
+    }
+}
+
+/// Draws the first evaluation episode with `learner render`: a trained
+/// policy's from `checkpoint`, or the hand-written `policy`'s.
+pub fn picture(spec: &Spec, case: &Case, who: Result<&Path, &str>, learner: &Path, out: &Path) -> Result<()> {
+    let mut cmd = Command::new(learner);
+    cmd.arg("render");
+    match who {
+        Ok(ck) => cmd.arg("--checkpoint").arg(ck),
+        Err(policy) => {
+            config_flags(&mut cmd, case);
+            cmd.args(["--policy", policy])
+        }
+    };
+    cmd.args(["--seed", &spec.eval.seed.to_string()]).arg("--out").arg(out);
+    let log = out.with_extension("log");
+    if !run_logged(&mut cmd, &log)? {
+        bail!("`learner render` failed: {}", tail(&log));
+    }
+    let _ = std::fs::remove_file(log);
+    Ok(())
+}
+
 /// Runs an evaluation and parses the JSON line it prints last.
 fn eval_json(cmd: &mut Command, log: &Path) -> Result<serde_json::Value> {
     let out = cmd.stderr(Stdio::from(std::fs::File::create(log)?)).output().context("starting `learner eval`")?;
