@@ -12,7 +12,7 @@ use imsm_tests::{Proc, endpoint, free_port, scratch};
 /// bsuite's Deep Sea budget and score: over the first 10 000 episodes, the
 /// agent has solved size N when fewer than 90% of them were "bad" (left the
 /// optimal diagonal). Here a good episode is one that found the treasure.
-/// Every method takes 4 module steps per batch, as `scripts/experiments/sweep-deep-sea` does.
+/// Every method takes 4 module steps per batch, as the second Deep Sea table in docs/results/deep-sea.md did.
 fn good_fraction(method: Method, size: usize, seed: u64) -> f64 {
     let cfg = TrainConfig {
         seed,

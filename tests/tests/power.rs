@@ -45,7 +45,7 @@ fn a_trained_agent_restores_ieee123_under_the_sparse_reward_far_more_often_than_
 
 /// Baseline 1 with the whole system basis restores most episodes; random
 /// reconfiguration almost none. (At coverage 0.6 its rate is measured and
-/// reported by `scripts/experiments/report-power`, not asserted.)
+/// reported by `learner experiment`, not asserted.)
 #[test]
 fn baseline1_with_the_full_system_basis_beats_random_reconfiguration() {
     let env = PowerConfig::with_case("ieee123");

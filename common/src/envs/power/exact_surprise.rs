@@ -9,7 +9,7 @@
 //! exactly KL[p(z | o, o') ‖ p(z | o)], the quantity IMSM's
 //! KL[q(z'|o,a,o') ‖ p(z'|o,a)] estimates (the state does not change within
 //! an episode). It splits the steps of 200 evaluation episodes (seeds from
-//! 1 000 001, as `scripts/experiments/report-power`) like [`super::SurpriseTally`]:
+//! 1 000 001, as `learner experiment` does) like [`super::SurpriseTally`]:
 //! restoring (buses became observable, none lost) against unchanged.
 //!
 //!   cargo test --release -p imsm-common --lib -- --ignored exact_surprise --nocapture
