@@ -39,11 +39,13 @@ fn csv(path: &Path) -> Vec<Vec<String>> {
 #[test]
 fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     let dir = scratch("experiment");
-    // The shipped smoke experiment, with a case whose config has a field no config has.
-    std::fs::write(dir.join("broken.toml"), "seed = 1\nnot_a_field = 3\n").unwrap();
+    // The shipped smoke experiment, with a case whose `set` puts a field no config has over a
+    // good config: its trials run the merged config, and fail naming the field.
+    std::fs::write(dir.join("broken.toml"), "seed = 1\n").unwrap();
     let smoke = std::fs::read_to_string(repo().join("configs/experiments/smoke.toml")).unwrap();
     let broken = format!(
-        "{smoke}\n[[case]]\nname = \"broken\"\nenv = \"cartpole\"\nconfig = \"{}\"\ntotal_steps = 1000\n",
+        "{smoke}\n[[case]]\nname = \"broken\"\nenv = \"cartpole\"\nconfig = \"{}\"\ntotal_steps = 1000\n\
+         [case.set]\nnot_a_field = 3\n",
         dir.join("broken.toml").display()
     );
     let spec = dir.join("smoke.toml");
@@ -110,6 +112,8 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
         assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{f}: {} bytes", png.len());
     }
     assert!(!root.join("figures/curves-broken.png").exists(), "no curves for a case with no finished trial");
+    let merged = std::fs::read_to_string(root.join("broken/config.toml")).unwrap();
+    assert!(merged.contains("seed = 1") && merged.contains("not_a_field = 3"), "{merged}");
     let broken_row = cases.iter().find(|r| r[0] == "broken" && r[1] == "none").unwrap();
     assert_eq!((&broken_row[2][..], &broken_row[3][..]), ("0", "2"), "no trial done, two failed: {broken_row:?}");
     assert!(String::from_utf8_lossy(&first.stderr).contains("FAILED"));

@@ -33,9 +33,10 @@ pub struct ExperimentArgs {
 }
 
 pub fn run(a: ExperimentArgs) -> Result<()> {
-    let spec = Spec::load(&a.spec)?;
+    let mut spec = Spec::load(&a.spec)?;
     let root = a.results.join(&spec.name);
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    spec.prepare(&root)?;
     std::fs::copy(&a.spec, root.join("experiment.toml")).context("keeping the experiment file")?;
     let learner = std::env::current_exe().context("finding this learner binary")?;
     let mut trials = Vec::new();

@@ -83,9 +83,60 @@ pub struct Case {
     pub total_steps: u64,
     /// A run config the case starts from (relative to the working directory).
     pub config: Option<PathBuf>,
+    /// Settings over `config`, as its TOML would hold them: `[case.set.intrinsic]
+    /// posterior = "exact"`. Tables merge key by key; any other value replaces.
+    #[serde(default)]
+    pub set: toml::Table,
+    /// The config every run of the case takes: `config`, or with `set` the
+    /// merged file `Spec::prepare` wrote.
+    #[serde(skip)]
+    pub run_config: Option<PathBuf>,
+}
+
+/// `over` merged into `base`: tables key by key, any other value replacing.
+pub fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
 }
 
 impl Spec {
+    /// Sets each case's `run_config`: its `config`, or where it has `set`,
+    /// `<root>/<case>/config.toml`, the two merged.
+    pub fn prepare(&mut self, root: &Path) -> Result<()> {
+        for (i, c) in self.cases.iter_mut().enumerate() {
+            if c.set.is_empty() {
+                c.run_config = c.config.clone();
+                continue;
+            }
+            let mut base = match &c.config {
+                Some(p) => {
+                    let text = std::fs::read_to_string(p)
+                        .with_context(|| format!("case[{i}].config: reading {}", p.display()))?;
+                    toml::from_str(&text).with_context(|| format!("case[{i}].config: {}", p.display()))?
+                }
+                None => toml::Table::new(),
+            };
+            merge(&mut base, &c.set);
+            let dir = root.join(&c.name);
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let path = dir.join("config.toml");
+            let text = format!(
+                "# {}'s config with case[{i}].set over it, as every run of the case takes it\n{}",
+                c.name,
+                toml::to_string(&base)?
+            );
+            imsm_common::checkpoint::write_atomic(&dir, "config.toml", text.as_bytes())?;
+            c.run_config = Some(path);
+        }
+        Ok(())
+    }
+
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let spec: Spec = toml::from_str(&text).with_context(|| format!("invalid experiment {}", path.display()))?;
@@ -148,6 +199,20 @@ mod tests {
             n += 1;
         }
         assert!(n >= 3, "smoke, paper and extended");
+    }
+
+    /// `set` merges into the case's config table by table, and replaces values.
+    #[test]
+    fn set_merges_into_the_config() {
+        let mut base: toml::Table = toml::from_str("seed = 1\n[intrinsic]\nmethod = \"none\"\nc2 = 0.1\n").unwrap();
+        let over: toml::Table =
+            toml::from_str("seed = 2\n[intrinsic]\nposterior = \"exact\"\n[env]\nsize = 3\n").unwrap();
+        merge(&mut base, &over);
+        let want: toml::Table = toml::from_str(
+            "seed = 2\n[intrinsic]\nmethod = \"none\"\nc2 = 0.1\nposterior = \"exact\"\n[env]\nsize = 3\n",
+        )
+        .unwrap();
+        assert_eq!(base, want);
     }
 
     #[test]

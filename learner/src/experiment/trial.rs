@@ -121,7 +121,7 @@ impl Trial {
 
 /// `--config` and `--env` for a case.
 fn config_flags(cmd: &mut Command, case: &Case) {
-    if let Some(c) = &case.config {
+    if let Some(c) = &case.run_config {
         cmd.arg("--config").arg(c);
     }
     cmd.args(["--env", &case.env]);
