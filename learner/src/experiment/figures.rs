@@ -220,67 +220,45 @@ fn curves(
         let positive = series.iter().flat_map(|(_, _, s)| s.iter().map(|&(_, m, _)| m)).filter(|&m| m > 0.0);
         let (plo, phi) = positive.fold((f64::INFINITY, 0.0_f64), |(a, b), v| (a.min(v), b.max(v)));
         let (plo, phi) = if plo.is_finite() { (plo / 3.0, phi * 3.0) } else { (1e-6, 1.0) };
-        let mut chart = builder.build_cartesian_2d(xr, (plo..phi).log_scale()).map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc("env steps")
-            .x_label_formatter(&steps)
-            .label_style(font(13)?)
-            .draw()
-            .map_err(err)?;
-        for (m, n, s) in &series {
-            let c = colour(m);
-            let clamp = |v: f64| v.max(plo);
-            let band: Vec<(f64, f64)> = s
-                .iter()
-                .map(|&(x, m, sd)| (x, clamp(m + sd)))
-                .chain(s.iter().rev().map(|&(x, m, sd)| (x, clamp(m - sd))))
-                .collect();
-            chart.draw_series([Polygon::new(band, c.mix(0.15))]).map_err(err)?;
-            chart
-                .draw_series([PathElement::new(
-                    s.iter().map(|&(x, m, _)| (x, clamp(m))).collect::<Vec<_>>(),
-                    c.stroke_width(2),
-                )])
-                .map_err(err)?
-                .label(format!("{} ({n})", label(m)))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)));
-        }
-        legend(&mut chart)?;
+        let chart = builder.build_cartesian_2d(xr, (plo..phi).log_scale()).map_err(err)?;
+        // A log axis has no room for a band reaching zero or below.
+        draw_bands(chart, &series, &steps, &|v: f64| v.max(plo))
     } else {
         let pad = 0.05 * (hi - lo).max(1e-6);
-        let mut chart = builder.build_cartesian_2d(xr, (lo - pad)..(hi + pad)).map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc("env steps")
-            .x_label_formatter(&steps)
-            .label_style(font(13)?)
-            .draw()
-            .map_err(err)?;
-        for (m, n, s) in &series {
-            let c = colour(m);
-            let band: Vec<(f64, f64)> =
-                s.iter().map(|&(x, m, sd)| (x, m + sd)).chain(s.iter().rev().map(|&(x, m, sd)| (x, m - sd))).collect();
-            chart.draw_series([Polygon::new(band, c.mix(0.15))]).map_err(err)?;
-            chart
-                .draw_series([PathElement::new(
-                    s.iter().map(|&(x, m, _)| (x, m)).collect::<Vec<_>>(),
-                    c.stroke_width(2),
-                )])
-                .map_err(err)?
-                .label(format!("{} ({n})", label(m)))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)));
-        }
-        legend(&mut chart)?;
+        let chart = builder.build_cartesian_2d(xr, (lo - pad)..(hi + pad)).map_err(err)?;
+        draw_bands(chart, &series, &steps, &|v| v)
     }
-    Ok(())
 }
 
-fn legend<'a, X, Y>(chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>) -> Result<()>
+/// A method's mean ± std over trials along the grid: (env steps, mean, std).
+type Band<'s> = (&'s str, usize, Vec<(f64, f64, f64)>);
+
+/// The mesh, each method's band and mean line (values through `clamp`), and the legend.
+fn draw_bands<'a, Y>(
+    mut chart: ChartContext<'a, BitMapBackend<'a>, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>,
+    series: &[Band],
+    steps: &dyn Fn(&f64) -> String,
+    clamp: &dyn Fn(f64) -> f64,
+) -> Result<()>
 where
-    X: plotters::coord::ranged1d::Ranged,
-    Y: plotters::coord::ranged1d::Ranged,
+    Y: plotters::coord::ranged1d::Ranged<ValueType = f64> + plotters::coord::ranged1d::ValueFormatter<f64>,
 {
+    chart.configure_mesh().x_desc("env steps").x_label_formatter(steps).label_style(font(13)?).draw().map_err(err)?;
+    for (m, n, s) in series {
+        let c = colour(m);
+        let band: Vec<(f64, f64)> = s
+            .iter()
+            .map(|&(x, m, sd)| (x, clamp(m + sd)))
+            .chain(s.iter().rev().map(|&(x, m, sd)| (x, clamp(m - sd))))
+            .collect();
+        chart.draw_series([Polygon::new(band, c.mix(0.15))]).map_err(err)?;
+        let mean: Vec<(f64, f64)> = s.iter().map(|&(x, m, _)| (x, clamp(m))).collect();
+        chart
+            .draw_series([PathElement::new(mean, c.stroke_width(2))])
+            .map_err(err)?
+            .label(format!("{} ({n})", label(m)))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)));
+    }
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::LowerRight)
