@@ -11,7 +11,7 @@ use anyhow::{Result, anyhow};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use super::summary::{Point, Row, bootstrap_mean};
+use super::summary::{Point, Row, baseline_rate, bootstrap_mean};
 use crate::policy::wilson;
 use crate::render::font;
 
@@ -87,9 +87,8 @@ pub fn write(
             c.push(Bar { method: m.clone(), value: k as f64 / d.len() as f64, ci: wilson(k, d.len()) });
         }
         for (_, name, e) in baselines.iter().filter(|(bc, _, _)| bc == *case) {
-            let n = e["episodes"].as_u64().unwrap_or(0) as usize;
-            let p = e["success_rate"].as_f64().unwrap_or(0.0);
-            s.push(Bar { method: name.clone(), value: p, ci: wilson((p * n as f64).round() as usize, n.max(1)) });
+            let (_, p, ci) = baseline_rate(e);
+            s.push(Bar { method: name.clone(), value: p, ci });
         }
         success.push(s);
         convergence.push(c);

@@ -280,6 +280,14 @@ pub fn bootstrap_mean(xs: &[f64]) -> (f64, f64) {
     (means[249], means[9_749])
 }
 
+/// A baseline's evaluation: its episodes, its success rate, and the rate's
+/// Wilson 95% interval over the episodes.
+pub fn baseline_rate(e: &serde_json::Value) -> (usize, f64, (f64, f64)) {
+    let episodes = e["episodes"].as_u64().unwrap_or(0) as usize;
+    let p = e["success_rate"].as_f64().unwrap_or(f64::NAN);
+    (episodes, p, wilson((p * episodes as f64).round() as usize, episodes.max(1)))
+}
+
 /// `cases.csv`: per case and method, over its finished trials, the mean
 /// success rate of the final policies (bootstrap 95% interval over trials),
 /// and the convergence rate, k of n (Wilson 95% interval); then each
@@ -314,9 +322,7 @@ pub fn cases_csv(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
         );
     }
     for (case, name, e) in baselines {
-        let episodes = e["episodes"].as_u64().unwrap_or(0) as usize;
-        let p = e["success_rate"].as_f64().unwrap_or(f64::NAN);
-        let (lo, hi) = wilson((p * episodes as f64).round() as usize, episodes.max(1));
+        let (_, p, (lo, hi)) = baseline_rate(e);
         let _ = writeln!(s, "{case},{name},,,{p:.4},{lo:.4},{hi:.4},,,,");
     }
     s
@@ -378,9 +384,7 @@ pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
             );
         }
         for (_, name, e) in baselines.iter().filter(|(c, _, _)| c == case) {
-            let episodes = e["episodes"].as_u64().unwrap_or(0) as usize;
-            let p = e["success_rate"].as_f64().unwrap_or(f64::NAN);
-            let (lo, hi) = wilson((p * episodes as f64).round() as usize, episodes.max(1));
+            let (episodes, p, (lo, hi)) = baseline_rate(e);
             let _ = writeln!(s, "| {name} | {episodes} episodes | {p:.3} [{lo:.3}, {hi:.3}] | | | |");
         }
         s.push('\n');
