@@ -280,6 +280,17 @@ pub fn bootstrap_mean(xs: &[f64]) -> (f64, f64) {
     (means[249], means[9_749])
 }
 
+/// `xs` without repeats, in the order they first appear (the experiment file's).
+fn distinct<T: PartialEq>(xs: impl Iterator<Item = T>) -> Vec<T> {
+    let mut out = Vec::new();
+    for x in xs {
+        if !out.contains(&x) {
+            out.push(x);
+        }
+    }
+    out
+}
+
 /// A baseline's evaluation: its episodes, its success rate, and the rate's
 /// Wilson 95% interval over the episodes.
 pub fn baseline_rate(e: &serde_json::Value) -> (usize, f64, (f64, f64)) {
@@ -296,12 +307,7 @@ pub fn cases_csv(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
     let mut s = String::from(
         "case,method,trials,failed,success_mean,success_lo,success_hi,converged,convergence_rate,convergence_lo,convergence_hi\n",
     );
-    let mut keys: Vec<(&str, &str)> = Vec::new();
-    for r in rows {
-        if !keys.contains(&(r.case.as_str(), r.method.as_str())) {
-            keys.push((&r.case, &r.method));
-        }
-    }
+    let keys = distinct(rows.iter().map(|r| (r.case.as_str(), r.method.as_str())));
     for (case, method) in keys {
         let mine: Vec<&Row> = rows.iter().filter(|r| r.case == case && r.method == method).collect();
         let done: Vec<&Row> = mine.iter().copied().filter(|r| r.result.is_some()).collect();
@@ -339,13 +345,7 @@ fn median(mut xs: Vec<f64>) -> Option<f64> {
 /// the median wall time of a trial, then the baselines; for the results pages.
 pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]) -> String {
     let mut s = String::new();
-    let mut cases: Vec<&str> = Vec::new();
-    for r in rows {
-        if !cases.contains(&r.case.as_str()) {
-            cases.push(&r.case);
-        }
-    }
-    for case in cases {
+    for case in distinct(rows.iter().map(|r| r.case.as_str())) {
         let mine: Vec<&Row> = rows.iter().filter(|r| r.case == case).collect();
         if mine.iter().all(|r| r.result.is_none()) {
             continue;
@@ -356,13 +356,7 @@ pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
             "| method | trials | success (95% CI) | converged (95% CI) | steps to converge, median | wall time, median |"
         );
         let _ = writeln!(s, "|---|---|---|---|---|---|");
-        let mut methods: Vec<&str> = Vec::new();
-        for r in &mine {
-            if !methods.contains(&r.method.as_str()) {
-                methods.push(&r.method);
-            }
-        }
-        for m in methods {
+        for m in distinct(mine.iter().map(|r| r.method.as_str())) {
             let done: Vec<&&Row> = mine.iter().filter(|r| r.method == m && r.result.is_some()).collect();
             let (n, total) = (done.len(), mine.iter().filter(|r| r.method == m).count());
             if n == 0 {
@@ -402,12 +396,7 @@ pub const HOLDS: [f64; 3] = [0.05, 0.1, 0.2];
 pub fn convergence_csv(rows: &[Row], c: Convergence) -> String {
     let mut s =
         String::from("case,method,epsilon,hold,trials,converged,convergence_rate,convergence_lo,convergence_hi\n");
-    let mut keys: Vec<(&str, &str)> = Vec::new();
-    for r in rows.iter().filter(|r| r.result.is_some()) {
-        if !keys.contains(&(r.case.as_str(), r.method.as_str())) {
-            keys.push((&r.case, &r.method));
-        }
-    }
+    let keys = distinct(rows.iter().filter(|r| r.result.is_some()).map(|r| (r.case.as_str(), r.method.as_str())));
     for (case, method) in keys {
         let done: Vec<&Row> =
             rows.iter().filter(|r| r.case == case && r.method == method && r.result.is_some()).collect();
