@@ -104,6 +104,11 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     let grid = csv(&root.join("convergence.csv"));
     assert_eq!(grid.len() - 1, 2 * 2 * 9, "{grid:?}");
     assert!(grid[1..].iter().all(|r| r[4] == "2"), "both seeds in every cell: {grid:?}");
+    // The claims: smoke has no ICM, so claim 1 waits for it on every case, and neither
+    // network has two coverages.
+    let claims = std::fs::read_to_string(root.join("claims.md")).unwrap();
+    assert_eq!(claims.matches("| not yet: needs two seeds of imsm, icm and none |").count(), 3, "{claims}");
+    assert!(claims.contains("No network here has cases at coverage 1.0 and below it."), "{claims}");
     // The figures: rates per case and method, and each case's curves.
     // And the episode pictures: trained IMSM (its first seed) on both, Baseline 1 on the feeder.
     let pictures = ["episode-threat-12-imsm.png", "episode-case14-imsm.png", "episode-case14-baseline1.png"];

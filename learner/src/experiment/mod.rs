@@ -6,6 +6,7 @@
 //! finished trial is never rerun, a cut-off one resumes from its
 //! checkpoint, a failed one is tried again.
 
+mod claims;
 mod figures;
 mod spec;
 mod summary;
@@ -170,6 +171,8 @@ fn write_summaries(
     imsm_common::checkpoint::write_atomic(root, "tables.md", summary::tables_md(&rows, baselines).as_bytes())?;
     let grid = summary::convergence_csv(&rows, spec.convergence);
     imsm_common::checkpoint::write_atomic(root, "convergence.csv", grid.as_bytes())?;
+    let claims = claims::claims_md(&spec.cases, &spec.methods, spec.seeds.len(), &rows, baselines);
+    imsm_common::checkpoint::write_atomic(root, "claims.md", claims.as_bytes())?;
     let cases: Vec<String> = spec.cases.iter().map(|c| c.name.clone()).collect();
     figures::write(&cases, &spec.methods, &rows, baselines, &root.join("figures"))?;
     Ok(())
