@@ -104,6 +104,20 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     let grid = csv(&root.join("convergence.csv"));
     assert_eq!(grid.len() - 1, 2 * 2 * 9, "{grid:?}");
     assert!(grid[1..].iter().all(|r| r[4] == "2"), "both seeds in every cell: {grid:?}");
+    // tables.md: where each case stands, and the feeder's episodes split by scenario.
+    let tables = std::fs::read_to_string(root.join("tables.md")).unwrap();
+    for row in ["| threat-12 | 20 k steps | 4 of 4 | 0 |", "| broken | 1 k steps | 0 of 4 | 4 |"] {
+        assert!(tables.contains(row), "{row} not in {tables}");
+    }
+    let feeder = &tables[tables.find("### case14").expect("case14's table")..];
+    assert!(
+        feeder.contains("| episodes solved |") && feeder.contains("| none, mean (least–most) of 2 trials |"),
+        "{tables}"
+    );
+    assert!(
+        !tables[..tables.find("### case14").unwrap()].contains("episodes solved"),
+        "the threat field has no scenarios"
+    );
     // The claims: smoke has no ICM, so claim 1 waits for it on every case, and neither
     // network has two coverages.
     let claims = std::fs::read_to_string(root.join("claims.md")).unwrap();

@@ -344,7 +344,17 @@ pub fn median(mut xs: Vec<f64>) -> Option<f64> {
 /// convergence with their intervals, the median env steps to convergence and
 /// the median wall time of a trial, then the baselines; for the results pages.
 pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]) -> String {
-    let mut s = String::new();
+    // First where the sweep stands, case by case.
+    let mut s = String::from("### status\n\n| case | budget | trials done | failed |\n|---|---|---|---|\n");
+    for case in distinct(rows.iter().map(|r| r.case.as_str())) {
+        let mine: Vec<&Row> = rows.iter().filter(|r| r.case == case).collect();
+        let done = mine.iter().filter(|r| r.status == "done").count();
+        let failed = mine.iter().filter(|r| r.status == "failed").count();
+        let b = mine[0].budget as f64;
+        let budget = if b >= 1e6 { format!("{} M steps", b / 1e6) } else { format!("{} k steps", b / 1e3) };
+        let _ = writeln!(s, "| {case} | {budget} | {done} of {} | {failed} |", mine.len());
+    }
+    s.push('\n');
     for case in distinct(rows.iter().map(|r| r.case.as_str())) {
         let mine: Vec<&Row> = rows.iter().filter(|r| r.case == case).collect();
         if mine.iter().all(|r| r.result.is_none()) {
@@ -381,7 +391,51 @@ pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
             let (episodes, p, (lo, hi)) = baseline_rate(e);
             let _ = writeln!(s, "| {name} | {episodes} episodes | {p:.3} [{lo:.3}, {hi:.3}] | | | |");
         }
+        s.push_str(&scenarios_md(&mine, baselines.iter().filter(|(c, _, _)| c == case)));
         s.push('\n');
+    }
+    s
+}
+
+/// Where an environment splits its evaluation by scenario (`eval.scenarios`,
+/// the power network's faults with and without a jammed sensor), a table of
+/// the episodes solved in each: per method the mean over its trials with the
+/// least and most, per baseline its count.
+fn scenarios_md<'a>(rows: &[&Row], baselines: impl Iterator<Item = &'a (String, String, serde_json::Value)>) -> String {
+    let split = |e: &serde_json::Value| -> Vec<(String, u64, u64)> {
+        let Some(m) = e["scenarios"].as_object() else { return Vec::new() };
+        let count = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap_or(0);
+        m.iter().map(|(k, v)| (k.clone(), count(v, "successes"), count(v, "episodes"))).collect()
+    };
+    let Some(first) = rows.iter().find_map(|r| Some(split(&r.result.as_ref()?.eval)).filter(|v| !v.is_empty())) else {
+        return String::new();
+    };
+    let line = |cells: Vec<String>| format!("| {} |\n", cells.join(" | "));
+    let mut s = String::from("\n");
+    s += &line(
+        std::iter::once("episodes solved".into()).chain(first.iter().map(|(k, _, n)| format!("{k} ({n})"))).collect(),
+    );
+    s += &format!("|---|{}\n", "---|".repeat(first.len()));
+    let solved = |v: &[(String, u64, u64)], name: &str| v.iter().find(|(k, _, _)| k == name).map(|x| x.1);
+    for m in distinct(rows.iter().map(|r| r.method.as_str())) {
+        let splits: Vec<Vec<(String, u64, u64)>> =
+            rows.iter().filter(|r| r.method == m).filter_map(|r| Some(split(&r.result.as_ref()?.eval))).collect();
+        if splits.is_empty() {
+            continue;
+        }
+        let mut cells = vec![format!("{m}, mean (least–most) of {} trials", splits.len())];
+        for (name, _, _) in &first {
+            let ks: Vec<u64> = splits.iter().filter_map(|v| solved(v, name)).collect();
+            let mean = ks.iter().sum::<u64>() as f64 / ks.len().max(1) as f64;
+            let (lo, hi) = (ks.iter().min().unwrap_or(&0), ks.iter().max().unwrap_or(&0));
+            cells.push(format!("{mean:.1} ({lo}–{hi})"));
+        }
+        s += &line(cells);
+    }
+    for (_, name, e) in baselines {
+        let v = split(e);
+        let counts = first.iter().map(|(k, _, _)| solved(&v, k).map_or("–".into(), |x| x.to_string()));
+        s += &line(std::iter::once(name.clone()).chain(counts).collect());
     }
     s
 }
