@@ -95,10 +95,7 @@ async fn serve(a: RunArgs) -> Result<()> {
 
     tracing::info!(actor = id, run = a.run, connect = ?endpoints.connect, "actor up; waiting for a learner");
     let cfg_msg: RunConfigMsg = fetch(&session, &keys.config(), patience, max_bytes).await?;
-    let cfg: TrainConfig = toml::from_str(&cfg_msg.toml).context("run config from the learner")?;
-    // Checked like a local config file, so a bad one is an error naming the
-    // field, not an assertion deep in the rollout loop.
-    cfg.validate().context("run config from the learner")?;
+    let cfg = parse_config(&cfg_msg)?;
 
     let slot = Arc::new(WeightsSlot::default());
     let failures = Arc::new(LoadFailures::default());
@@ -137,16 +134,15 @@ async fn serve(a: RunArgs) -> Result<()> {
         .map_err(z("trajectory publisher"))?;
     let stats_pub = session.declare_publisher(keys.stats(&id)).await.map_err(z("stats publisher"))?;
 
-    let seed = a.seed.unwrap_or_else(|| actor_seed(cfg.seed, &id));
-    // After a resume in synchronous mode, continue this actor's episode
-    // streams from the learner's checkpoint.
-    let resume_state = cfg_msg.actor_states.get(&id).cloned().filter(|_| cfg.distributed.sync_actors.is_some());
-    let ctx = Rollouts {
+    let mut ctx = Rollouts {
+        seed: a.seed.unwrap_or_else(|| actor_seed(cfg.seed, &id)),
+        given_seed: a.seed,
+        resume_state: None,
         cfg,
-        resume_state,
+        cfg_learner: None,
+        seq: 0,
         run: a.run.clone(),
         id: id.clone(),
-        seed,
         max_steps: a.max_steps,
         patience,
         slot,
@@ -157,14 +153,21 @@ async fn serve(a: RunArgs) -> Result<()> {
         rt: tokio::runtime::Handle::current(),
         session: session.clone(),
         weights_key: keys.weights_latest(),
+        config_key: keys.config(),
     };
+    ctx.follow(cfg_msg)?;
     let worker = std::thread::Builder::new().name("rollouts".into()).spawn(move || {
-        ctx.run(
-            |bytes| traj_pub.put(bytes).wait().map_err(|e| anyhow!("publish: {e}")),
-            |s| {
-                let _ = stats_pub.put(encode(s)).wait();
-            },
-        )
+        let publish = |bytes| traj_pub.put(bytes).wait().map_err(|e| anyhow!("publish: {e}"));
+        let report = |s: &ActorStatsMsg| {
+            let _ = stats_pub.put(encode(s)).wait();
+        };
+        // A new learner on the run with another config (a sweep's next
+        // trial): start over on its config, in this process.
+        while let Some(next) = ctx.run(publish, report)? {
+            ctx.follow(next)?;
+            tracing::info!(actor = ctx.id, env = ctx.cfg.env.id(), "a new learner with another config; following it");
+        }
+        Ok(())
     })?;
     let result =
         tokio::task::spawn_blocking(move || worker.join()).await?.map_err(|_| anyhow!("rollout thread panicked"))?;
@@ -173,12 +176,28 @@ async fn serve(a: RunArgs) -> Result<()> {
     result
 }
 
+/// The learner's run config, checked like a local config file, so that a
+/// bad one is an error naming the field, not an assertion deep in the
+/// rollout loop.
+fn parse_config(msg: &RunConfigMsg) -> Result<TrainConfig> {
+    let cfg: TrainConfig = toml::from_str(&msg.toml).context("run config from the learner")?;
+    cfg.validate().context("run config from the learner")?;
+    Ok(cfg)
+}
+
 struct Rollouts {
     cfg: TrainConfig,
+    /// The learner whose weights showed `cfg` is its config: the first to
+    /// send weights after it was fetched, then any that sends the same.
+    cfg_learner: Option<u64>,
     resume_state: Option<Vec<u8>>,
     run: String,
     id: String,
     seed: u64,
+    /// `--seed`, which holds across configs; without it, each config's run seed gives one.
+    given_seed: Option<u64>,
+    /// Trajectories sent, over every config: the acks count them.
+    seq: u64,
     max_steps: Option<u64>,
     patience: Duration,
     slot: Arc<WeightsSlot>,
@@ -190,9 +209,50 @@ struct Rollouts {
     rt: tokio::runtime::Handle,
     session: zenoh::Session,
     weights_key: String,
+    config_key: String,
 }
 
 impl Rollouts {
+    /// Takes `msg` as the run's config from now on.
+    fn follow(&mut self, msg: RunConfigMsg) -> Result<()> {
+        let cfg = parse_config(&msg)?;
+        self.seed = self.given_seed.unwrap_or_else(|| actor_seed(cfg.seed, &self.id));
+        // After a resume in synchronous mode, continue this actor's episode
+        // streams from the learner's checkpoint.
+        self.resume_state = msg.actor_states.get(&self.id).cloned().filter(|_| cfg.distributed.sync_actors.is_some());
+        (self.cfg, self.cfg_learner) = (cfg, None);
+        Ok(())
+    }
+
+    /// Whether weights from `learner` are for this actor's config: yes from
+    /// the one that showed it, and from another (a restart, a new trial)
+    /// only once its config is asked for and found the same. `Err` holds a
+    /// different one; `Ok(false)` means no answer yet.
+    fn config_holds(&mut self, learner: u64) -> Result<bool, RunConfigMsg> {
+        match self.cfg_learner {
+            None => {
+                self.cfg_learner = Some(learner);
+                return Ok(true);
+            }
+            Some(l) if l == learner => return Ok(true),
+            Some(_) => {}
+        }
+        let got = self.rt.block_on(query_once::<RunConfigMsg>(
+            &self.session,
+            &self.config_key,
+            Duration::from_millis(500),
+            DEFAULT_MAX_MESSAGE_BYTES,
+        ));
+        match got {
+            Some(m) if parse_config(&m).is_ok_and(|c| c == self.cfg) => {
+                self.cfg_learner = Some(learner);
+                Ok(true)
+            }
+            Some(m) => Err(m),
+            None => Ok(false),
+        }
+    }
+
     /// Asks the learner for its newest weights (the pull half of delivery).
     fn pull(&self) {
         let got = self.rt.block_on(query_once::<WeightsMsg>(
@@ -206,8 +266,15 @@ impl Rollouts {
         }
     }
 
-    fn run(self, publish: impl Fn(Vec<u8>) -> Result<()>, report: impl Fn(&ActorStatsMsg)) -> Result<()> {
-        let cfg = &self.cfg;
+    /// Rollouts until done (`None`), or until a learner with another config
+    /// sends weights (`Some`, its config).
+    fn run(
+        &mut self,
+        publish: impl Fn(Vec<u8>) -> Result<()>,
+        report: impl Fn(&ActorStatsMsg),
+    ) -> Result<Option<RunConfigMsg>> {
+        let cfg = self.cfg.clone();
+        let cfg = &cfg;
         let EnvDims { obs: obs_dim, actions: n_actions, slots, .. } = env_dims(&cfg.env, cfg.seed)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed);
         let mut agent = ActorCritic::<f32>::new(obs_dim, n_actions, slots, &cfg.policy, &mut rng)?;
@@ -225,13 +292,13 @@ impl Rollouts {
         let mut applied = (0u64, u64::MAX); // (learner id, version) of the weights in `agent`
         let mut refused: Option<(u64, u64)> = None; // the last weights that failed to load
         let mut published: Option<(u64, u64)> = None; // weights of the last trajectory sent
-        let (mut seq, mut steps) = (0u64, 0u64);
+        let mut steps = 0u64;
         let mut last_new_weights = Instant::now();
         let (mut last_report, mut steps_at_report) = (Instant::now(), 0u64);
         let mut recent: Vec<EpisodeStats> = Vec::new();
         let result = loop {
             if self.stop.load(Ordering::SeqCst) || self.max_steps.is_some_and(|m| steps >= m) {
-                break Ok(());
+                break Ok(None);
             }
             let (present, since) = {
                 let p = self.presence.lock().expect("presence");
@@ -252,7 +319,7 @@ impl Rollouts {
             // Flow control: stay within `max_in_flight` of the learner's ack. Acks
             // are hints sent with Drop: the wait is bounded (an ack's round trip is
             // ~0.2 ms), so a lost ack or a restarted learner costs at most 50 ms.
-            self.acked.wait_window(seq, cfg.distributed.max_in_flight, Duration::from_millis(50));
+            self.acked.wait_window(self.seq, cfg.distributed.max_in_flight, Duration::from_millis(50));
             if sync && published.is_some_and(|p| p == applied) {
                 // One trajectory per version: wait for the next one.
                 if self.slot.wait_newer(applied.0, applied.1, Duration::from_millis(200)).is_none() {
@@ -264,6 +331,11 @@ impl Rollouts {
                 .latest()
                 .filter(|w| (w.learner, w.version) != applied && Some((w.learner, w.version)) != refused)
             {
+                match self.config_holds(w.learner) {
+                    Ok(true) => {}
+                    Ok(false) => continue,
+                    Err(next) => break Ok(Some(next)),
+                }
                 // Weights that do not load are refused loudly, and the actor
                 // goes on with the ones it has rather than stopping.
                 let loaded = w
@@ -297,7 +369,8 @@ impl Rollouts {
             let msg = TrajectoryMsg {
                 run: self.run.clone(),
                 actor: self.id.clone(),
-                seq,
+                seq: self.seq,
+                learner: applied.0,
                 policy_version: applied.1,
                 env: cfg.env.id(),
                 rollout: std::mem::take(&mut rollout),
@@ -305,7 +378,7 @@ impl Rollouts {
             };
             publish(encode(&msg))?;
             rollout = msg.rollout;
-            seq = seq.saturating_add(1);
+            self.seq = self.seq.saturating_add(1);
             published = Some(applied);
 
             if last_report.elapsed() > Duration::from_secs(1) {
@@ -314,10 +387,13 @@ impl Rollouts {
                 (last_report, steps_at_report) = (Instant::now(), steps);
             }
         };
+        if matches!(result, Ok(Some(_))) {
+            return result;
+        }
         // Say goodbye so the learner logs a leave, not a loss.
         report(&self.stats(steps, 0.0, applied.1, true, recent));
         if result.is_ok() {
-            tracing::info!(actor = self.id, env_steps = steps, trajectories = seq, "rollouts done");
+            tracing::info!(actor = self.id, env_steps = steps, trajectories = self.seq, "rollouts done");
         }
         result
     }

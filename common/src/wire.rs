@@ -18,7 +18,7 @@ use crate::rl::Rollout;
 
 pub const MAGIC: [u8; 4] = *b"IMSM";
 /// Bumped on any incompatible change of a message body.
-pub const PROTOCOL_VERSION: u16 = 5;
+pub const PROTOCOL_VERSION: u16 = 6;
 const HEADER: usize = 7;
 /// Default cap on one message, in bytes.
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -184,7 +184,10 @@ pub struct TrajectoryMsg {
     pub actor: String,
     /// Per-actor sequence number, to spot loss and duplicates.
     pub seq: u64,
-    /// Version of the weights the behaviour policy ran.
+    /// The learner whose weights the behaviour policy ran, and their
+    /// version: versions count per learner process, so a lag means something
+    /// only against the learner that made them.
+    pub learner: u64,
     pub policy_version: u64,
     pub env: String,
     pub rollout: Rollout,
@@ -314,6 +317,7 @@ mod tests {
             run: "r".into(),
             actor: "a".into(),
             seq: 7,
+            learner: 11,
             policy_version: 3,
             env: "cartpole".into(),
             rollout: Rollout {

@@ -14,6 +14,9 @@ use crate::ledger::Ledger;
 #[derive(Debug, Clone)]
 pub struct Expect {
     pub run: String,
+    /// This learner's id: a trajectory made with another's weights is not
+    /// this run's, whatever its version says.
+    pub learner: u64,
     pub env: String,
     pub obs_dim: usize,
     pub n_actions: usize,
@@ -28,10 +31,11 @@ pub struct Expect {
 }
 
 impl Expect {
-    pub fn new(cfg: &TrainConfig, dims: EnvDims) -> Self {
+    pub fn new(cfg: &TrainConfig, dims: EnvDims, learner: u64) -> Self {
         let d = &cfg.distributed;
         Self {
             run: d.run.clone(),
+            learner,
             env: cfg.env.id(),
             obs_dim: dims.obs,
             n_actions: dims.actions,
@@ -121,6 +125,12 @@ impl Ingest {
             let detail = format!("episode return {} length {} outside {:?}", ep.ret, ep.len, e.episodes);
             return self.reject(ledger, "episode", key, &detail);
         }
+        if msg.learner != e.learner {
+            // Made before this learner started (a restart, or the previous
+            // trial of a sweep), perhaps under another config.
+            let detail = format!("weights of learner {:016x}", msg.learner);
+            return self.reject(ledger, "learner", key, &detail);
+        }
         let Some(lag) = version.checked_sub(msg.policy_version) else {
             // From before a learner restart, ahead of the resumed version.
             let detail = format!("policy version {} > {version}", msg.policy_version);
@@ -155,8 +165,17 @@ mod tests {
         let mut rollout = Rollout::default();
         Collector::new(&env, 2, 0, 1).unwrap().collect(&agent, 8, &mut rollout).unwrap();
         let (run, actor) = (cfg.distributed.run.clone(), "a0".to_string());
-        let msg = TrajectoryMsg { run, actor, seq: 0, policy_version: 0, env: env.id(), rollout, resume_state: None };
-        (msg, Expect::new(&cfg, dims))
+        let msg = TrajectoryMsg {
+            run,
+            actor,
+            seq: 0,
+            learner: 7,
+            policy_version: 0,
+            env: env.id(),
+            rollout,
+            resume_state: None,
+        };
+        (msg, Expect::new(&cfg, dims, 7))
     }
 
     /// The reason `msg` is refused for, if it is.
@@ -195,5 +214,15 @@ mod tests {
         let mut m = plain.clone();
         m.rollout.masks = vec![true; 2 * m.rollout.steps()];
         assert_eq!(refused(&expect, &m), Some("mask"));
+    }
+
+    /// A trajectory made with another learner's weights is refused, though
+    /// everything else about it fits: its version counts that learner's updates.
+    #[test]
+    fn a_trajectory_from_another_learners_weights_is_refused() {
+        let (mut msg, expect) = trajectory(EnvConfig::Cartpole);
+        assert_eq!(refused(&expect, &msg), None);
+        msg.learner = 8;
+        assert_eq!(refused(&expect, &msg), Some("learner"));
     }
 }

@@ -70,6 +70,7 @@ fn trajectory(kib: usize) -> Vec<u8> {
         run: "bench".into(),
         actor: "a".into(),
         seq: 0,
+        learner: 0,
         policy_version: 0,
         env: "x".into(),
         rollout,

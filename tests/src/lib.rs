@@ -146,6 +146,25 @@ pub async fn loopback_session(connect: &str, extra: &[(&str, &str)]) -> zenoh::S
     zenoh::open(cfg).await.expect("open zenoh session")
 }
 
+/// The id of run `run`'s learner, from its newest weights, as any client
+/// reads it: a trajectory must carry it to be taken.
+pub fn learner_id(session: &zenoh::Session, run: &str) -> u64 {
+    use zenoh::Wait;
+    let key = format!("imsm/{run}/weights/latest");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        let replies = session.get(&key).timeout(Duration::from_secs(1)).wait().expect("query");
+        while let Ok(r) = replies.recv() {
+            let Ok(s) = r.result() else { continue };
+            let bytes = s.payload().to_bytes();
+            if let Ok(w) = imsm_common::wire::decode::<imsm_common::wire::WeightsMsg>(&bytes, usize::MAX) {
+                return w.learner;
+            }
+        }
+    }
+    panic!("no weights on {key} in 10 s")
+}
+
 /// A synchronous learner run with one spawned actor: writes `config` to
 /// `<dir>/run.toml`, runs `updates` versions, and waits up to 90 s for it to
 /// finish successfully. Returns the metrics file and the checkpoint dir.

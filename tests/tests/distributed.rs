@@ -168,6 +168,33 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_actors_reconnect() {
     assert_eq!(ck2.optimisers["policy"].step, ck2.version, "optimiser state continued, not restarted");
 }
 
+/// An actor outlives its learner, and a new learner of the run with another
+/// config (the next trial of a sweep) trains on it: the actor asks for the new
+/// config when weights of a new learner arrive, and starts over on it.
+#[test]
+fn an_actor_follows_a_new_learner_with_another_config() {
+    let _g = serial();
+    let dir = scratch("follow");
+    let port = free_port();
+    let run_a = dir.join("a.toml");
+    std::fs::write(&run_a, "total_steps = 100000000\n").unwrap();
+    let mut l1 = learner(&dir, "learner1", "follow", port, &["--config", run_a.to_str().unwrap()]);
+    let mut a0 = actor(&dir, "a0", "follow", port, &[]);
+    wait_update(&dir.join("learner1.jsonl"), Duration::from_secs(30), "a0 on CartPole", |u| accepted(u, "a0") > 5);
+    l1.signal(Signal::SIGTERM);
+    assert!(l1.wait_timeout(Duration::from_secs(15)).expect("stops on SIGTERM").success());
+
+    // Another environment: the old config's trajectories would be refused as a mismatch.
+    let second = dir.join("second");
+    std::fs::create_dir_all(&second).unwrap();
+    let m2 = second.join("learner2.jsonl");
+    let _l2 = learner(&second, "learner2", "follow", port, &["--env", "deep_sea:6", "--total-steps", "100000000"]);
+    let u = wait_update(&m2, Duration::from_secs(60), "a0 on Deep Sea", |u| accepted(u, "a0") > 5);
+    assert!(a0.is_running());
+    assert!(a0.log().contains("following it"), "{}", a0.log());
+    assert_eq!(u["rejected_by_reason"]["mismatch"].as_u64().unwrap_or(0), 0, "{u}");
+}
+
 /// A trajectory the learner of run `run` would accept.
 fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -179,6 +206,7 @@ fn valid_trajectory(run: &str, policy_version: u64) -> TrajectoryMsg {
         run: run.into(),
         actor: "evil".into(),
         seq: 0,
+        learner: 0,
         policy_version,
         env: "cartpole".into(),
         rollout,
@@ -221,6 +249,8 @@ fn bad_input_is_rejected_and_counted_while_training_goes_on() {
         ("invalid", encode(&nan)),
         ("shape", encode(&shape)),
         ("wrong_kind", weights),
+        // Well formed, but made with weights no learner of this run sent (id 0).
+        ("learner", good.clone()),
         // Over our cap but within Zenoh's slack for its own framing: counted.
         ("too_large", vec![0u8; 1_000_500]),
     ]);

@@ -40,6 +40,7 @@ fn trajectory(run: &str, actor: &str, seq: u64, policy_version: u64) -> Trajecto
         run: run.into(),
         actor: actor.into(),
         seq,
+        learner: 0,
         policy_version,
         env: "cartpole".into(),
         rollout,
@@ -185,8 +186,10 @@ fn extreme_values_are_rejected_or_skipped_and_the_weights_stay_finite() {
         let session = rt.block_on(loopback_session(&endpoint(port), &[]));
         std::thread::sleep(Duration::from_secs(1));
         let key = format!("imsm/{name}/traj/evil");
+        let id = learner_id(&session, name);
         for seq in 0..10 {
             let mut t = trajectory(name, "evil", seq, version(&last_update(&m).unwrap()));
+            t.learner = id;
             if seq < 5 {
                 t.rollout.obs.iter_mut().for_each(|v| *v = 1e30);
             } else {

@@ -99,6 +99,7 @@ fn wrong_credentials_deliver_nothing() {
             run: "auth".into(),
             actor: "evil".into(),
             seq,
+            learner: 0,
             policy_version: version,
             env: "cartpole".into(),
             rollout: rollout.clone(),

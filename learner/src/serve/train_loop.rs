@@ -79,8 +79,11 @@ impl TrainLoop {
     pub(super) fn run(mut self, mut core: Core) -> Result<()> {
         let cfg = core.cfg.clone();
         let dims = env_dims(&cfg.env, cfg.seed)?;
-        let mut batcher =
-            Batcher { ingest: Ingest::new(Expect::new(&cfg, dims)), pending: Vec::new(), last_prune: Instant::now() };
+        let mut batcher = Batcher {
+            ingest: Ingest::new(Expect::new(&cfg, dims, core.id)),
+            pending: Vec::new(),
+            last_prune: Instant::now(),
+        };
         let mut telemetry = Telemetry {
             recent: RecentEpisodes::default(),
             clock: RunClock::start(core.version, core.env_steps),
