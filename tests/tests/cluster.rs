@@ -1,7 +1,9 @@
 //! Three hosts on one machine: network namespaces joined by veth pairs, a
 //! Zenoh router (`learner router`) in one, the learner in a second and two
 //! actors in a third, each connecting only to the router in client mode.
-//! The actors' link is cut for 10 s and restored.
+//! The actors' link is cut for 10 s and restored. And a sweep
+//! (`learner experiment`) trains through the router with an actor on another
+//! host that outlives each trial's learner.
 //!
 //! The test builds its own namespaces, uses addresses inside them only, and
 //! deletes them when it ends, pass or fail. Without namespaces (not root, no
@@ -71,10 +73,19 @@ fn probe_lines(log: &str) -> Vec<(f64, Option<f64>)> {
         .collect()
 }
 
-#[test]
-fn a_cut_link_to_the_actors_stalls_nothing_and_they_rejoin_through_the_router() {
-    let dir = scratch("cluster");
-    let tag = std::process::id() % 100_000;
+/// The three hosts: a router's, the learner's (`l`, reaching the
+/// router at 10.213.1.1) and the actors' (`a`, reaching it at 10.213.2.1, over
+/// the veth end `a_r`), with the router up. `test` keeps two tests' names apart.
+struct Hosts {
+    l: String,
+    a: String,
+    a_r: String,
+    router: Proc,
+    _ns: Netns,
+}
+
+fn hosts(dir: &Path, test: char) -> Hosts {
+    let tag = format!("{}{test}", std::process::id() % 100_000);
     let (r, l, a) = (format!("imsm{tag}r"), format!("imsm{tag}l"), format!("imsm{tag}a"));
     let mut ns = Netns(Vec::new());
     for n in [&r, &l, &a] {
@@ -84,17 +95,23 @@ fn a_cut_link_to_the_actors_stalls_nothing_and_they_rejoin_through_the_router() 
     let (r_l, l_r, r_a, a_r) = (format!("v{tag}rl"), format!("v{tag}lr"), format!("v{tag}ra"), format!("v{tag}ar"));
     ns.link((&r, &r_l, "10.213.1.1"), (&l, &l_r, "10.213.1.2"));
     ns.link((&r, &r_a, "10.213.2.1"), (&a, &a_r, "10.213.2.2"));
-
-    let learner_bin = bin("learner");
     let router = spawn_in(
         &r,
-        &dir,
+        dir,
         "router",
-        &learner_bin,
+        &bin("learner"),
         &["router", "--listen", "tcp/10.213.1.1:7447", "--listen", "tcp/10.213.2.1:7447"],
     );
     // Clients retry until it is up; waiting keeps the logs short.
     assert!(wait_until(Duration::from_secs(20), || router.log().contains("router up")), "the router did not start");
+    Hosts { l, a, a_r, router, _ns: ns }
+}
+
+#[test]
+fn a_cut_link_to_the_actors_stalls_nothing_and_they_rejoin_through_the_router() {
+    let dir = scratch("cluster");
+    let Hosts { l, a, a_r, router, _ns, .. } = hosts(&dir, 'c');
+    let learner_bin = bin("learner");
     let cfg = dir.join("run.toml");
     std::fs::write(&cfg, "total_steps = 100000000\n[distributed]\ncheckpoint_every = 5\n").unwrap();
     let (m, ck) = (dir.join("learner.jsonl"), dir.join("ckpt"));
@@ -168,4 +185,59 @@ fn a_cut_link_to_the_actors_stalls_nothing_and_they_rejoin_through_the_router() 
     let ckpt = checkpoint::load(&ck).expect("the checkpoint loads");
     assert!(ckpt.version >= during, "checkpoint at version {} < {during}", ckpt.version);
     drop((actors, router));
+}
+
+/// The cluster recipe of docs/experiments.md: a sweep whose trials connect to
+/// the router, and one actor on another host, started once, that trains every
+/// trial, following each new learner and its config (two environments here).
+/// No local actors: a trial finishes only if the remote actor trains it.
+#[test]
+fn a_sweep_trains_through_the_router_with_an_actor_on_another_host() {
+    let dir = scratch("cluster-sweep");
+    let hosts = hosts(&dir, 's');
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let config = |f: &str| repo.join("configs").join(f).display().to_string();
+    let spec = dir.join("sweep.toml");
+    std::fs::write(
+        &spec,
+        format!(
+            "name = \"clu\"\nseeds = [1]\nmethods = [\"none\"]\nspawn_actors = 0\nrun = \"sweep\"\n\
+             run_args = [\"--connect\", \"tcp/10.213.1.1:7447\"]\n[eval]\nepisodes = 4\nbaselines = false\n\
+             [[case]]\nname = \"threat\"\nenv = \"threat:12\"\nconfig = \"{}\"\ntotal_steps = 3000\n\
+             [[case]]\nname = \"case14\"\nenv = \"power:case14\"\nconfig = \"{}\"\ntotal_steps = 3000\n",
+            config("threat.toml"),
+            config("power.toml")
+        ),
+    )
+    .unwrap();
+    let learner_bin = bin("learner");
+    let args = ["actor", "run", "--run", "sweep", "--mode", "client", "--connect", "tcp/10.213.2.1:7447"];
+    let actor = spawn_in(
+        &hosts.a,
+        &dir,
+        "remote",
+        &learner_bin,
+        &[&args[..], &["--id", "remote", "--learner-timeout", "120"]].concat(),
+    );
+    let results = dir.join("results");
+    let mut sweep = spawn_in(
+        &hosts.l,
+        &dir,
+        "experiment",
+        &learner_bin,
+        &["experiment", spec.to_str().unwrap(), "--results", results.to_str().unwrap()],
+    );
+    let status = sweep.wait_timeout(Duration::from_secs(300)).expect("the sweep finishes within 5 min");
+    assert!(status.success(), "learner experiment exited with {status}");
+
+    let summary = std::fs::read_to_string(results.join("clu/summary.csv")).unwrap();
+    for case in ["threat", "case14"] {
+        let trial = results.join("clu").join(case).join("none/seed-1");
+        assert!(trial.join("result.json").exists(), "trial {case} did not finish:\n{summary}");
+        let last = updates(&trial.join("metrics.1.jsonl")).pop().expect("the trial's updates");
+        assert!(accepted(&last, "remote") > 0, "{case}: nothing from the remote actor: {last}");
+    }
+    let log = actor.log();
+    assert_eq!(log.matches("following it").count(), 1, "the actor follows the second trial's learner once:\n{log}");
+    drop((actor, hosts.router));
 }

@@ -23,13 +23,32 @@ pub struct Spec {
     /// Local actors per trial (`learner run --spawn-actors`).
     #[serde(default = "one")]
     pub spawn_actors: usize,
-    /// Extra `learner run` flags for every trial, e.g. a cluster's
-    /// `["--zenoh-config", "configs/zenoh/learner-usrpwd.json5", "--mode", "client"]`.
+    /// The Zenoh run every trial trains on. Unset, each trial has its own
+    /// (`<name>-<case>-<method>-<seed>`); remote actors need one name to wait
+    /// on for the whole sweep, and follow each trial's learner on it.
+    #[serde(default)]
+    pub run: Option<String>,
+    /// Extra `learner run` flags for every trial: how a cluster is reached,
+    /// e.g. `["--connect", "tcp/router:7447"]` or a `--zenoh-config` with TLS.
     #[serde(default)]
     pub run_args: Vec<String>,
     #[serde(rename = "case")]
     pub cases: Vec<Case>,
 }
+
+/// The `learner run` flags a trial sets from its case, method and seed.
+const TRIAL_FLAGS: [&str; 10] = [
+    "--run",
+    "--spawn-actors",
+    "--checkpoint-dir",
+    "--metrics",
+    "--resume",
+    "--config",
+    "--env",
+    "--seed",
+    "--total-steps",
+    "--intrinsic",
+];
 
 fn one() -> usize {
     1
@@ -163,6 +182,20 @@ impl Spec {
                 bail!("case[{i}].name: {:?} appears twice", c.name);
             }
         }
+        if let Some(run) = &self.run
+            && !ok_name(run)
+        {
+            bail!("run: {run:?} must be letters, digits, `-`, `_` or `.`");
+        }
+        // Each trial sets these itself; given twice, `learner run` would refuse every trial.
+        if let Some(flag) = self.run_args.iter().find(|a| TRIAL_FLAGS.contains(&a.split('=').next().unwrap_or(a))) {
+            let instead = match flag.split('=').next() {
+                Some("--run") => "; set `run` instead",
+                Some("--spawn-actors") => "; set `spawn_actors` instead",
+                _ => "",
+            };
+            bail!("run_args: {flag:?} is set by each trial{instead}");
+        }
         if self.eval.episodes == 0 {
             bail!("eval.episodes must be > 0");
         }
@@ -221,5 +254,21 @@ mod tests {
         let spec: Spec = toml::from_str(text).unwrap();
         let e = spec.validate().unwrap_err().to_string();
         assert!(e.contains("imsn") && e.contains("methods"), "{e}");
+    }
+
+    /// A flag each trial sets itself, given again in `run_args`, would fail
+    /// every trial in `learner run`; it is refused up front, saying what to set.
+    #[test]
+    fn run_args_may_not_repeat_a_trials_own_flags() {
+        let base = "name = \"x\"\nseeds = [1]\nmethods = [\"none\"]\n";
+        let case = "[[case]]\nname = \"c\"\nenv = \"cartpole\"\ntotal_steps = 1\n";
+        let check = |extra: &str| toml::from_str::<Spec>(&format!("{base}{extra}\n{case}")).unwrap().validate();
+        let e = check("run_args = [\"--connect\", \"tcp/r:7447\", \"--run\", \"sweep\"]").unwrap_err().to_string();
+        assert!(e.contains("run_args") && e.contains("set `run` instead"), "{e}");
+        let e = check("run_args = [\"--seed=3\"]").unwrap_err().to_string();
+        assert!(e.contains("--seed=3"), "{e}");
+        check("run = \"sweep\"\nrun_args = [\"--connect\", \"tcp/r:7447\", \"--mode\", \"client\"]").unwrap();
+        let e = check("run = \"a/b\"").unwrap_err().to_string();
+        assert!(e.contains("run:"), "{e}");
     }
 }

@@ -76,7 +76,9 @@ impl Trial {
         let port = free_port()?;
         let mut cmd = Command::new(learner);
         cmd.arg("run");
-        cmd.args(["--run", &format!("{}-{}-{}-{}", spec.name, case.name, self.method, self.seed)]);
+        let run =
+            spec.run.clone().unwrap_or_else(|| format!("{}-{}-{}-{}", spec.name, case.name, self.method, self.seed));
+        cmd.args(["--run", &run]);
         cmd.args(["--listen", &format!("tcp/127.0.0.1:{port}"), "--spawn-actors", &spec.spawn_actors.to_string()]);
         cmd.arg("--checkpoint-dir").arg(&ck);
         cmd.arg("--metrics").arg(self.dir.join(format!("metrics.{segment}.jsonl")));
