@@ -46,6 +46,8 @@ pub struct Proc {
     pub name: String,
     child: Child,
     log: PathBuf,
+    /// In a process group of its own, which drop kills whole.
+    group: bool,
 }
 
 impl Proc {
@@ -86,6 +88,9 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        if self.group {
+            let _ = nix::sys::signal::killpg(self.pid(), Signal::SIGKILL);
+        }
         let _ = self.child.kill();
         let _ = self.child.wait();
         if std::thread::panicking() {
@@ -246,16 +251,27 @@ pub fn wait_update(metrics: &Path, timeout: Duration, what: &str, f: impl Fn(&Va
 impl Proc {
     /// Like [`Proc::spawn`], for a program at an explicit path.
     pub fn spawn_path(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Proc {
+        Self::start(dir, name, program, args, false)
+    }
+
+    /// Like [`Proc::spawn_path`], for a process that starts processes of its
+    /// own (`learner experiment` its trials): drop kills them too, so a failed
+    /// test leaves none behind.
+    pub fn spawn_tree(dir: &Path, name: &str, program: &Path, args: &[&str]) -> Proc {
+        Self::start(dir, name, program, args, true)
+    }
+
+    fn start(dir: &Path, name: &str, program: &Path, args: &[&str], group: bool) -> Proc {
+        use std::os::unix::process::CommandExt;
         let log = dir.join(format!("{name}.log"));
         let out = File::create(&log).expect("log file");
-        let child = Command::new(program)
-            .args(args)
-            .env("RUST_LOG", "info,zenoh=warn")
-            .stdout(out.try_clone().expect("log file"))
-            .stderr(out)
-            .spawn()
-            .expect("spawn");
-        Proc { name: name.into(), child, log }
+        let mut cmd = Command::new(program);
+        cmd.args(args).env("RUST_LOG", "info,zenoh=warn").stdout(out.try_clone().expect("log file")).stderr(out);
+        if group {
+            cmd.process_group(0);
+        }
+        let child = cmd.spawn().expect("spawn");
+        Proc { name: name.into(), child, log, group }
     }
 
     /// Resident memory in bytes, from /proc.

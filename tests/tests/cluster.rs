@@ -58,9 +58,13 @@ impl Drop for Netns {
 /// `program args…` inside namespace `ns`; `ip netns exec` execs it, so the
 /// pid is the program's own and killing the Proc kills it.
 fn spawn_in(ns: &str, dir: &Path, name: &str, program: &Path, args: &[&str]) -> Proc {
+    Proc::spawn_path(dir, name, Path::new("ip"), &in_ns(ns, program, args))
+}
+
+fn in_ns<'a>(ns: &'a str, program: &'a Path, args: &[&'a str]) -> Vec<&'a str> {
     let mut all = vec!["netns", "exec", ns, program.to_str().unwrap()];
     all.extend_from_slice(args);
-    Proc::spawn_path(dir, name, Path::new("ip"), &all)
+    all
 }
 
 /// The probe's replies: (seconds since it started, latency in ms, or None).
@@ -220,13 +224,8 @@ fn a_sweep_trains_through_the_router_with_an_actor_on_another_host() {
         &[&args[..], &["--id", "remote", "--learner-timeout", "120"]].concat(),
     );
     let results = dir.join("results");
-    let mut sweep = spawn_in(
-        &hosts.l,
-        &dir,
-        "experiment",
-        &learner_bin,
-        &["experiment", spec.to_str().unwrap(), "--results", results.to_str().unwrap()],
-    );
+    let args = ["experiment", spec.to_str().unwrap(), "--results", results.to_str().unwrap()];
+    let mut sweep = Proc::spawn_tree(&dir, "experiment", Path::new("ip"), &in_ns(&hosts.l, &learner_bin, &args));
     let status = sweep.wait_timeout(Duration::from_secs(300)).expect("the sweep finishes within 5 min");
     assert!(status.success(), "learner experiment exited with {status}");
 
