@@ -1,7 +1,7 @@
 //! `learner experiment`: the smoke experiment from `configs/experiments/`
 //! produces every artefact, reports a broken trial as failed and goes on,
 //! never reruns a finished trial, and resumes one cut off mid-run from its
-//! checkpoint.
+//! checkpoint; a trial whose runner is killed outright stops by itself.
 
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 use std::time::Duration;
 
 use imsm_tests::*;
-use nix::sys::signal::{Signal, killpg};
+use nix::sys::signal::{Signal, kill, killpg};
 use nix::unistd::Pid;
 
 fn repo() -> PathBuf {
@@ -29,6 +29,14 @@ fn experiment(spec: &Path, results: &Path) -> Output {
         .expect("learner experiment starts");
     assert!(out.status.success(), "learner experiment failed: {}", String::from_utf8_lossy(&out.stderr));
     out
+}
+
+/// Whether a process of this machine has `arg` in its command line.
+fn running_with(arg: &str) -> bool {
+    let Ok(procs) = std::fs::read_dir("/proc") else { return false };
+    procs.filter_map(Result::ok).any(|p| {
+        std::fs::read(p.path().join("cmdline")).is_ok_and(|c| c.split(|&b| b == 0).any(|a| a == arg.as_bytes()))
+    })
 }
 
 fn csv(path: &Path) -> Vec<Vec<String>> {
@@ -160,7 +168,7 @@ fn a_trial_cut_off_mid_run_resumes_from_its_checkpoint() {
     .unwrap();
     let results = dir.join("results");
     let trial = results.join("cut/case14/none/seed-1");
-    // Its own process group, so that one signal cuts the runner, its learner and the actors.
+    // Its own process group, so that whatever survives the cut can be killed at once.
     let mut child = Command::new(bin("learner"))
         .arg("experiment")
         .arg(&spec)
@@ -173,10 +181,18 @@ fn a_trial_cut_off_mid_run_resumes_from_its_checkpoint() {
         .unwrap();
     let group = Pid::from_raw(child.id() as i32);
     let saved = wait_until(Duration::from_secs(120), || trial.join("checkpoint/checkpoint.bin").exists());
-    killpg(group, Signal::SIGKILL).unwrap();
+    // The runner alone is killed outright: its trial (learner and actors) stops by itself.
+    kill(group, Signal::SIGKILL).unwrap();
     child.wait().unwrap();
+    let run = "cut-case14-none-1";
+    let stopped = wait_until(Duration::from_secs(60), || !running_with(run));
+    let _ = killpg(group, Signal::SIGKILL);
     assert!(saved, "no checkpoint within 120 s");
+    assert!(stopped, "the trial's processes did not stop within 60 s of their runner's end");
     assert!(!trial.join("result.json").exists(), "the trial finished before the cut; cut earlier");
+    // Orphaned, it would have trained to the end of its budget; it stopped instead.
+    let left = imsm_common::checkpoint::load(&trial.join("checkpoint")).unwrap();
+    assert!(left.env_steps < 100_000, "the trial trained on after its runner was killed: {} steps", left.env_steps);
 
     experiment(&spec, &results);
     let r: serde_json::Value =

@@ -82,7 +82,7 @@ impl Trial {
         cmd.args(["--listen", &format!("tcp/127.0.0.1:{port}"), "--spawn-actors", &spec.spawn_actors.to_string()]);
         cmd.arg("--checkpoint-dir").arg(&ck);
         cmd.arg("--metrics").arg(self.dir.join(format!("metrics.{segment}.jsonl")));
-        cmd.args(["--log-every", "1000000"]);
+        cmd.args(["--log-every", "1000000", "--exit-with-parent"]);
         if ck.join("checkpoint.bin").exists() {
             // Its stored config is the trial's; a resume takes no other.
             cmd.arg("--resume").arg(&ck);

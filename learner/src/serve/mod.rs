@@ -56,6 +56,11 @@ pub struct RunArgs {
     /// Stop after this many updates (versions).
     #[arg(long)]
     max_updates: Option<u64>,
+    /// Stop, checkpointing as on SIGTERM, once the process that started this
+    /// one has exited: `learner experiment` sets it, so that its trial does not
+    /// train on beside the next sitting's after the runner is killed outright.
+    #[arg(long)]
+    exit_with_parent: bool,
     /// The actor binary for --spawn-actors (default: this executable, in its actor mode).
     #[arg(long)]
     actor_bin: Option<PathBuf>,

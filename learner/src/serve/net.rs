@@ -102,6 +102,17 @@ pub(super) async fn serve(core: Core, a: RunArgs, dir: PathBuf) -> Result<()> {
     publish_latest(&session, keys.metrics(), CongestionControl::Drop, Encoding::APPLICATION_JSON, metrics_rx).await?;
 
     let stop = imsm_common::cli::stop_on_signals();
+    if a.exit_with_parent {
+        // Orphaned, a process is handed to another parent (init or a subreaper).
+        let (stop, parent) = (stop.clone(), nix::unistd::getppid());
+        tokio::spawn(async move {
+            while nix::unistd::getppid() == parent {
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+            tracing::warn!("the process that started this learner has exited: stopping");
+            stop.store(true, Ordering::SeqCst);
+        });
+    }
 
     let local = match a.spawn_actors {
         0 => None,
