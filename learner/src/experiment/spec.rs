@@ -36,9 +36,11 @@ pub struct Spec {
     pub cases: Vec<Case>,
 }
 
-/// The `learner run` flags a trial sets from its case, method and seed.
-const TRIAL_FLAGS: [&str; 10] = [
+/// The `learner run` flags a trial sets itself (from its case, method and seed, or always).
+const TRIAL_FLAGS: [&str; 12] = [
     "--run",
+    "--log-every",
+    "--exit-with-parent",
     "--spawn-actors",
     "--checkpoint-dir",
     "--metrics",
@@ -265,8 +267,10 @@ mod tests {
         let check = |extra: &str| toml::from_str::<Spec>(&format!("{base}{extra}\n{case}")).unwrap().validate();
         let e = check("run_args = [\"--connect\", \"tcp/r:7447\", \"--run\", \"sweep\"]").unwrap_err().to_string();
         assert!(e.contains("run_args") && e.contains("set `run` instead"), "{e}");
-        let e = check("run_args = [\"--seed=3\"]").unwrap_err().to_string();
-        assert!(e.contains("--seed=3"), "{e}");
+        for flag in ["--seed=3", "--exit-with-parent"] {
+            let e = check(&format!("run_args = [\"{flag}\"]")).unwrap_err().to_string();
+            assert!(e.contains(flag), "{e}");
+        }
         check("run = \"sweep\"\nrun_args = [\"--connect\", \"tcp/r:7447\", \"--mode\", \"client\"]").unwrap();
         let e = check("run = \"a/b\"").unwrap_err().to_string();
         assert!(e.contains("run:"), "{e}");
