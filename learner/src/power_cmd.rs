@@ -138,13 +138,18 @@ pub fn eval(
         .iter()
         .map(|(k, &(n, w))| ((*k).to_string(), serde_json::json!({ "episodes": n, "successes": w })))
         .collect();
+    let verbs: serde_json::Map<String, serde_json::Value> = e
+        .verbs
+        .iter()
+        .map(|(k, c)| ((*k).to_string(), serde_json::json!({ "taken": c.taken, "restoring": c.restoring })))
+        .collect();
     println!(
         "{}",
         serde_json::json!({
             "policy": op.name(), "case": p.case, "coverage": p.coverage, "episodes": episodes, "seed": cfg.seed,
             "success_rate": e.success_rate, "ci95": [lo, hi], "mean_return": e.mean_return,
             "mean_cost": e.mean_cost, "mean_recovered": e.mean_recovered, "redraws": e.redraws,
-            "scenarios": scenarios, "surprise": surprise.as_ref().map(|s| {
+            "scenarios": scenarios, "verbs": verbs, "surprise": surprise.as_ref().map(|s| {
                 let split = |r: &Tally, u: &Tally| serde_json::json!({
                     "restoring": { "steps": r.steps, "mean": r.mean() },
                     "unchanged": { "steps": u.steps, "mean": u.mean() },

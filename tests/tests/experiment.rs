@@ -126,6 +126,7 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
         !tables[..tables.find("### case14").unwrap()].contains("episodes solved"),
         "the threat field has no scenarios"
     );
+    assert!(feeder.contains("| steps by verb, % of all |"), "the feeder's steps per verb: {tables}");
     // The claims: smoke has no ICM, so claim 1 waits for it on every case, and neither
     // network has two coverages.
     let claims = std::fs::read_to_string(root.join("claims.md")).unwrap();
@@ -154,6 +155,36 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     assert_eq!(running.len(), 4, "only the broken case's 4 trials run again: {second}");
     assert!(running.iter().all(|l| l.contains("broken")), "{second}");
     assert_eq!(stamp(&done), before, "a finished trial was rerun");
+
+    // `add-verbs` gives a result evaluated without the count the same count again, and
+    // refuses where the re-run's episodes differ from the stored ones.
+    let result = root.join("case14/imsm/seed-1/result.json");
+    let original = std::fs::read_to_string(&result).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&original).unwrap();
+    let verbs = doc["eval"].as_object_mut().unwrap().remove("verbs").expect("a fresh result has eval.verbs");
+    let add_verbs = || {
+        Command::new("python3")
+            .arg(repo().join("scripts/experiments/add-verbs"))
+            .arg(&root)
+            .arg("--learner")
+            .arg(bin("learner"))
+            .output()
+            .expect("python3 runs add-verbs")
+    };
+    std::fs::write(&result, serde_json::to_string(&doc).unwrap()).unwrap();
+    let out = add_verbs();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("1 added"), "{}", String::from_utf8_lossy(&out.stdout));
+    let again: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&result).unwrap()).unwrap();
+    assert_eq!(again["eval"]["verbs"], verbs);
+    doc["eval"]["success_rate"] = serde_json::json!(doc["eval"]["success_rate"].as_f64().unwrap() + 0.05);
+    let tampered = serde_json::to_string(&doc).unwrap();
+    std::fs::write(&result, &tampered).unwrap();
+    let out = add_verbs();
+    assert!(!out.status.success(), "a mismatch is an error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("differs in success_rate"), "{out:?}");
+    assert_eq!(std::fs::read_to_string(&result).unwrap(), tampered, "left as it was");
+    std::fs::write(&result, original).unwrap();
 }
 
 #[test]

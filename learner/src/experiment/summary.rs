@@ -392,6 +392,7 @@ pub fn tables_md(rows: &[Row], baselines: &[(String, String, serde_json::Value)]
             let _ = writeln!(s, "| {name} | {episodes} episodes | {p:.3} [{lo:.3}, {hi:.3}] | | | |");
         }
         s.push_str(&scenarios_md(&mine, baselines.iter().filter(|(c, _, _)| c == case)));
+        s.push_str(&verbs_md(&mine, baselines.iter().filter(|(c, _, _)| c == case)));
         s.push('\n');
     }
     s
@@ -436,6 +437,61 @@ fn scenarios_md<'a>(rows: &[&Row], baselines: impl Iterator<Item = &'a (String, 
         let v = split(e);
         let counts = first.iter().map(|(k, _, _)| solved(&v, k).map_or("–".into(), |x| x.to_string()));
         s += &line(std::iter::once(name.clone()).chain(counts).collect());
+    }
+    s
+}
+
+/// Where an evaluation counts its steps by verb (`eval.verbs`, the power
+/// network's), a table of what the policies spent their steps on: per verb
+/// the percentage of all steps, and the percentage that made a bus
+/// observable; per method the mean over its trials with the least and most.
+fn verbs_md<'a>(rows: &[&Row], baselines: impl Iterator<Item = &'a (String, String, serde_json::Value)>) -> String {
+    // Percentages of one evaluation's steps: per verb, then restoring.
+    let shares = |e: &serde_json::Value, verbs: &[String]| -> Option<Vec<f64>> {
+        let m = e["verbs"].as_object()?;
+        let count = |k: &str, f: &str| m.get(k).and_then(|v| v[f].as_u64()).unwrap_or(0) as f64;
+        let total: f64 = m.keys().map(|k| count(k, "taken")).sum::<f64>().max(1.0);
+        let restoring: f64 = m.keys().map(|k| count(k, "restoring")).sum();
+        Some(verbs.iter().map(|k| 100.0 * count(k, "taken") / total).chain([100.0 * restoring / total]).collect())
+    };
+    let baselines: Vec<_> = baselines.collect();
+    let evals = rows.iter().filter_map(|r| Some(&r.result.as_ref()?.eval)).chain(baselines.iter().map(|b| &b.2));
+    let mut verbs: Vec<String> = Vec::new();
+    for e in evals {
+        for k in e["verbs"].as_object().into_iter().flat_map(|m| m.keys()) {
+            if !verbs.contains(k) {
+                verbs.push(k.clone());
+            }
+        }
+    }
+    if verbs.is_empty() {
+        return String::new();
+    }
+    verbs.sort();
+    let line = |cells: Vec<String>| format!("| {} |\n", cells.join(" | "));
+    let mut s = String::from("\n");
+    let head = std::iter::once("steps by verb, % of all".to_string()).chain(verbs.iter().cloned());
+    s += &line(head.chain(["restoring a bus".into()]).collect());
+    s += &format!("|---|{}\n", "---|".repeat(verbs.len() + 1));
+    for m in distinct(rows.iter().map(|r| r.method.as_str())) {
+        let per: Vec<Vec<f64>> =
+            rows.iter().filter(|r| r.method == m).filter_map(|r| shares(&r.result.as_ref()?.eval, &verbs)).collect();
+        if per.is_empty() {
+            continue;
+        }
+        let mut cells = vec![format!("{m}, mean (least–most) of {} trials", per.len())];
+        for j in 0..=verbs.len() {
+            let xs: Vec<f64> = per.iter().map(|v| v[j]).collect();
+            let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+            let (lo, hi) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+            cells.push(format!("{mean:.0} ({lo:.0}–{hi:.0})"));
+        }
+        s += &line(cells);
+    }
+    for (_, name, e) in baselines {
+        if let Some(v) = shares(e, &verbs) {
+            s += &line(std::iter::once(name.clone()).chain(v.iter().map(|x| format!("{x:.0}"))).collect());
+        }
     }
     s
 }
@@ -485,6 +541,57 @@ mod tests {
 
     /// A curve that rises and then holds converges where it starts to hold;
     /// one that keeps rising, or holds for less than `hold`, does not.
+    fn row_with(method: &str, eval: serde_json::Value) -> Row {
+        let result = TrialResult {
+            case: "c".into(),
+            env: "power:case14".into(),
+            method: method.into(),
+            seed: 1,
+            eval,
+            wall_s: 1.0,
+            segments: 1,
+        };
+        Row {
+            case: "c".into(),
+            budget: 100,
+            curve: Vec::new(),
+            method: method.into(),
+            seed: 1,
+            status: "done",
+            result: Some(result),
+            converged: None,
+            last: None,
+            note: String::new(),
+        }
+    }
+
+    /// Two trials of 10 and 30 steps: 4 channel changes of 10 (40 %) and 3 of
+    /// 30 (10 %) average to 25 %; restoring 5 of 10 and 6 of 30, 35 %. A verb
+    /// only the baseline took gets a column, 0 % for the trials.
+    #[test]
+    fn the_verb_table_gives_each_verbs_share_of_the_steps() {
+        let v = |c: u64, r: u64, cr: u64, rr: u64| {
+            serde_json::json!({ "verbs": {
+                "channel": { "taken": c, "restoring": cr },
+                "reenable": { "taken": r, "restoring": rr },
+            }})
+        };
+        let rows = [row_with("icm", v(4, 6, 1, 4)), row_with("icm", v(3, 27, 0, 6))];
+        let b = (
+            "c".to_string(),
+            "baseline1".to_string(),
+            serde_json::json!({ "verbs": {
+                "finish": { "taken": 1, "restoring": 0 }, "reenable": { "taken": 3, "restoring": 3 },
+            }}),
+        );
+        let md = verbs_md(&rows.iter().collect::<Vec<_>>(), std::iter::once(&b));
+        let lines: Vec<&str> = md.lines().filter(|l| l.starts_with('|')).collect();
+        assert_eq!(lines[0], "| steps by verb, % of all | channel | finish | reenable | restoring a bus |");
+        assert_eq!(lines[2], "| icm, mean (least–most) of 2 trials | 25 (10–40) | 0 (0–0) | 75 (60–90) | 35 (20–50) |");
+        assert_eq!(lines[3], "| baseline1 | 0 | 25 | 75 | 75 |");
+        assert_eq!(verbs_md(&[&row_with("icm", serde_json::json!({}))], std::iter::empty()), "");
+    }
+
     #[test]
     fn convergence_is_the_start_of_the_final_plateau() {
         // 35 points of 100 steps; hold 10 % = 350 steps; smoothing over 1 step is none.

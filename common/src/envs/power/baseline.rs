@@ -129,6 +129,17 @@ pub struct Evaluation {
     pub redraws: u64,
     /// Episodes and successes per scenario (see [`scenario`]).
     pub scenarios: std::collections::BTreeMap<&'static str, (usize, usize)>,
+    /// Per verb ([`PowerEnv::verb_name`]): the steps that took it, and those of
+    /// them that made a bus observable, so a report can say what a policy
+    /// spends its steps on and whether that worked.
+    pub verbs: std::collections::BTreeMap<&'static str, VerbCount>,
+}
+
+/// How often an evaluation took one verb, and how often that made a bus observable.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct VerbCount {
+    pub taken: usize,
+    pub restoring: usize,
 }
 
 /// An episode's scenario as the evaluation breaks it down: whether its
@@ -182,6 +193,7 @@ pub fn evaluate_watched(
     let mut seen = Vec::new();
     let (mut wins, mut ret, mut cost, mut rec) = (0, 0.0, 0.0, 0.0);
     let mut scenarios = std::collections::BTreeMap::new();
+    let mut verbs = std::collections::BTreeMap::<&'static str, VerbCount>::new();
     let mut kind = "";
     play(&mut env, policy, episodes, seed, |e| match e {
         Event::Begin(env) => {
@@ -191,10 +203,14 @@ pub fn evaluate_watched(
         }
         Event::Step { env, action, step, obs, next } => {
             ret += f64::from(step.reward);
+            let verb = env.verb_name(action);
+            let count = verbs.entry(verb).or_default();
+            count.taken += 1;
+            count.restoring += usize::from(env.observed().iter().zip(&seen).any(|(&a, &b)| a && !b));
             watch(Watched {
                 obs,
                 action,
-                verb: env.verb_name(action),
+                verb,
                 next,
                 observed_before: &seen,
                 observed_after: env.observed(),
@@ -220,5 +236,6 @@ pub fn evaluate_watched(
         mean_recovered: rec / n,
         redraws: env.redraws(),
         scenarios,
+        verbs,
     })
 }

@@ -70,7 +70,7 @@ use crate::grid::Network;
 use crate::grid::feeder::control::ControlState;
 use crate::grid::observe::numerical_from;
 use crate::{Error, Result};
-pub use baseline::{Baseline1, Evaluation, Watched, evaluate, evaluate_watched};
+pub use baseline::{Baseline1, Evaluation, VerbCount, Watched, evaluate, evaluate_watched};
 pub use config::{AttackConfig, AttackMix, Costs, PowerConfig};
 use grid::{BusRows, Grid, Loads, Solver};
 pub use observation::ObsLayout;

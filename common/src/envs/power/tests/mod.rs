@@ -60,6 +60,51 @@ fn baseline1_finds_the_known_optimal_repair_on_case14_and_the_sparse_reward_is_h
     assert!((ret - 5.6).abs() < 1e-6, "{ret}");
 }
 
+/// Changes the first slot's channel while the mask allows it, then finishes.
+struct ChannelOnly;
+
+impl Policy<PowerEnv> for ChannelOnly {
+    fn name(&self) -> &'static str {
+        "channel-only"
+    }
+
+    fn act(&mut self, env: &PowerEnv, _obs: &[f32]) -> crate::Result<usize> {
+        let mut mask = vec![false; env.layout().actions()];
+        env.action_mask(&mut mask);
+        let a = env.action(0, PowerEnv::channel_verb());
+        Ok(if mask[a] { a } else { env.finish_action() })
+    }
+}
+
+/// The evaluation's count per verb. On case14 without a jam a channel change
+/// never brings a bus back, and each costs 0.1, so a policy that only changes
+/// channels restores nothing and spends 0.1 a change. Baseline 1 restores at
+/// least once in every episode it solves, since an attack that leaves the
+/// network observable is drawn again. Both count every step the evaluation
+/// played.
+#[test]
+fn an_evaluation_counts_each_verb_and_what_restored_a_bus() {
+    let (cfg, episodes) = (case14(), 30);
+    for policy in [&mut ChannelOnly as &mut dyn Policy<PowerEnv>, &mut Baseline1::new()] {
+        let mut steps = 0;
+        let e = evaluate_watched(&cfg, policy, episodes, 1, &mut |_| steps += 1).unwrap();
+        assert_eq!(e.verbs.values().map(|c| c.taken).sum::<usize>(), steps);
+        assert!(e.verbs.values().all(|c| c.restoring <= c.taken), "{:?}", e.verbs);
+        let restoring: usize = e.verbs.values().map(|c| c.restoring).sum();
+        if policy.name() == "channel-only" {
+            let changes = e.verbs["channel"].taken;
+            assert!(changes >= episodes, "{:?}", e.verbs);
+            assert_eq!((restoring, e.success_rate), (0, 0.0), "{:?}", e.verbs);
+            let cost = cfg.costs.channel * changes as f64 / episodes as f64;
+            assert!((e.mean_cost - cost).abs() < 1e-9, "{} against {cost}", e.mean_cost);
+        } else {
+            let wins = (e.success_rate * episodes as f64).round() as usize;
+            assert!(wins > 0 && restoring >= wins, "{wins} solved, {restoring} restoring steps: {:?}", e.verbs);
+            assert!(e.verbs["reenable"].restoring > 0, "{:?}", e.verbs);
+        }
+    }
+}
+
 /// IEEE 123 with every load at 0.4 and at 1.6 of its rating: far enough
 /// apart that the regulators settle at different taps.
 fn light_and_heavy_ieee123() -> (PowerEnv, Loads, Loads) {
