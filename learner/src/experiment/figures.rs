@@ -214,7 +214,7 @@ fn curves(
     let mut builder = ChartBuilder::on(area);
     builder.caption(title, caption).margin(12).x_label_area_size(40).y_label_area_size(64);
     let xr = 0.0..budget as f64;
-    let steps = |x: &f64| if budget >= 2_000_000 { format!("{:.0}M", x / 1e6) } else { format!("{:.0}k", x / 1e3) };
+    let steps = |x: &f64| steps_label(*x, budget);
     if log {
         let positive = series.iter().flat_map(|(_, _, s)| s.iter().map(|&(_, m, _)| m)).filter(|&m| m > 0.0);
         let (plo, phi) = positive.fold((f64::INFINITY, 0.0_f64), |(a, b), v| (a.min(v), b.max(v)));
@@ -227,6 +227,15 @@ fn curves(
         let chart = builder.build_cartesian_2d(xr, (lo - pad)..(hi + pad)).map_err(err)?;
         draw_bands(chart, &series, &steps, &|v| v)
     }
+}
+
+/// An axis label for `x` env steps, in millions from a 2 M budget on and in thousands below.
+/// One decimal where needed: plotters puts ticks at halves (0.5 M, 2.5 k), which whole units
+/// would label twice over.
+fn steps_label(x: f64, budget: u64) -> String {
+    let (v, unit) = if budget >= 2_000_000 { (x / 1e6, "M") } else { (x / 1e3, "k") };
+    let s = format!("{v:.1}");
+    format!("{}{unit}", s.strip_suffix(".0").unwrap_or(&s))
 }
 
 /// A method's mean ± std over trials along the grid: (env steps, mean, std).
@@ -300,6 +309,14 @@ pub fn interpolate(curve: &[Point], value: &dyn Fn(&Point) -> Option<f64>, xs: &
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn step_labels_tell_half_ticks_apart() {
+        let labels: Vec<String> = [0.0, 5e5, 1e6, 1.5e6, 2e7].iter().map(|&x| steps_label(x, 5_000_000)).collect();
+        assert_eq!(labels, ["0M", "0.5M", "1M", "1.5M", "20M"]);
+        assert_eq!(steps_label(12_500.0, 300_000), "12.5k");
+        assert_eq!(steps_label(300_000.0, 300_000), "300k");
+    }
 
     #[test]
     fn interpolation_is_linear_between_points_and_absent_outside() {
