@@ -95,6 +95,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     if let (Some(stored), Some(ck)) = (&stored, &ck) {
         check_resumable(stored, &cfg, ck.states.keys().any(|k| k.starts_with("actor/")))?;
     }
+    if let Some(w) = stale_epochs_warning(&cfg) {
+        tracing::warn!("{w}");
+    }
     if a.cfg.print_config {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());
@@ -123,4 +126,34 @@ pub fn run(a: RunArgs) -> Result<()> {
         crate::eval_cmd::report(&dir, episodes)?;
     }
     Ok(())
+}
+
+/// More than one policy step per batch with asynchronous actors: each batch was collected on
+/// weights some versions old, and every extra step widens that gap. On the threat field it
+/// collapsed policies (`docs/results/experiments.md`, "The asynchronous path with one policy
+/// step"), so a run asked for it says so rather than train quietly.
+fn stale_epochs_warning(cfg: &TrainConfig) -> Option<String> {
+    (cfg.epochs > 1 && cfg.distributed.sync_actors.is_none()).then(|| {
+        format!(
+            "epochs = {} with asynchronous actors: each batch comes from weights a few versions old and \
+             every extra step widens the gap; on the threat field this collapsed policies that learn \
+             with epochs = 1 (docs/results/experiments.md)",
+            cfg.epochs
+        )
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn several_policy_steps_on_stale_batches_are_warned_of() {
+        let mut cfg = TrainConfig { epochs: 4, ..TrainConfig::default() };
+        assert!(stale_epochs_warning(&cfg).is_some_and(|w| w.contains("epochs = 4")));
+        cfg.distributed.sync_actors = Some(2);
+        assert_eq!(stale_epochs_warning(&cfg), None, "synchronous actors act on the current weights");
+        cfg = TrainConfig { epochs: 1, ..TrainConfig::default() };
+        assert_eq!(stale_epochs_warning(&cfg), None);
+    }
 }
