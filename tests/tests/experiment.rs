@@ -185,6 +185,39 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("differs in success_rate"), "{out:?}");
     assert_eq!(std::fs::read_to_string(&result).unwrap(), tampered, "left as it was");
     std::fs::write(&result, original).unwrap();
+
+    // `paired` compares two experiments seed by seed: against a copy of this one with one
+    // IMSM trial's success 0.25 higher, IMSM differs by -0.125 [-0.25, 0] over its two
+    // seeds and the method left alone by exactly 0.
+    let other = dir.join("other");
+    std::fs::create_dir_all(other.join("threat-12/random")).unwrap();
+    std::fs::copy(root.join("threat-12/random/eval.json"), other.join("threat-12/random/eval.json")).unwrap();
+    let summary = std::fs::read_to_string(root.join("summary.csv")).unwrap();
+    let shifted: Vec<String> = summary
+        .lines()
+        .map(|l| match l.strip_prefix("threat-12,imsm,1,done,") {
+            Some(rest) => {
+                let (rate, tail) = rest.split_once(',').unwrap();
+                format!("threat-12,imsm,1,done,{:.4},{tail}", rate.parse::<f64>().unwrap() + 0.25)
+            }
+            None => l.to_owned(),
+        })
+        .collect();
+    assert_ne!(shifted.join("\n"), summary.trim_end(), "the smoke summary has threat-12's IMSM seed 1");
+    std::fs::write(other.join("summary.csv"), shifted.join("\n")).unwrap();
+    let out = Command::new("python3")
+        .arg(repo().join("scripts/experiments/paired"))
+        .arg(&root)
+        .arg("threat-12")
+        .arg(&other)
+        .arg("threat-12")
+        .output()
+        .expect("python3 runs paired");
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let row = |m: &str| table.lines().find(|l| l.starts_with(&format!("| {m} |"))).unwrap_or_else(|| panic!("{table}"));
+    assert!(row("imsm").contains("| 2 |") && row("imsm").contains("-0.125 [-0.250, +0.000]"), "{table}");
+    assert!(row("none").contains("+0.000 [+0.000, +0.000]"), "{table}");
 }
 
 #[test]
