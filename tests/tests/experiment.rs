@@ -218,6 +218,34 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     let row = |m: &str| table.lines().find(|l| l.starts_with(&format!("| {m} |"))).unwrap_or_else(|| panic!("{table}"));
     assert!(row("imsm").contains("| 2 |") && row("imsm").contains("-0.125 [-0.250, +0.000]"), "{table}");
     assert!(row("none").contains("+0.000 [+0.000, +0.000]"), "{table}");
+
+    // `quiet-wall` counts a trial quiet when the load log saw no build beside it, and not
+    // when the log saw one or a hand-noted busy interval covers it.
+    let (log, built, busy) = (dir.join("load.log"), dir.join("built.log"), dir.join("busy.txt"));
+    let script = "import datetime as d, sys\n\
+        now = d.datetime.now(d.timezone.utc)\n\
+        f = lambda t: t.strftime('%Y-%m-%dT%H:%M:%SZ')\n\
+        open(sys.argv[1], 'w').writelines(f'{f(now + d.timedelta(seconds=30 * i))} 0.5 0.5 0.5 builds=0\\n' for i in range(-240, 5))\n\
+        open(sys.argv[2], 'w').writelines(f'{f(now + d.timedelta(seconds=30 * i))} 2.5 2.5 2.5 builds=3\\n' for i in range(-240, 5))\n\
+        open(sys.argv[3], 'w').write(f'BUSY {f(now - d.timedelta(hours=2))} {f(now)} a build\\n')\n";
+    let made = Command::new("python3").args(["-c", script]).arg(&log).arg(&built).arg(&busy).status().unwrap();
+    assert!(made.success());
+    let quiet_wall = |log: &Path, extra: &[&Path]| {
+        let out = Command::new("python3")
+            .arg(repo().join("scripts/experiments/quiet-wall"))
+            .arg(&root)
+            .arg(log)
+            .args(extra)
+            .output()
+            .expect("python3 runs quiet-wall");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let alone = quiet_wall(&log, &[]);
+    assert_eq!(alone.lines().filter(|l| l.contains("2 of 2 quiet")).count(), 4, "{alone}");
+    for beside in [quiet_wall(&built, &[]), quiet_wall(&log, &[&busy])] {
+        assert_eq!(beside.lines().filter(|l| l.contains("0 of 2 quiet")).count(), 4, "{beside}");
+    }
 }
 
 #[test]
