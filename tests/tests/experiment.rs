@@ -230,6 +230,24 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
         open(sys.argv[3], 'w').write(f'BUSY {f(now - d.timedelta(hours=2))} {f(now)} a build\\n')\n";
     let made = Command::new("python3").args(["-c", script]).arg(&log).arg(&built).arg(&busy).status().unwrap();
     assert!(made.success());
+    // The trials as a sweep leaves them, ended 10 s apart (add-verbs above rewrote one), and
+    // as a copy leaves them, all at one time.
+    let results_at = |when: &dyn Fn(u64) -> std::time::SystemTime| {
+        let mut k = 0;
+        for case in ["threat-12", "case14"] {
+            for m in ["none", "imsm"] {
+                for s in [1, 2] {
+                    let f = std::fs::File::options()
+                        .write(true)
+                        .open(root.join(format!("{case}/{m}/seed-{s}/result.json")));
+                    f.unwrap().set_modified(when(k)).unwrap();
+                    k += 1;
+                }
+            }
+        }
+    };
+    let now = std::time::SystemTime::now();
+    results_at(&|k| now - Duration::from_secs(1800) + Duration::from_secs(10 * k));
     let quiet_wall = |log: &Path, extra: &[&Path]| {
         let out = Command::new("python3")
             .arg(repo().join("scripts/experiments/quiet-wall"))
@@ -246,6 +264,10 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     for beside in [quiet_wall(&built, &[]), quiet_wall(&log, &[&busy])] {
         assert_eq!(beside.lines().filter(|l| l.contains("0 of 2 quiet")).count(), 4, "{beside}");
     }
+    // Copied results carry the copy's mtimes, so their spans overlap: all are left out.
+    results_at(&|_| now);
+    let copied = quiet_wall(&log, &[]);
+    assert!(copied.trim().is_empty(), "{copied}");
 }
 
 #[test]
