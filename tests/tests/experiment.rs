@@ -2,6 +2,7 @@
 //! produces every artefact, reports a broken trial as failed and goes on,
 //! never reruns a finished trial, and resumes one cut off mid-run from its
 //! checkpoint; a trial whose runner is killed outright stops by itself.
+//! `training-stats` keeps what the raw metrics said once they are gone.
 
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -317,4 +318,64 @@ fn a_trial_cut_off_mid_run_resumes_from_its_checkpoint() {
     assert!(first_version > 1, "the second sitting started over instead of resuming: version {first_version}");
     let last = second.last().unwrap();
     assert!(last["env_steps"].as_u64().unwrap() >= 100_000, "{last}");
+}
+
+#[test]
+fn training_stats_finds_the_longest_collapse_across_restarts_and_keeps_rows_whose_metrics_are_gone() {
+    let dir = scratch("training-stats");
+    let update = |steps: u64, entropy: f64, lag: f64| {
+        format!(
+            "{{\"kind\":\"update\",\"env_steps\":{steps},\"entropy\":{entropy},\"lag_avg\":{lag},\"lag_max\":{}}}\n",
+            lag as u64 + 1
+        )
+    };
+    let trial = |case: &str, seed: u32, segments: &[Vec<(u64, f64)>]| {
+        let t = dir.join(format!("{case}/imsm/seed-{seed}"));
+        std::fs::create_dir_all(&t).unwrap();
+        std::fs::write(t.join("result.json"), "{}").unwrap();
+        for (i, seg) in segments.iter().enumerate() {
+            let mut text = String::from("{\"kind\":\"eval\",\"entropy\":0.0}\n");
+            text.extend(seg.iter().map(|&(s, e)| update(s, e, 2.0)));
+            std::fs::write(t.join(format!("metrics.{}.jsonl", i + 1)), text).unwrap();
+        }
+        t
+    };
+    // Two low stretches, 2 updates and then 3 across the restart into metrics.2.jsonl, to the end.
+    let first = trial(
+        "a",
+        3,
+        &[vec![(100, 1.0), (200, 0.01), (300, 0.01), (400, 1.0), (500, 0.02)], vec![(600, 0.02), (700, 0.02)]],
+    );
+    let out = dir.join("stats.csv");
+    let run = || {
+        let done = Command::new("python3")
+            .arg(repo().join("scripts/experiments/training-stats"))
+            .arg(&dir)
+            .arg(&out)
+            .output()
+            .expect("python3 runs training-stats");
+        assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+        csv(&out)
+    };
+    let rows = run();
+    let col = |name: &str| rows[0].iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    let r = &rows[1];
+    let got: Vec<&str> = ["updates", "env_steps", "low_entropy_run", "low_run_from_step", "low_to_end", "lag_max"]
+        .iter()
+        .map(|c| r[col(c)].as_str())
+        .collect();
+    assert_eq!(got, ["7", "700", "3", "500", "1", "3"], "{rows:?}");
+    assert_eq!((r[col("entropy_first")].as_str(), r[col("entropy_last")].as_str()), ("1.0000", "0.0200"));
+
+    // The raw metrics of that trial go (as on a reset machine) and another trial finishes:
+    // the first row stays as it was, the second is added.
+    for f in ["metrics.1.jsonl", "metrics.2.jsonl"] {
+        std::fs::remove_file(first.join(f)).unwrap();
+    }
+    trial("b", 1, &[vec![(100, 1.0), (200, 0.9)]]);
+    let again = run();
+    assert_eq!(again.len(), 3, "{again:?}");
+    assert_eq!(again[1], rows[1], "the row of the trial without metrics is kept");
+    assert_eq!((again[2][col("case")].as_str(), again[2][col("low_entropy_run")].as_str()), ("b", "0"));
 }
