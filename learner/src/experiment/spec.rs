@@ -236,6 +236,28 @@ mod tests {
         assert!(n >= 3, "smoke, paper and extended");
     }
 
+    /// `paper-wall.toml` times the paper's trials again, so each of its cases
+    /// must be the paper's case of that name, budget and config, and its seeds the paper's.
+    #[test]
+    fn the_wall_time_rerun_has_the_papers_cases() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let paper = Spec::load(&dir.join("paper.toml")).unwrap();
+        let wall = Spec::load(&dir.join("paper-wall.toml")).unwrap();
+        assert!(wall.seeds.iter().all(|s| paper.seeds.contains(s)), "{:?}", wall.seeds);
+        assert_eq!((wall.methods.clone(), wall.spawn_actors), (paper.methods.clone(), paper.spawn_actors));
+        assert_eq!((wall.eval.episodes, wall.eval.seed), (paper.eval.episodes, paper.eval.seed));
+        for c in &wall.cases {
+            let p = paper.cases.iter().find(|p| p.name == c.name);
+            let p = p.unwrap_or_else(|| panic!("{} is not a paper case", c.name));
+            assert_eq!(
+                (&c.env, c.total_steps, &c.config, &c.set),
+                (&p.env, p.total_steps, &p.config, &p.set),
+                "{}",
+                c.name
+            );
+        }
+    }
+
     /// `set` merges into the case's config table by table, and replaces values.
     #[test]
     fn set_merges_into_the_config() {
