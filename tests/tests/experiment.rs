@@ -318,6 +318,11 @@ fn a_trial_cut_off_mid_run_resumes_from_its_checkpoint() {
     assert!(first_version > 1, "the second sitting started over instead of resuming: version {first_version}");
     let last = second.last().unwrap();
     assert!(last["env_steps"].as_u64().unwrap() >= 100_000, "{last}");
+    // The cut sitting's training counts in the trial's wall time, not only the sitting that ended.
+    let clock = |m: &str| last_update(&trial.join(m)).and_then(|u| u["time_s"].as_f64()).unwrap();
+    let wall = r["wall_s"].as_f64().unwrap();
+    let (cut, resumed) = (clock("metrics.1.jsonl"), clock("metrics.2.jsonl"));
+    assert!(wall >= cut + resumed, "wall_s {wall} s left out a sitting: they trained {cut} s and {resumed} s");
 }
 
 #[test]

@@ -29,7 +29,8 @@ pub struct TrialResult {
     pub method: String,
     pub seed: u64,
     pub eval: serde_json::Value,
-    /// Training and evaluation, over every sitting this trial took.
+    /// Training and evaluation, over every sitting this trial took (a sitting
+    /// cut off counts until its last metrics line).
     pub wall_s: f64,
     /// Sittings: 1, or more where a cut-off trial resumed from its checkpoint.
     pub segments: usize,
@@ -69,9 +70,9 @@ impl Trial {
         let case = &spec.cases[self.case];
         std::fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))?;
         let start = Instant::now();
-        let prior: f64 =
-            std::fs::read_to_string(self.dir.join("wall_s")).ok().and_then(|s| s.trim().parse().ok()).unwrap_or(0.0);
-        let segment = self.segments().len() + 1;
+        let earlier = self.segments();
+        let prior: f64 = earlier.iter().map(|m| sitting_time(m)).sum();
+        let segment = earlier.len() + 1;
         let ck = self.dir.join("checkpoint");
         let port = free_port()?;
         let mut cmd = Command::new(learner);
@@ -94,8 +95,6 @@ impl Trial {
         cmd.args(&spec.run_args);
         let log = self.dir.join(format!("run.{segment}.log"));
         let status = run_logged(&mut cmd, &log)?;
-        let wall = prior + start.elapsed().as_secs_f64();
-        std::fs::write(self.dir.join("wall_s"), format!("{wall}\n"))?;
         if !status {
             bail!("`learner run` failed: {}", tail(&log));
         }
@@ -119,6 +118,20 @@ impl Trial {
         imsm_common::checkpoint::write_atomic(&self.dir, RESULT, &serde_json::to_vec_pretty(&r)?)?;
         Ok(r)
     }
+}
+
+/// How long an earlier sitting trained, by the learner's own clock: the last
+/// `time_s` in its metrics file. A sitting cut off mid-run never wrote a wall
+/// time of its own, so this is the one measure every sitting leaves; its
+/// evaluation, if it got that far, is run again in the last sitting anyway.
+fn sitting_time(metrics: &Path) -> f64 {
+    let Ok(text) = std::fs::read_to_string(metrics) else { return 0.0 };
+    // The line being written when the sitting was cut may be torn.
+    text.lines()
+        .rev()
+        .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?.get("time_s")?.as_f64())
+        .filter(|t| t.is_finite() && *t >= 0.0)
+        .unwrap_or(0.0)
 }
 
 /// `--config` and `--env` for a case.
@@ -221,4 +234,27 @@ fn tail(log: &Path) -> String {
 
 fn free_port() -> Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cut_sitting_counts_until_its_last_metrics_line() {
+        let dir = std::env::temp_dir().join(format!("imsm-sitting-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let m = dir.join("metrics.1.jsonl");
+        let lines = [
+            r#"{"kind":"episode","env_steps":256,"return":-4.0}"#,
+            r#"{"kind":"update","env_steps":256,"time_s":2.5}"#,
+            r#"{"kind":"episode","env_steps":512,"return":1.0}"#,
+            r#"{"kind":"update","env_steps":512,"time_s":41.25}"#,
+            r#"{"kind":"update","env_steps":768,"ti"#,
+        ];
+        std::fs::write(&m, lines.join("\n")).unwrap();
+        assert_eq!(sitting_time(&m), 41.25);
+        assert_eq!(sitting_time(&dir.join("metrics.2.jsonl")), 0.0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
