@@ -265,6 +265,18 @@ fn the_smoke_experiment_reports_every_trial_and_a_broken_one_as_failed() {
     for beside in [quiet_wall(&built, &[]), quiet_wall(&log, &[&busy])] {
         assert_eq!(beside.lines().filter(|l| l.contains("0 of 2 quiet")).count(), 4, "{beside}");
     }
+    // A trial cut and resumed ran in sittings that are not one span: it is left out.
+    let cut = root.join("case14/imsm/seed-1/result.json");
+    let kept = std::fs::read_to_string(&cut).unwrap();
+    let mut r: serde_json::Value = serde_json::from_str(&kept).unwrap();
+    r["segments"] = 2.into();
+    std::fs::write(&cut, serde_json::to_vec_pretty(&r).unwrap()).unwrap();
+    results_at(&|k| now - Duration::from_secs(1800) + Duration::from_secs(10 * k));
+    let resumed = quiet_wall(&log, &[]);
+    let row =
+        resumed.lines().find(|l| l.starts_with("case14") && l.contains("imsm")).unwrap_or_else(|| panic!("{resumed}"));
+    assert!(row.contains("1 of 1 quiet"), "{resumed}");
+    std::fs::write(&cut, kept).unwrap();
     // Copied results carry the copy's mtimes, so their spans overlap: all are left out.
     results_at(&|_| now);
     let copied = quiet_wall(&log, &[]);
